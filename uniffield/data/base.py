@@ -1,0 +1,44 @@
+"""The dataset interface: a dataset yields :class:`Scene` objects; a scene yields frames."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+
+import numpy as np
+
+from uniffield.types import Mesh, RGBDFrame
+
+
+class Scene(ABC):
+    """One scan: an indexable sequence of posed RGB-D frames and what is known about it.
+
+    Subclasses implement :meth:`__len__` and :meth:`get_frame`; the rest has defaults.
+    """
+
+    #: A short, file-name-safe name ("synthetic-test-0000", "7scenes-redkitchen").
+    name: str = "scene"
+
+    @abstractmethod
+    def __len__(self) -> int:
+        """Number of frames."""
+
+    @abstractmethod
+    def get_frame(self, index: int) -> RGBDFrame:
+        """Frame ``index`` (0-based). Raises :class:`uniffield.errors.InputError` on bad data."""
+
+    def __iter__(self) -> Iterator[RGBDFrame]:
+        for i in range(len(self)):
+            yield self.get_frame(i)
+
+    def gt_mesh(self) -> Mesh | None:
+        """Ground-truth mesh, when the data set has one."""
+        return None
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Known axis-aligned scene bounds ``(lower, upper)`` in metres, when the data set has them."""
+        return None
+
+    def class_names(self) -> list[str] | None:
+        """Names of the class ids used in frame labels and mesh face labels, when labelled."""
+        return None
