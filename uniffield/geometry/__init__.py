@@ -1,1 +1,1 @@
-"""geometry."""
+"""Geometry: projection, bounds, meshes."""

@@ -1,0 +1,69 @@
+"""UniFField's first-party components, registered through the same hook as any plugin.
+
+Factories import their modules lazily, so that listing components stays fast.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from uniffield import PLUGIN_API_VERSION
+from uniffield.hookspecs import hookimpl
+from uniffield.registry import KINDS, NONE, Registries, none_factory
+
+UNIFFIELD_API_VERSION = PLUGIN_API_VERSION
+
+
+def _synthetic(**kw: Any) -> Any:
+    """Procedural indoor scenes rendered with Open3D ray casting (the embedded default)."""
+    from uniffield.data.synthetic import SyntheticScene
+
+    return SyntheticScene(**kw)
+
+
+def _sevenscenes(**kw: Any) -> Any:
+    """Microsoft 7-Scenes sequence folders (frame-NNNNNN.{color.jpg,depth.png,pose.txt})."""
+    from uniffield.data.sevenscenes import SevenScenes
+
+    return SevenScenes(**kw)
+
+
+def _dense(**kw: Any) -> Any:
+    """Dense torch voxel volumes with KinectFusion-style TSDF and colour fusion."""
+    from uniffield.backends.dense import DenseBackend
+
+    return DenseBackend(**kw)
+
+
+def _cnn_small(**kw: Any) -> Any:
+    """A small, fast strided CNN image encoder (trainable; random until trained)."""
+    from uniffield.encoders.cnn import CNNSmall
+
+    return CNNSmall(**kw)
+
+
+def _hashing(**kw: Any) -> Any:
+    """Deterministic hashed character n-gram text embeddings (tests, offline fallback)."""
+    from uniffield.text.hashing import HashingTextEncoder
+
+    return HashingTextEncoder(**kw)
+
+
+def _mesh_renderer(**kw: Any) -> Any:
+    """Ray-casts a mesh (or a backend's extracted mesh) with Open3D: depth, colour, normals."""
+    from uniffield.rendering.mesh_raycast import MeshRenderer
+
+    return MeshRenderer(**kw)
+
+
+@hookimpl
+def uniffield_register(registry: Registries) -> None:
+    registry.dataset.register("synthetic", _synthetic)
+    registry.dataset.register("sevenscenes", _sevenscenes)
+    registry.backend.register("dense", _dense)
+    registry.encoder.register("cnn_small", _cnn_small)
+    registry.text_encoder.register("hashing", _hashing)
+    registry.renderer.register("mesh", _mesh_renderer)
+    for kind in KINDS:
+        if kind not in ("dataset", "backend"):
+            registry[kind].register(NONE, none_factory, description="switched off")

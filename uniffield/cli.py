@@ -1,0 +1,151 @@
+"""The ``uniffield`` command: ``uniffield <subcommand> [hydra overrides]``.
+
+``uniffield --help`` answers without importing torch, open3d or Hydra. Each Hydra subcommand
+composes its primary config ``conf/<subcommand>.yaml`` and accepts the usual Hydra options
+(``--cfg job``, ``-m`` for sweeps, ``--help``).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from typing import Any
+
+SUBCOMMANDS: dict[str, str] = {
+    "demo": "the whole pipeline on an unseen synthetic test scene (the main job)",
+    "fuse": "fuse a scene's RGB-D frames into a volume, extract and score the mesh",
+    "plugins": "list registered components by kind, their distributions, and plugin errors",
+}
+
+USAGE = """\
+usage: uniffield <subcommand> [key=value ...] [hydra options]
+
+UniFField: generalizable, uncertainty-aware neural feature fields from posed RGB-D frames.
+
+subcommands:
+{commands}
+
+examples:
+  uniffield demo
+  uniffield fuse dataset=synthetic dataset.split=test dataset.scene=0 out=runs/fuse-synthetic
+  uniffield fuse dataset=sevenscenes dataset.root=../shared/data/7scenes-redkitchen
+  uniffield fuse --cfg job          # print the composed config
+  uniffield fuse -m grid.voxel_size=0.04,0.08   # a sweep
+
+Configuration groups: dataset, backend, encoder, teacher, text_encoder, refiner, head,
+uncertainty, renderer, policy, experiment, trainer, debug (see docs/configuration.md).
+"""
+
+
+def _usage() -> str:
+    width = max(len(k) for k in SUBCOMMANDS)
+    lines = "\n".join(f"  {k.ljust(width)}  {v}" for k, v in SUBCOMMANDS.items())
+    return USAGE.format(commands=lines)
+
+
+def _plugins_command(args: list[str]) -> int:
+    from uniffield import plugins
+    from uniffield.registry import KIND_DESCRIPTIONS
+
+    if args and args[0] in ("-h", "--help"):
+        print("usage: uniffield plugins\n\nLists every registered component by kind.")
+        return 0
+    if args:
+        print(f"uniffield plugins: unexpected arguments {args}", file=sys.stderr)
+        return 2
+    rep = plugins.report()
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=max(100, Console().width))
+    status = "on" if rep.autoload else f"off ({plugins.DISABLE_ENV} is set)"
+    console.print(f"[bold]UniFField components[/bold] (plugin auto-loading {status})")
+    table = Table(show_lines=False)
+    for col in ("kind", "name", "distribution", "description"):
+        table.add_column(col)
+    for reg in rep.registries:
+        for i, spec in enumerate(reg.specs()):
+            table.add_row(reg.kind if i == 0 else "", spec.name, spec.source, spec.description)
+        if not len(reg):
+            table.add_row(reg.kind, "-", "-", KIND_DESCRIPTIONS[reg.kind])
+    console.print(table)
+    console.print("[bold]Plugins[/bold]")
+    for p in rep.plugins:
+        state = "[red]FAILED[/red]" if p.error else "[green]ok[/green]"
+        console.print(
+            f"  {p.name} ({p.distribution} {p.version}, {p.module}, API {p.api_version}): {state}"
+        )
+        if p.error:
+            console.print(f"    error: {p.error}", markup=False, highlight=False)
+    return 0
+
+
+def _hydra_command(name: str, args: list[str]) -> int:
+    """Run subcommand ``name`` under Hydra with ``args`` as its command line."""
+    import hydra
+    from omegaconf import DictConfig
+
+    from uniffield import plugins
+    from uniffield.errors import UniFFieldError
+
+    rep = plugins.report()
+    extra = []
+    if rep.searchpath and not any(a.startswith("hydra.searchpath") for a in args):
+        extra.append("hydra.searchpath=[" + ",".join(rep.searchpath) + "]")
+    result: dict[str, Any] = {}
+
+    def task(cfg: DictConfig) -> None:
+        from uniffield import pipeline
+
+        fn: Callable[[DictConfig], Any] = getattr(pipeline, f"run_{name}")
+        try:
+            result["value"] = fn(cfg)
+        except UniFFieldError as e:
+            print(f"uniffield {name}: error: {e}", file=sys.stderr)
+            result["error"] = e
+
+    argv = sys.argv
+    sys.argv = [f"uniffield-{name}", *args, *extra]
+    try:
+        hydra.main(version_base="1.3", config_path="conf", config_name=name)(task)()
+    except SystemExit as e:  # Hydra exits on --help, --cfg and config errors
+        if e.code not in (0, None):
+            _explain_missing_config(rep)
+        return int(e.code or 0) if not isinstance(e.code, str) else 1
+    finally:
+        sys.argv = argv
+    return 1 if "error" in result else 0
+
+
+def _explain_missing_config(rep: Any) -> None:
+    if rep.failures:
+        print(
+            "note: these plugins failed to load and may provide the missing option: "
+            + "; ".join(f"{k}: {v}" for k, v in sorted(rep.failures.items())),
+            file=sys.stderr,
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``uniffield`` console script."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    if args[0] in ("-V", "--version"):
+        from uniffield import __version__
+
+        print(f"uniffield {__version__}")
+        return 0
+    sub, rest = args[0], args[1:]
+    if sub not in SUBCOMMANDS:
+        print(f"uniffield: unknown subcommand {sub!r}\n", file=sys.stderr)
+        print(_usage(), file=sys.stderr)
+        return 2
+    if sub == "plugins":
+        return _plugins_command(rest)
+    return _hydra_command(sub, rest)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+# uniffield fuse: stream a scene's RGB-D frames into a volume backend, extract and score the mesh.
+defaults:
+  - dataset: synthetic
+  - backend: dense
+  - renderer: mesh
+  - _self_
+  - experiment: null
+  - debug: null
+
+out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}  # run directory (outputs, metrics.json)
+device: cpu           # torch device of the volumes (cpu, cuda)
+max_frames: null      # stop after this many frames (null: all)
+stride: 1             # use every stride-th frame of the scene
+strict: false         # true: the first bad frame is an error; false: skipped, warned and counted
+progress: true        # progress bar
+seed: 0
+
+grid:
+  voxel_size: 0.04    # metres
+  origin: null        # [x, y, z] of voxel (0,0,0)'s corner; null: from the scene bounds
+  dims: null          # [X, Y, Z]; null: fitted to the bounds
+  margin: 0.1         # metres added around automatic bounds
+  percentile: 0.5     # robust bounds from depth: [p, 100 - p] percentiles of the points
+  bounds_frames: 50   # at most this many frames are read to estimate bounds
+  multiple_of: 8      # round dims up to a multiple (networks with down-sampling)
+  memory_budget_gb: 8.0  # refuse grids whose volumes would need more
+
+metrics:
+  reference: auto     # gt (scene's mesh), open3d (VoxelBlockGrid fusion of the same frames), none; auto: gt if any, else open3d
+  threshold: 0.05     # metres, precision / recall / F-score
+  sample_spacing: 0.02  # metres, voxel down-sampling of the sampled points
+  cull: true          # score against the part of the reference the frames observe (docs/metrics.md)
+
+render:
+  views: 0            # novel views rendered with the renderer next to the reference (PNG)
+
+hydra:
+  run:
+    dir: ${out}
+  sweep:
+    dir: ${out}
+    subdir: ${hydra.job.num}
+  job:
+    name: fuse
+    chdir: false

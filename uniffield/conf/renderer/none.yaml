@@ -1,0 +1,2 @@
+# Switched off.
+name: none

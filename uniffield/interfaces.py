@@ -1,0 +1,124 @@
+"""The interface of every component kind.
+
+A component a registry builds must satisfy its kind's interface; :func:`check` verifies that at
+build time, so a plugin author learns at once what is missing. Volume backends are an ABC
+(:class:`uniffield.backends.base.VolumeBackend`) and datasets return a
+:class:`uniffield.data.base.Scene`; the other kinds are structural protocols.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+if TYPE_CHECKING:
+    import numpy as np
+    import torch
+
+    from uniffield.types import Camera, RGBDFrame
+
+
+@runtime_checkable
+class Encoder(Protocol):
+    """A 2D image encoder (a ``torch.nn.Module``).
+
+    ``forward(images)`` maps ``(B, 3, H, W)`` float images in ``[0, 1]`` to ``(B, C, H/s, W/s)``
+    features, with ``C = out_channels`` and ``s = stride``.
+    """
+
+    out_channels: int
+    stride: int
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class Teacher(Protocol):
+    """A distillation teacher: per-pixel features of a frame, ``(dim, h, w)`` float32."""
+
+    dim: int
+
+    def features(self, frame: RGBDFrame) -> np.ndarray: ...
+
+
+@runtime_checkable
+class TextEncoder(Protocol):
+    """Encodes text queries into the teacher's feature space: ``(N, dim)``, L2-normalised."""
+
+    dim: int
+
+    def encode(self, texts: list[str]) -> np.ndarray: ...
+
+
+@runtime_checkable
+class Refiner(Protocol):
+    """A 3D network: ``(B, in_channels, X, Y, Z)`` to ``(B, out_channels, X, Y, Z)``."""
+
+    in_channels: int
+    out_channels: int
+
+    def __call__(self, volume: torch.Tensor) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class Head(Protocol):
+    """A decoder: unified features ``(N, C)`` to a mean ``(N, D)`` and a log-variance ``(N, 1)``."""
+
+    out_dim: int
+
+    def __call__(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+@runtime_checkable
+class UncertaintyMethod(Protocol):
+    """Turns a plain per-sample loss into the method's training loss."""
+
+    def loss(self, plain: torch.Tensor, log_variance: torch.Tensor | None) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class Renderer(Protocol):
+    """Renders a scene representation at a camera into named ``(H, W, ...)`` maps."""
+
+    def render(self, source: Any, camera: Camera) -> dict[str, np.ndarray]: ...
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Chooses the next camera pose from the current state of the field."""
+
+    def next_view(self, state: Any) -> Camera: ...
+
+
+def interface_of(kind: str) -> type | None:
+    """The class a component of ``kind`` must be an instance of."""
+    if kind == "backend":
+        from uniffield.backends.base import VolumeBackend
+
+        return VolumeBackend
+    if kind == "dataset":
+        from uniffield.data.base import Scene
+
+        return Scene
+    return {
+        "encoder": Encoder,
+        "teacher": Teacher,
+        "text_encoder": TextEncoder,
+        "refiner": Refiner,
+        "head": Head,
+        "uncertainty": UncertaintyMethod,
+        "renderer": Renderer,
+        "policy": Policy,
+    }.get(kind)
+
+
+def check(kind: str, name: str, obj: Any) -> Any:
+    """Return ``obj`` if it implements ``kind``'s interface (``None`` means "switched off")."""
+    from uniffield.errors import RegistryError
+
+    iface = interface_of(kind)
+    if obj is None or iface is None or isinstance(obj, iface):
+        return obj
+    raise RegistryError(
+        f"{kind}={name} built a {type(obj).__module__}.{type(obj).__qualname__}, which does not "
+        f"implement {iface.__module__}.{iface.__qualname__}"
+    )

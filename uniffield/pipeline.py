@@ -1,0 +1,300 @@
+"""What the subcommands do, as functions of a composed config (the CLI is a thin layer on top)."""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from omegaconf import DictConfig
+
+from uniffield.data.base import Scene
+from uniffield.errors import ConfigError, InputError, MemoryBudgetError
+from uniffield.types import Camera, RGBDFrame, VoxelGrid
+
+log = logging.getLogger("uniffield")
+
+
+def run_dir(cfg: DictConfig) -> Path:
+    """The run directory: Hydra's output folder when run by Hydra, else ``cfg.out``."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:  # not inside a Hydra run (tests calling us directly)
+        p = Path(str(cfg.out))
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+
+
+@dataclass
+class FrameStream:
+    """Reads a scene's frames, skipping (or, when strict, raising on) bad ones."""
+
+    scene: Scene
+    indices: Sequence[int]
+    strict: bool = False
+    #: frame (index or id) -> why it was skipped
+    skipped: dict[int | str, str] = field(default_factory=dict)
+
+    def __iter__(self) -> Iterator[RGBDFrame]:
+        for i in self.indices:
+            try:
+                frame = self.scene.get_frame(i)
+            except InputError as e:
+                if self.strict:
+                    raise InputError(f"{self.scene.name} frame {i}: {e}") from None
+                if i not in self.skipped:
+                    warnings.warn(f"skipping frame {i} of {self.scene.name}: {e}", stacklevel=2)
+                self.skipped[i] = str(e)
+                continue
+            yield frame
+
+
+def frame_indices(scene: Scene, stride: int, max_frames: int | None) -> list[int]:
+    if stride < 1:
+        raise ConfigError(f"stride must be >= 1, got {stride}")
+    idx = list(range(0, len(scene), stride))
+    if max_frames is not None:
+        if max_frames < 1:
+            raise ConfigError(f"max_frames must be >= 1 or null, got {max_frames}")
+        idx = idx[: int(max_frames)]
+    if not idx:
+        raise InputError(f"{scene.name}: the scene has no frames")
+    return idx
+
+
+def resolve_grid(gcfg: DictConfig, scene: Scene, frames: FrameStream) -> VoxelGrid:
+    """The voxel grid: given by ``grid.origin`` + ``grid.dims``, else fitted to the bounds."""
+    vs = float(gcfg.voxel_size)
+    if gcfg.origin is not None and gcfg.dims is not None:
+        return VoxelGrid(tuple(gcfg.origin), vs, tuple(gcfg.dims))
+    bounds = scene.bounds()
+    if bounds is None:
+        from uniffield.geometry.bounds import estimate_bounds
+
+        n = len(frames.indices)
+        step = max(1, n // int(gcfg.bounds_frames))
+        sub = FrameStream(frames.scene, list(frames.indices)[::step], frames.strict, frames.skipped)
+        bounds = estimate_bounds(sub, percentile=float(gcfg.percentile), margin=0.0)
+    lower = np.asarray(bounds[0], dtype=np.float64) - float(gcfg.margin)
+    upper = np.asarray(bounds[1], dtype=np.float64) + float(gcfg.margin)
+    grid = VoxelGrid.from_bounds(lower, upper, vs, multiple_of=int(gcfg.multiple_of))
+    if gcfg.dims is not None:  # dims given without an origin: centred on the bounds
+        dims = np.asarray(gcfg.dims, dtype=int)
+        origin = (lower + upper) / 2.0 - dims * vs / 2.0
+        grid = VoxelGrid(tuple(origin), vs, tuple(dims))
+    return grid
+
+
+def check_memory(grid: VoxelGrid, bytes_per_voxel: int, budget_gb: float) -> None:
+    need = grid.num_voxels * bytes_per_voxel
+    if need > budget_gb * 1e9:
+        raise MemoryBudgetError(
+            f"the grid {grid.dims} at {grid.voxel_size} m needs about {need / 1e9:.2f} GB "
+            f"({bytes_per_voxel} bytes per voxel), more than grid.memory_budget_gb={budget_gb}; "
+            "use coarser voxels (grid.voxel_size), crop the scene (grid.origin / grid.dims), "
+            "or raise the budget"
+        )
+
+
+def _progress(enabled: bool) -> Any:
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        disable=not enabled,
+        transient=False,
+    )
+
+
+@dataclass
+class FuseResult:
+    scene: Scene
+    grid: VoxelGrid
+    backend: Any
+    mesh: Any
+    frames: FrameStream
+    metrics: dict[str, Any]
+    out: Path
+
+
+def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
+    """Stream the configured scene into the configured backend and extract the mesh."""
+    from uniffield import plugins
+    from uniffield.geometry.mesh import write_ply
+
+    regs = plugins.registries()
+    scene = regs.build("dataset", cfg.dataset)
+    frames = FrameStream(scene, frame_indices(scene, int(cfg.stride), cfg.max_frames), cfg.strict)
+    grid = resolve_grid(cfg.grid, scene, frames)
+    backend_cls_bytes = 20  # tsdf, weight (float32) and colour (3 x float32) per voxel
+    check_memory(grid, backend_cls_bytes, float(cfg.grid.memory_budget_gb))
+    backend = regs.build("backend", cfg.backend, grid=grid, device=str(cfg.device))
+    log.info("grid %s at %.3f m, origin %s", grid.dims, grid.voxel_size, grid.origin)
+
+    t_fuse = 0.0
+    n = 0
+    with _progress(bool(cfg.progress)) as progress:
+        task = progress.add_task(f"fusing {scene.name}", total=len(frames.indices))
+        for frame in frames:
+            t0 = time.perf_counter()
+            try:
+                backend.integrate(frame)
+            except InputError as e:
+                if cfg.strict:
+                    raise
+                warnings.warn(f"skipping {frame.frame_id}: {e}", stacklevel=1)
+                frames.skipped[frame.frame_id] = str(e)
+            else:
+                n += 1
+                t_fuse += time.perf_counter() - t0
+            progress.advance(task)
+        progress.update(task, completed=len(frames.indices))
+    if n == 0:
+        raise InputError(f"{scene.name}: no frame could be fused ({len(frames.skipped)} skipped)")
+    t0 = time.perf_counter()
+    mesh = backend.extract_mesh()
+    t_mesh = time.perf_counter() - t0
+    write_ply(mesh, out / "mesh.ply")
+    metrics: dict[str, Any] = {
+        "fuse/frames": n,
+        "fuse/skipped_frames": len(frames.skipped),
+        "fuse/ms_per_frame": 1000.0 * t_fuse / n,
+        "mesh/extract_s": t_mesh,
+        "mesh/vertices": len(mesh.vertices),
+        "mesh/faces": len(mesh.faces),
+        "grid/voxel_size": grid.voxel_size,
+        "grid/dims_x": grid.dims[0],
+        "grid/dims_y": grid.dims[1],
+        "grid/dims_z": grid.dims[2],
+    }
+    return FuseResult(scene, grid, backend, mesh, frames, metrics, out)
+
+
+def score_mesh(cfg: DictConfig, res: FuseResult) -> Any:
+    """Add mesh metrics against the reference (ground truth or Open3D fusion); return it."""
+    from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
+
+    mode = str(cfg.metrics.reference)
+    if mode not in ("auto", "gt", "open3d", "none"):
+        raise ConfigError(f"metrics.reference must be auto, gt, open3d or none, got {mode!r}")
+    if mode == "none":
+        return None
+    ref = res.scene.gt_mesh() if mode in ("auto", "gt") else None
+    kind = "gt"
+    if ref is None:
+        if mode == "gt":
+            raise ConfigError(f"metrics.reference=gt, but {res.scene.name} has no ground-truth mesh")
+        from uniffield.fusion.open3d_reference import fuse_open3d
+
+        kind = "open3d"
+        ref = fuse_open3d(res.frames, res.grid, res.backend)
+    kw = dict(threshold=float(cfg.metrics.threshold), sample_spacing=float(cfg.metrics.sample_spacing))
+    res.metrics["mesh/reference"] = kind
+    if cfg.metrics.cull and kind == "gt":
+        culled = cull_mesh_to_observed(ref, res.frames)
+        res.metrics.update(mesh_metrics(res.mesh, culled, **kw))
+        full = mesh_metrics(res.mesh, ref, **kw)
+        res.metrics.update({k.replace("mesh/", "mesh_uncropped/"): v for k, v in full.items()})
+    else:
+        res.metrics.update(mesh_metrics(res.mesh, ref, **kw))
+    return ref
+
+
+def novel_cameras(frames: FrameStream, count: int, seed: int) -> list[Camera]:
+    """``count`` cameras near, but not at, the scene's input poses (shifted and turned)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    idx = np.linspace(0, len(frames.indices) - 1, count + 2)[1:-1].round().astype(int)
+    cams = []
+    for i in idx:
+        cam = frames.scene.get_frame(frames.indices[i]).camera
+        pose = cam.pose.copy()
+        turn = Rotation.from_euler("y", rng.uniform(-15, 15), degrees=True).as_matrix()
+        pose[:3, :3] = pose[:3, :3] @ turn
+        pose[:3, 3] -= 0.3 * pose[:3, 2]  # step back along the optical axis
+        cams.append(cam.with_pose(pose))
+    return cams
+
+
+def render_views(cfg: DictConfig, res: FuseResult, ref: Any) -> None:
+    """Render novel views of the result and of the reference; write PNG panels and metrics."""
+    from uniffield import plugins
+    from uniffield.eval.images import depth_to_rgb, psnr, save_png
+
+    count = int(cfg.render.views)
+    if count <= 0 or res.mesh.is_empty:
+        return
+    renderer = plugins.registries().build("renderer", cfg.renderer)
+    if renderer is None:
+        return
+    from uniffield.rendering.mesh_raycast import MeshRaycaster
+
+    ref_caster = MeshRaycaster(ref) if ref is not None and not ref.is_empty else None
+    psnrs, depth_l1 = [], []
+    for k, cam in enumerate(novel_cameras(res.frames, count, int(cfg.seed))):
+        ours = renderer.render(res.mesh, cam)
+        panels = [ours["rgb"], depth_to_rgb(ours["depth"])]
+        if ref_caster is not None:
+            gt = ref_caster.render(cam)
+            valid = (gt["depth"] > 0) & (ours["depth"] > 0)
+            if valid.any():
+                psnrs.append(psnr(ours["rgb"][valid], gt["rgb"][valid]))
+                depth_l1.append(float(np.abs(ours["depth"] - gt["depth"])[valid].mean()))
+            err = np.where(valid, np.abs(ours["depth"] - gt["depth"]), 0.0)
+            panels = [gt["rgb"], ours["rgb"], depth_to_rgb(gt["depth"]), panels[1],
+                      depth_to_rgb(err, vmax=0.1)]
+        save_png(res.out / f"view_{k:02d}.png", np.concatenate(panels, axis=1))
+    if psnrs:
+        res.metrics["render/psnr"] = float(np.mean(psnrs))
+        res.metrics["render/depth_l1"] = float(np.mean(depth_l1))
+    res.metrics["render/views"] = count
+
+
+def _finish(cfg: DictConfig, res: FuseResult, name: str) -> dict[str, Any]:
+    from uniffield.io_utils import write_metrics
+
+    write_metrics(res.out / "metrics.json", res.metrics)
+    keys = [k for k in ("mesh/fscore", "mesh_uncropped/fscore", "mesh/accuracy",
+                        "mesh/completeness", "render/psnr", "fuse/ms_per_frame") if k in res.metrics]
+    summary = ", ".join(f"{k}={res.metrics[k]:.4g}" for k in keys)
+    print(f"uniffield {name}: {res.metrics['fuse/frames']} frames fused "
+          f"({res.metrics['fuse/skipped_frames']} skipped) from {res.scene.name}. {summary}")
+    print(f"uniffield {name}: outputs in {res.out.resolve()} (mesh.ply, metrics.json)")
+    return res.metrics
+
+
+def _fuse_score_render(cfg: DictConfig, name: str) -> dict[str, Any]:
+    res = fuse_scene(cfg, run_dir(cfg))
+    ref = score_mesh(cfg, res)
+    render_views(cfg, res, ref)
+    return _finish(cfg, res, name)
+
+
+def run_fuse(cfg: DictConfig) -> dict[str, Any]:
+    """``uniffield fuse``: fuse, extract ``mesh.ply``, score it, write ``metrics.json``."""
+    return _fuse_score_render(cfg, "fuse")
+
+
+def run_demo(cfg: DictConfig) -> dict[str, Any]:
+    """``uniffield demo``: the fuse pipeline on an unseen synthetic test scene, with novel views
+    (ground truth | ours | depths | depth error) written as PNG panels."""
+    return _fuse_score_render(cfg, "demo")
