@@ -1,0 +1,1 @@
+"""Example UniFField plugin: a key-frame volume backend."""
