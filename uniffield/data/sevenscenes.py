@@ -1,4 +1,4 @@
-"""Reader for the Microsoft 7-Scenes layout (``frame-NNNNNN.{color.jpg,depth.png,pose.txt}``)."""
+"""Reader for the Microsoft 7-Scenes layout (``frame-NNNNNN.{color.png|jpg,depth.png,pose.txt}``)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ class SevenScenes(Scene):
     """A 7-Scenes sequence folder.
 
     Args:
-        root: folder holding ``frame-NNNNNN.color.jpg``, ``frame-NNNNNN.depth.png`` (uint16 mm,
+        root: folder holding ``frame-NNNNNN.color.png`` (or ``.jpg``), ``frame-NNNNNN.depth.png`` (uint16 mm,
             0 and 65535 = no measurement), ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world) and
             optionally ``camera-intrinsics.txt`` (3x3; the documented Kinect calibration otherwise).
         stride: use every ``stride``-th frame.
@@ -67,7 +67,8 @@ class SevenScenes(Scene):
         pose_file = Path(f"{base}.pose.txt")
         pose = read_matrix(pose_file, (4, 4))
         depth = read_depth_png(f"{base}.depth.png", self.depth_scale, invalid=(0, 65535))
-        rgb = read_rgb(f"{base}.color.jpg")
+        color = Path(f"{base}.color.png")  # the original data set; the shared copy has .jpg
+        rgb = read_rgb(color if color.is_file() else f"{base}.color.jpg")
         h, w = depth.shape
         try:
             camera = Camera(self.intrinsics, w, h, pose)

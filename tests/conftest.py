@@ -1,0 +1,53 @@
+"""Shared fixtures: Hydra composition with CPU overrides, the shared real data, temp caches."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_data_dir() -> Path:
+    """``$UNIFFIELD_SHARED_DATA`` or ``<repo>/../shared/data``."""
+    env = os.environ.get("UNIFFIELD_SHARED_DATA")
+    return Path(env) if env else REPO.parent / "shared" / "data"
+
+
+SEVENSCENES = shared_data_dir() / "7scenes-redkitchen"
+needs_7scenes = pytest.mark.skipif(
+    not (SEVENSCENES / "frame-000000.pose.txt").exists(),
+    reason=f"real 7-Scenes data not found at {SEVENSCENES} (set UNIFFIELD_SHARED_DATA)",
+)
+
+
+@pytest.fixture(autouse=True)
+def _isolated_cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Generated scenes go to one cache per test session, never to the user's cache."""
+    monkeypatch.setenv("UNIFFIELD_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+@pytest.fixture
+def compose(tmp_path: Path) -> Iterator:
+    """``compose(config_name, overrides)`` -> DictConfig, with ``out`` in ``tmp_path``."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    from uniffield import plugins
+
+    searchpath = plugins.report().searchpath
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="uniffield.conf", version_base="1.3"):
+
+        def _compose(name: str = "fuse", overrides: list[str] | None = None):
+            extra = [f"out={tmp_path / 'run'}", "progress=false"]
+            if searchpath:
+                extra.append("hydra.searchpath=[" + ",".join(searchpath) + "]")
+            return hydra_compose(name, overrides=[*(overrides or []), *extra])
+
+        yield _compose
+    GlobalHydra.instance().clear()
