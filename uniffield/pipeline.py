@@ -175,6 +175,10 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
     write_ply(mesh, out / "mesh.ply")
     metrics: dict[str, Any] = {
         "fuse/frames": n,
+        "fuse/frames_integrated": int(getattr(backend, "frames_integrated", n)),
+        "backend/name": str(cfg.backend.name),
+        "dataset/name": str(cfg.dataset.name),
+        "dataset/scene": scene.name,
         "fuse/skipped_frames": len(frames.skipped),
         "fuse/ms_per_frame": 1000.0 * t_fuse / n,
         "mesh/extract_s": t_mesh,

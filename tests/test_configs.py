@@ -1,0 +1,90 @@
+"""Every option of every config group composes and instantiates (lightning-hydra-template style)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hydra.core.global_hydra import GlobalHydra
+
+from uniffield import plugins
+from uniffield.registry import KINDS
+from uniffield.types import VoxelGrid
+
+from .conftest import SEVENSCENES
+
+GROUPS = [*KINDS, "experiment", "trainer", "debug"]
+
+
+def _options(compose, group: str) -> list[str]:
+    compose("fuse")  # initialise the search path, plugins included
+    return sorted(GlobalHydra.instance().config_loader().get_group_options(group))
+
+
+def test_every_group_has_options(compose) -> None:
+    for group in GROUPS:
+        assert _options(compose, group), f"config group {group!r} has no options"
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_component_option_instantiates(compose, kind: str, tmp_path) -> None:
+    regs = plugins.registries()
+    for option in _options(compose, kind):
+        overrides = [f"{kind}={option}"]
+        if kind == "dataset" and option == "sevenscenes":
+            if not SEVENSCENES.exists():
+                pytest.skip(f"no 7-Scenes data at {SEVENSCENES}")
+            overrides.append(f"dataset.root={SEVENSCENES}")
+        if kind == "dataset" and option == "synthetic":
+            overrides += ["dataset.num_frames=2", "dataset.width=64", "dataset.height=48"]
+        cfg = compose("fuse", overrides) if kind in ("dataset", "backend", "renderer") else \
+            compose("fuse", [f"+{kind}={option}"])
+        extra = {}
+        if kind == "backend":
+            extra = {"grid": VoxelGrid((0, 0, 0), 0.1, (8, 8, 8)), "device": "cpu"}
+        obj = regs.build(kind, cfg[kind], **extra)
+        assert cfg[kind].name in regs[kind]
+        if cfg[kind].name != "none":
+            assert obj is not None, f"{kind}={option} built None"
+        else:
+            assert obj is None
+        if kind == "dataset":
+            assert len(obj) >= 1
+            frame = obj.get_frame(0)
+            assert frame.depth.dtype.name == "float32"
+        if kind == "encoder" and obj is not None:
+            out = obj(torch.rand(1, 3, 32, 48))
+            assert out.shape == (1, obj.out_channels, 32 // obj.stride, 48 // obj.stride)
+
+
+def test_experiments_and_debug_compose(compose) -> None:
+    for exp in _options(compose, "experiment"):
+        cfg = compose("fuse", [f"experiment={exp}"])
+        assert cfg.dataset.name and cfg.backend.name
+    cfg = compose("fuse", ["debug=fast"])
+    assert cfg.max_frames == 8 and cfg.grid.voxel_size == 0.08
+    noisy = compose("fuse", ["experiment=synthetic_noisy"])
+    assert noisy.dataset.noise is True
+
+
+@pytest.mark.parametrize("option", ["cpu", "gpu", "ddp", "ddp_cpu"])
+def test_trainer_options_instantiate(compose, option: str, tmp_path) -> None:
+    import lightning
+
+    cfg = compose("fuse", [f"+trainer={option}"])
+    kwargs = dict(cfg.trainer)
+    if kwargs["accelerator"] == "gpu" and not torch.cuda.is_available():
+        pytest.skip("GPU trainer configs need CUDA")
+    trainer = lightning.Trainer(**kwargs, default_root_dir=str(tmp_path), logger=False,
+                                enable_checkpointing=False, enable_progress_bar=False)
+    assert trainer.max_steps == kwargs["max_steps"]
+
+
+def test_demo_extends_fuse(compose) -> None:
+    cfg = compose("demo")
+    assert cfg.dataset.name == "synthetic" and cfg.dataset.split == "test"
+    assert cfg.render.views >= 1
+
+
+def test_plugin_option_composes(compose) -> None:
+    cfg = compose("fuse", ["backend=example"])
+    assert cfg.backend.name == "example"

@@ -1,0 +1,88 @@
+"""The reference for real data without ground truth: Open3D's ``VoxelBlockGrid`` TSDF fusion.
+
+Open3D's legacy ``ScalableTSDFVolume`` returns empty meshes with open3d 0.20 on some machines, so
+the tensor pipeline is the reference.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from uniffield.types import Mesh, RGBDFrame
+
+
+class Open3DFusion:
+    """Open3D ``VoxelBlockGrid`` with ``tsdf``, ``weight`` and ``color`` attributes.
+
+    Args:
+        voxel_size: metres.
+        truncation: truncation distance in voxels (Open3D's ``trunc_voxel_multiplier``).
+        depth_max: depths beyond this are ignored, metres.
+        block_resolution: voxels per block edge.
+        block_count: initial number of blocks (the hash map grows as needed).
+        device: Open3D device string (``CPU:0``, ``CUDA:0``).
+    """
+
+    def __init__(self, voxel_size: float, truncation: float = 3.0, depth_max: float = 5.0,
+                 block_resolution: int = 8, block_count: int = 50000, device: str = "CPU:0") -> None:
+        import open3d as o3d
+
+        self.o3d = o3d
+        self.device = o3d.core.Device(device)
+        self.voxel_size = float(voxel_size)
+        self.truncation = float(truncation)
+        self.depth_max = float(depth_max)
+        self.vbg = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(o3d.core.float32, o3d.core.float32, o3d.core.float32),
+            attr_channels=((1,), (1,), (3,)),
+            voxel_size=self.voxel_size,
+            block_resolution=block_resolution,
+            block_count=block_count,
+            device=self.device,
+        )
+
+    def prepare(self, frame: RGBDFrame) -> tuple[Any, ...]:
+        """Convert a frame to Open3D tensors (separate from :meth:`integrate` for timing)."""
+        o3d = self.o3d
+        depth_mm = np.where(frame.valid_depth, np.round(frame.depth * 1000.0), 0.0)
+        depth = o3d.t.geometry.Image(o3d.core.Tensor(depth_mm.astype(np.uint16))).to(self.device)
+        rgb = frame.rgb
+        if rgb.shape[:2] != frame.depth.shape:  # Open3D expects colour registered to depth
+            from PIL import Image
+
+            h, w = frame.depth.shape
+            rgb = np.asarray(Image.fromarray(rgb).resize((w, h), Image.BILINEAR))
+        color = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(rgb))).to(self.device)
+        k = o3d.core.Tensor(frame.camera.intrinsics, o3d.core.float64)
+        extrinsic = o3d.core.Tensor(frame.camera.world_to_camera, o3d.core.float64)
+        return depth, color, k, extrinsic
+
+    def integrate_prepared(self, depth: Any, color: Any, k: Any, extrinsic: Any) -> None:
+        blocks = self.vbg.compute_unique_block_coordinates(
+            depth, k, extrinsic, 1000.0, self.depth_max, self.truncation
+        )
+        self.vbg.integrate(blocks, depth, color, k, k, extrinsic, 1000.0, self.depth_max,
+                           self.truncation)
+
+    def integrate(self, frame: RGBDFrame) -> None:
+        self.integrate_prepared(*self.prepare(frame))
+
+    def extract_mesh(self, weight_threshold: float = 0.0) -> Mesh:
+        m = self.vbg.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
+        return Mesh.from_open3d(m)
+
+
+def fuse_open3d(frames: Iterable[RGBDFrame], grid: Any, backend: Any = None) -> Mesh:
+    """Fuse ``frames`` with Open3D at ``grid``'s voxel size and ``backend``'s settings."""
+    fusion = Open3DFusion(
+        grid.voxel_size,
+        truncation=float(getattr(backend, "truncation", 3.0)),
+        depth_max=float(getattr(backend, "depth_max", 5.0)),
+    )
+    for frame in frames:
+        fusion.integrate(frame)
+    return fusion.extract_mesh()
