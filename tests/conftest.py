@@ -25,7 +25,9 @@ needs_7scenes = pytest.mark.skipif(
 
 
 @pytest.fixture(autouse=True)
-def _isolated_cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+def _isolated_cache(
+    tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Generated scenes go to one cache per test session, never to the user's cache."""
     monkeypatch.setenv("UNIFFIELD_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
 

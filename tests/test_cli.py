@@ -13,18 +13,28 @@ import pytest
 from .conftest import REPO
 
 
-def run(args: list[str], env: dict[str, str] | None = None, cwd: Path | None = None,
-        timeout: float = 600) -> subprocess.CompletedProcess[str]:
+def run(
+    args: list[str],
+    env: dict[str, str] | None = None,
+    cwd: Path | None = None,
+    timeout: float = 600,
+) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "uniffield.cli", *args], capture_output=True, text=True,
-        env={**os.environ, **(env or {})}, cwd=cwd or REPO, timeout=timeout,
+        [sys.executable, "-m", "uniffield.cli", *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **(env or {})},
+        cwd=cwd or REPO,
+        timeout=timeout,
     )
 
 
 def test_help_lists_subcommands_without_heavy_imports() -> None:
-    code = ("import sys, uniffield.cli as c; c.main(['--help']); "
-            "heavy = [m for m in ('torch', 'open3d', 'hydra', 'onnxruntime', 'lightning') "
-            "if m in sys.modules]; print('HEAVY', heavy)")
+    code = (
+        "import sys, uniffield.cli as c; c.main(['--help']); "
+        "heavy = [m for m in ('torch', 'open3d', 'hydra', 'onnxruntime', 'lightning') "
+        "if m in sys.modules]; print('HEAVY', heavy)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     for sub in ("demo", "fuse", "plugins"):
         assert f"  {sub}" in out.stdout
@@ -40,8 +50,18 @@ def test_unknown_subcommand_fails_with_usage() -> None:
 def test_plugins_lists_every_kind_and_the_example_plugin() -> None:
     r = run(["plugins"], env={"COLUMNS": "160"})
     assert r.returncode == 0, r.stderr
-    for kind in ("dataset", "backend", "encoder", "teacher", "text_encoder", "refiner", "head",
-                 "uncertainty", "renderer", "policy"):
+    for kind in (
+        "dataset",
+        "backend",
+        "encoder",
+        "teacher",
+        "text_encoder",
+        "refiner",
+        "head",
+        "uncertainty",
+        "renderer",
+        "policy",
+    ):
         assert kind in r.stdout
     assert "uniffield-example" in r.stdout
     assert "example" in r.stdout and "FAILED" not in r.stdout
@@ -62,8 +82,18 @@ def test_broken_plugin_is_listed_and_fuse_still_works(broken_example, tmp_path: 
     assert r.returncode == 0, r.stderr
     assert "FAILED" in r.stdout and "simulated: a dependency is missing" in r.stdout
     out = tmp_path / "run"
-    r = run(["fuse", "debug=fast", "dataset.num_frames=8", "dataset.width=80",
-             "dataset.height=60", "metrics.reference=none", f"out={out}"], env=broken_example)
+    r = run(
+        [
+            "fuse",
+            "debug=fast",
+            "dataset.num_frames=8",
+            "dataset.width=80",
+            "dataset.height=60",
+            "metrics.reference=none",
+            f"out={out}",
+        ],
+        env=broken_example,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert (out / "mesh.ply").exists()
     r = run(["fuse", "backend=example", f"out={tmp_path / 'run2'}"], env=broken_example)
@@ -80,8 +110,18 @@ def test_disable_autoload_hides_plugin(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_fuse_with_plugin_backend_from_command_line(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    r = run(["fuse", "backend=example", "backend.min_translation=0.2", "debug=fast",
-             "dataset.num_frames=16", "dataset.width=160", "dataset.height=120", f"out={out}"])
+    r = run(
+        [
+            "fuse",
+            "backend=example",
+            "backend.min_translation=0.2",
+            "debug=fast",
+            "dataset.num_frames=16",
+            "dataset.width=160",
+            "dataset.height=120",
+            f"out={out}",
+        ]
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["backend/name"] == "example"

@@ -36,8 +36,11 @@ def test_every_component_option_instantiates(compose, kind: str, tmp_path) -> No
             overrides.append(f"dataset.root={SEVENSCENES}")
         if kind == "dataset" and option == "synthetic":
             overrides += ["dataset.num_frames=2", "dataset.width=64", "dataset.height=48"]
-        cfg = compose("fuse", overrides) if kind in ("dataset", "backend", "renderer") else \
-            compose("fuse", [f"+{kind}={option}"])
+        cfg = (
+            compose("fuse", overrides)
+            if kind in ("dataset", "backend", "renderer")
+            else compose("fuse", [f"+{kind}={option}"])
+        )
         extra = {}
         if kind == "backend":
             extra = {"grid": VoxelGrid((0, 0, 0), 0.1, (8, 8, 8)), "device": "cpu"}
@@ -74,8 +77,13 @@ def test_trainer_options_instantiate(compose, option: str, tmp_path) -> None:
     kwargs = dict(cfg.trainer)
     if kwargs["accelerator"] == "gpu" and not torch.cuda.is_available():
         pytest.skip("GPU trainer configs need CUDA")
-    trainer = lightning.Trainer(**kwargs, default_root_dir=str(tmp_path), logger=False,
-                                enable_checkpointing=False, enable_progress_bar=False)
+    trainer = lightning.Trainer(
+        **kwargs,
+        default_root_dir=str(tmp_path),
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+    )
     assert trainer.max_steps == kwargs["max_steps"]
 
 

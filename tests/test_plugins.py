@@ -94,15 +94,19 @@ def test_unknown_hook_is_a_recorded_failure() -> None:
     def uniffield_no_such_hook():
         return None
 
-    ep = FakeEntryPoint("typo", "typo_mod", _module("typo", extra={"uniffield_no_such_hook":
-                                                                    uniffield_no_such_hook}))
+    ep = FakeEntryPoint(
+        "typo",
+        "typo_mod",
+        _module("typo", extra={"uniffield_no_such_hook": uniffield_no_such_hook}),
+    )
     rep = plugins.load(autoload=True, entry_points=[ep])
     assert "typo" in rep.failures
 
 
 def test_duplicate_name_across_plugins_is_a_failure_of_the_second() -> None:
-    a = FakeEntryPoint("a", "a_mod", _module("a", register=lambda r: r.backend.register(
-        "dense", lambda: None)))
+    a = FakeEntryPoint(
+        "a", "a_mod", _module("a", register=lambda r: r.backend.register("dense", lambda: None))
+    )
     rep = plugins.load(autoload=True, entry_points=[a])
     assert "already registered by 'uniffield'" in rep.failures["a"]
     assert rep.registries.backend.get("dense").source == "uniffield"

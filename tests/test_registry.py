@@ -11,8 +11,18 @@ from uniffield.registry import KINDS, Registries
 def test_every_kind_has_a_registry() -> None:
     regs = Registries()
     assert [r.kind for r in regs] == list(KINDS)
-    assert {"encoder", "teacher", "text_encoder", "backend", "refiner", "head", "uncertainty",
-            "renderer", "dataset", "policy"} == set(KINDS)
+    assert {
+        "encoder",
+        "teacher",
+        "text_encoder",
+        "backend",
+        "refiner",
+        "head",
+        "uncertainty",
+        "renderer",
+        "dataset",
+        "policy",
+    } == set(KINDS)
 
 
 def test_get_unknown_lists_sorted_choices() -> None:
@@ -27,8 +37,10 @@ def test_duplicate_refused_and_names_owner() -> None:
     regs = Registries()
     with regs.registering_as("dist-a"):
         regs.backend.register("x", lambda: 1)
-    with pytest.raises(RegistryError, match="already registered by 'dist-a'"), \
-            regs.registering_as("dist-b"):
+    with (
+        pytest.raises(RegistryError, match="already registered by 'dist-a'"),
+        regs.registering_as("dist-b"),
+    ):
         regs.backend.register("x", lambda: 2)
     assert regs.backend.get("x").source == "dist-a"
 

@@ -205,12 +205,16 @@ def score_mesh(cfg: DictConfig, res: FuseResult) -> Any:
     kind = "gt"
     if ref is None:
         if mode == "gt":
-            raise ConfigError(f"metrics.reference=gt, but {res.scene.name} has no ground-truth mesh")
+            raise ConfigError(
+                f"metrics.reference=gt, but {res.scene.name} has no ground-truth mesh"
+            )
         from uniffield.fusion.open3d_reference import fuse_open3d
 
         kind = "open3d"
         ref = fuse_open3d(res.frames, res.grid, res.backend)
-    kw = dict(threshold=float(cfg.metrics.threshold), sample_spacing=float(cfg.metrics.sample_spacing))
+    kw = dict(
+        threshold=float(cfg.metrics.threshold), sample_spacing=float(cfg.metrics.sample_spacing)
+    )
     res.metrics["mesh/reference"] = kind
     if cfg.metrics.cull and kind == "gt":
         culled = cull_mesh_to_observed(ref, res.frames)
@@ -264,8 +268,13 @@ def render_views(cfg: DictConfig, res: FuseResult, ref: Any) -> None:
                 psnrs.append(psnr(ours["rgb"][valid], gt["rgb"][valid]))
                 depth_l1.append(float(np.abs(ours["depth"] - gt["depth"])[valid].mean()))
             err = np.where(valid, np.abs(ours["depth"] - gt["depth"]), 0.0)
-            panels = [gt["rgb"], ours["rgb"], depth_to_rgb(gt["depth"]), panels[1],
-                      depth_to_rgb(err, vmax=0.1)]
+            panels = [
+                gt["rgb"],
+                ours["rgb"],
+                depth_to_rgb(gt["depth"]),
+                panels[1],
+                depth_to_rgb(err, vmax=0.1),
+            ]
         save_png(res.out / f"view_{k:02d}.png", np.concatenate(panels, axis=1))
     if psnrs:
         res.metrics["render/psnr"] = float(np.mean(psnrs))
@@ -277,11 +286,23 @@ def _finish(cfg: DictConfig, res: FuseResult, name: str) -> dict[str, Any]:
     from uniffield.io_utils import write_metrics
 
     write_metrics(res.out / "metrics.json", res.metrics)
-    keys = [k for k in ("mesh/fscore", "mesh_uncropped/fscore", "mesh/accuracy",
-                        "mesh/completeness", "render/psnr", "fuse/ms_per_frame") if k in res.metrics]
+    keys = [
+        k
+        for k in (
+            "mesh/fscore",
+            "mesh_uncropped/fscore",
+            "mesh/accuracy",
+            "mesh/completeness",
+            "render/psnr",
+            "fuse/ms_per_frame",
+        )
+        if k in res.metrics
+    ]
     summary = ", ".join(f"{k}={res.metrics[k]:.4g}" for k in keys)
-    print(f"uniffield {name}: {res.metrics['fuse/frames']} frames fused "
-          f"({res.metrics['fuse/skipped_frames']} skipped) from {res.scene.name}. {summary}")
+    print(
+        f"uniffield {name}: {res.metrics['fuse/frames']} frames fused "
+        f"({res.metrics['fuse/skipped_frames']} skipped) from {res.scene.name}. {summary}"
+    )
     print(f"uniffield {name}: outputs in {res.out.resolve()} (mesh.ply, metrics.json)")
     return res.metrics
 

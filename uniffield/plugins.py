@@ -115,8 +115,10 @@ def load(autoload: bool | None = None, entry_points: Any = None) -> PluginReport
         raise RuntimeError(f"uniffield's built-in components failed to load: {core.error}")
     plugins.append(core)
     if autoload:
-        eps = entry_points if entry_points is not None else metadata.entry_points(
-            group=ENTRY_POINT_GROUP
+        eps = (
+            entry_points
+            if entry_points is not None
+            else metadata.entry_points(group=ENTRY_POINT_GROUP)
         )
         for ep in sorted(eps, key=lambda e: e.name):
             dist = getattr(getattr(ep, "dist", None), "name", None) or "?"

@@ -39,7 +39,7 @@ KINDS: tuple[str, ...] = (
 #: What each kind is, for listings and error messages.
 KIND_DESCRIPTIONS: dict[str, str] = {
     "dataset": "readers and generators of posed RGB-D scenes (return a uniffield.data.Scene)",
-    "backend": "volume storage with TSDF / colour / feature fusion (uniffield.backends.VolumeBackend)",
+    "backend": "volume storage and TSDF / colour / feature fusion (backends.base.VolumeBackend)",
     "encoder": "2D image encoders (uniffield.interfaces.Encoder)",
     "teacher": "distillation teachers giving per-pixel features (uniffield.interfaces.Teacher)",
     "text_encoder": "text encoders for language queries (uniffield.interfaces.TextEncoder)",
@@ -86,7 +86,8 @@ class ComponentSpec:
             known = sorted(
                 p.name
                 for p in params
-                if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+                if p.kind
+                in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
             )
             unknown = sorted(set(kwargs) - set(known))
             if unknown:
@@ -184,7 +185,7 @@ class Registry:
 
 
 class Registries:
-    """All registries, one attribute per kind (``registries.backend``), also ``registries["backend"]``.
+    """All registries: one attribute per kind (``registries.backend`` or ``registries["backend"]``).
 
     This is the object a plugin's ``uniffield_register(registry)`` hook receives.
     """

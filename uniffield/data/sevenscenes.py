@@ -1,4 +1,4 @@
-"""Reader for the Microsoft 7-Scenes layout (``frame-NNNNNN.{color.png|jpg,depth.png,pose.txt}``)."""
+"""Reader for the Microsoft 7-Scenes layout (``frame-NNNNNN.{color.png,depth.png,pose.txt}``)."""
 
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ class SevenScenes(Scene):
     """A 7-Scenes sequence folder.
 
     Args:
-        root: folder holding ``frame-NNNNNN.color.png`` (or ``.jpg``), ``frame-NNNNNN.depth.png`` (uint16 mm,
-            0 and 65535 = no measurement), ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world) and
+        root: folder holding ``frame-NNNNNN.color.png`` (or ``.jpg``),
+            ``frame-NNNNNN.depth.png`` (uint16 mm, 0 and 65535 = no measurement), ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world) and
             optionally ``camera-intrinsics.txt`` (3x3; the documented Kinect calibration otherwise).
         stride: use every ``stride``-th frame.
         max_frames: stop after this many frames (``None``: all).
@@ -48,7 +48,9 @@ class SevenScenes(Scene):
             m.group(1) for f in self.root.iterdir() if (m := _FRAME_RE.match(f.name)) is not None
         )
         if not ids:
-            raise InputError(f"{self.root}: no frame-NNNNNN.pose.txt files; is this a 7-Scenes folder?")
+            raise InputError(
+                f"{self.root}: no frame-NNNNNN.pose.txt files; is this a 7-Scenes folder?"
+            )
         ids = ids[::stride]
         if max_frames is not None:
             ids = ids[: int(max_frames)]

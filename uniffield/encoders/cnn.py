@@ -39,7 +39,9 @@ class CNNSmall(nn.Module):
     ) -> None:
         super().__init__()
         if out_channels < 1 or width < 1:
-            raise ConfigError(f"encoder: out_channels and width must be >= 1, got {out_channels}, {width}")
+            raise ConfigError(
+                f"encoder: out_channels and width must be >= 1, got {out_channels}, {width}"
+            )
         if stride < 1 or stride & (stride - 1):
             raise ConfigError(f"encoder.stride must be a power of two, got {stride}")
         self.out_channels = int(out_channels)
@@ -64,7 +66,9 @@ class CNNSmall(nn.Module):
         state = torch.load(p, map_location="cpu", weights_only=True)
         missing, unexpected = self.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise InputError(f"encoder.weights {p}: missing keys {missing}, unexpected {unexpected}")
+            raise InputError(
+                f"encoder.weights {p}: missing keys {missing}, unexpected {unexpected}"
+            )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         if images.ndim != 4 or images.shape[1] != 3:

@@ -15,7 +15,8 @@ def psnr(pred: np.ndarray, target: np.ndarray, data_range: float = 1.0) -> float
 
     return float(
         peak_signal_noise_ratio(
-            np.asarray(target, dtype=np.float64), np.asarray(pred, dtype=np.float64),
+            np.asarray(target, dtype=np.float64),
+            np.asarray(pred, dtype=np.float64),
             data_range=data_range,
         )
     )

@@ -26,8 +26,15 @@ class Open3DFusion:
         device: Open3D device string (``CPU:0``, ``CUDA:0``).
     """
 
-    def __init__(self, voxel_size: float, truncation: float = 3.0, depth_max: float = 5.0,
-                 block_resolution: int = 8, block_count: int = 50000, device: str = "CPU:0") -> None:
+    def __init__(
+        self,
+        voxel_size: float,
+        truncation: float = 3.0,
+        depth_max: float = 5.0,
+        block_resolution: int = 8,
+        block_count: int = 50000,
+        device: str = "CPU:0",
+    ) -> None:
         import open3d as o3d
 
         self.o3d = o3d
@@ -65,8 +72,9 @@ class Open3DFusion:
         blocks = self.vbg.compute_unique_block_coordinates(
             depth, k, extrinsic, 1000.0, self.depth_max, self.truncation
         )
-        self.vbg.integrate(blocks, depth, color, k, k, extrinsic, 1000.0, self.depth_max,
-                           self.truncation)
+        self.vbg.integrate(
+            blocks, depth, color, k, k, extrinsic, 1000.0, self.depth_max, self.truncation
+        )
 
     def integrate(self, frame: RGBDFrame) -> None:
         self.integrate_prepared(*self.prepare(frame))

@@ -29,8 +29,9 @@ class KeyframeBackend(DenseBackend):
         **kwargs: passed to :class:`uniffield.backends.dense.DenseBackend`.
     """
 
-    def __init__(self, min_translation: float = 0.05, min_rotation_deg: float = 5.0,
-                 **kwargs: Any) -> None:
+    def __init__(
+        self, min_translation: float = 0.05, min_rotation_deg: float = 5.0, **kwargs: Any
+    ) -> None:
         if min_translation < 0 or min_rotation_deg < 0:
             raise ConfigError(
                 "backend=example: min_translation and min_rotation_deg must be >= 0, got "
