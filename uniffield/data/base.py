@@ -36,7 +36,7 @@ class Scene(ABC):
         return None
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """Known axis-aligned scene bounds ``(lower, upper)``, metres, when the data set has them."""
+        """Axis-aligned scene bounds ``(lower, upper)`` in metres, when the data set knows them."""
         return None
 
     def class_names(self) -> list[str] | None:

@@ -22,7 +22,8 @@ class SevenScenes(Scene):
 
     Args:
         root: folder holding ``frame-NNNNNN.color.png`` (or ``.jpg``),
-            ``frame-NNNNNN.depth.png`` (uint16 mm, 0 and 65535 = no measurement), ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world) and
+            ``frame-NNNNNN.depth.png`` (uint16 mm, 0 and 65535 = no measurement),
+            ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world) and
             optionally ``camera-intrinsics.txt`` (3x3; the documented Kinect calibration otherwise).
         stride: use every ``stride``-th frame.
         max_frames: stop after this many frames (``None``: all).
