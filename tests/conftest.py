@@ -7,6 +7,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Wall-clock deadlines make property tests flaky on busy machines; we test behaviour, not speed.
+settings.register_profile("uniffield", deadline=None)
+settings.load_profile("uniffield")
 
 REPO = Path(__file__).resolve().parents[1]
 
