@@ -114,9 +114,10 @@ def test_fuse_with_plugin_backend_from_command_line(tmp_path: Path) -> None:
         [
             "fuse",
             "backend=example",
-            "backend.min_translation=0.2",
+            "backend.min_translation=1.0",
+            "backend.min_rotation_deg=45",
             "debug=fast",
-            "dataset.num_frames=16",
+            "dataset.num_frames=48",
             "dataset.width=160",
             "dataset.height=120",
             f"out={out}",

@@ -28,10 +28,27 @@ def _sevenscenes(**kw: Any) -> Any:
     return SevenScenes(**kw)
 
 
+def torch_dtype(name: Any) -> Any:
+    """``"float16"`` (or a torch dtype) to the torch dtype; a clear error otherwise."""
+    import torch
+
+    from uniffield.errors import ConfigError
+
+    if isinstance(name, torch.dtype):
+        return name
+    dtype = getattr(torch, str(name), None)
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ConfigError(f"backend.dtype: {name!r} is not a torch floating dtype (float16, "
+                          "bfloat16, float32)")
+    return dtype
+
+
 def _dense(**kw: Any) -> Any:
     """Dense torch voxel volumes with KinectFusion-style TSDF and colour fusion."""
     from uniffield.backends.dense import DenseBackend
 
+    if "dtype" in kw:
+        kw["dtype"] = torch_dtype(kw["dtype"])
     return DenseBackend(**kw)
 
 

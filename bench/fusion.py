@@ -1,0 +1,132 @@
+"""Per-frame TSDF + colour fusion time: UniFField's DenseBackend against Open3D's VoxelBlockGrid.
+
+Prints one JSON line. Frames are read into memory first; the timed loop is only fusion (for
+Open3D: ``compute_unique_block_coordinates`` + ``integrate``, colour included; for us:
+``DenseBackend.integrate``, which validates the frame, moves it to the device and fuses depth and
+colour). Both use 4 cm voxels, truncation 3 voxels, 8^3 blocks and the same depth range; our
+volume is a dense 240 x 240 x 96 grid centred on the scene. Runs of the two alternate (so machine
+noise hits both alike), each run on a fresh volume after one warm-up run; the reported times are
+medians over the runs.
+
+Usage::
+
+    python bench/fusion.py [--frames 50] [--stride 5] [--runs 5] [--device cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "7scenes-redkitchen"
+
+
+def load_frames(root: Path, n: int, stride: int) -> list:
+    from uniffield.data.sevenscenes import SevenScenes
+
+    scene = SevenScenes(root, stride=stride, max_frames=n)
+    return [scene.get_frame(i) for i in range(len(scene))]
+
+
+def make_grid(frames: list, voxel_size: float, dims: tuple[int, int, int]):
+    from uniffield.geometry.projection import estimate_bounds
+    from uniffield.types import VoxelGrid
+
+    lo, hi = estimate_bounds(frames, percentile=1.0, margin=0.2)
+    centre = (lo + hi) / 2
+    origin = centre - np.asarray(dims) * voxel_size / 2
+    return VoxelGrid(tuple(origin), voxel_size, dims)
+
+
+def run_ours(frames: list, grid, trunc: float, depth_max: float, device: str) -> float:
+    from uniffield.backends.dense import DenseBackend
+
+    b = DenseBackend(grid, truncation=trunc, depth_max=depth_max, device=device)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    t = time.perf_counter()
+    for f in frames:
+        b.integrate(f)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    return (time.perf_counter() - t) / len(frames)
+
+
+def open3d_inputs(frames: list) -> list:
+    import open3d as o3d
+    import open3d.core as o3c
+
+    out = []
+    for f in frames:
+        d = o3d.t.geometry.Image(o3c.Tensor(np.round(f.depth * 1000).astype(np.uint16)))
+        c = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.rgb)))
+        k = o3c.Tensor(f.camera.intrinsics, o3c.float64)
+        e = o3c.Tensor(f.camera.world_to_camera, o3c.float64)
+        out.append((d, c, k, e))
+    return out
+
+
+def run_open3d(inputs: list, voxel_size: float, trunc: float, depth_max: float) -> float:
+    import open3d as o3d
+    import open3d.core as o3c
+
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)), voxel_size=voxel_size, block_resolution=8,
+        block_count=50000, device=o3c.Device("CPU:0"))
+    t = time.perf_counter()
+    for d, c, k, e in inputs:
+        bc = vbg.compute_unique_block_coordinates(d, k, e, 1000.0, depth_max, trunc)
+        vbg.integrate(bc, d, c, k, e, 1000.0, depth_max, trunc)
+    return (time.perf_counter() - t) / len(inputs)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--frames", type=int, default=50)
+    ap.add_argument("--stride", type=int, default=5)
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    if not args.data.is_dir():
+        raise SystemExit(f"bench/fusion.py: 7-Scenes data not found at {args.data}")
+    vs, trunc, depth_max, dims = 0.04, 3.0, 5.0, (240, 240, 96)
+    frames = load_frames(args.data, args.frames, args.stride)
+    grid = make_grid(frames, vs, dims)
+    inputs = open3d_inputs(frames)
+    run_ours(frames, grid, trunc, depth_max, args.device)  # warm-up
+    run_open3d(inputs, vs, trunc, depth_max)
+    ours, o3d_t = [], []
+    for _ in range(args.runs):
+        ours.append(run_ours(frames, grid, trunc, depth_max, args.device))
+        o3d_t.append(run_open3d(inputs, vs, trunc, depth_max))
+    ours_ms = 1000 * statistics.median(ours)
+    o3d_ms = 1000 * statistics.median(o3d_t)
+    print(json.dumps({
+        "bench": "fusion",
+        "ours_ms": round(ours_ms, 3),
+        "open3d_ms": round(o3d_ms, 3),
+        "ratio": round(ours_ms / o3d_ms, 3),
+        "frames": len(frames),
+        "runs": args.runs,
+        "grid": list(dims),
+        "voxel_size": vs,
+        "truncation_voxels": trunc,
+        "depth_max": depth_max,
+        "device": args.device,
+        "torch_threads": torch.get_num_threads(),
+        "ours_runs_ms": [round(1000 * t, 3) for t in ours],
+        "open3d_runs_ms": [round(1000 * t, 3) for t in o3d_t],
+    }))
+
+
+if __name__ == "__main__":
+    main()
