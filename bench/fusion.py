@@ -79,8 +79,12 @@ def run_open3d(inputs: list, voxel_size: float, trunc: float, depth_max: float) 
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"),
         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-        attr_channels=((1), (1), (3)), voxel_size=voxel_size, block_resolution=8,
-        block_count=50000, device=o3c.Device("CPU:0"))
+        attr_channels=((1), (1), (3)),
+        voxel_size=voxel_size,
+        block_resolution=8,
+        block_count=50000,
+        device=o3c.Device("CPU:0"),
+    )
     t = time.perf_counter()
     for d, c, k, e in inputs:
         bc = vbg.compute_unique_block_coordinates(d, k, e, 1000.0, depth_max, trunc)
@@ -110,22 +114,26 @@ def main() -> None:
         o3d_t.append(run_open3d(inputs, vs, trunc, depth_max))
     ours_ms = 1000 * statistics.median(ours)
     o3d_ms = 1000 * statistics.median(o3d_t)
-    print(json.dumps({
-        "bench": "fusion",
-        "ours_ms": round(ours_ms, 3),
-        "open3d_ms": round(o3d_ms, 3),
-        "ratio": round(ours_ms / o3d_ms, 3),
-        "frames": len(frames),
-        "runs": args.runs,
-        "grid": list(dims),
-        "voxel_size": vs,
-        "truncation_voxels": trunc,
-        "depth_max": depth_max,
-        "device": args.device,
-        "torch_threads": torch.get_num_threads(),
-        "ours_runs_ms": [round(1000 * t, 3) for t in ours],
-        "open3d_runs_ms": [round(1000 * t, 3) for t in o3d_t],
-    }))
+    print(
+        json.dumps(
+            {
+                "bench": "fusion",
+                "ours_ms": round(ours_ms, 3),
+                "open3d_ms": round(o3d_ms, 3),
+                "ratio": round(ours_ms / o3d_ms, 3),
+                "frames": len(frames),
+                "runs": args.runs,
+                "grid": list(dims),
+                "voxel_size": vs,
+                "truncation_voxels": trunc,
+                "depth_max": depth_max,
+                "device": args.device,
+                "torch_threads": torch.get_num_threads(),
+                "ours_runs_ms": [round(1000 * t, 3) for t in ours],
+                "open3d_runs_ms": [round(1000 * t, 3) for t in o3d_t],
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -96,8 +96,9 @@ def test_sign_convention_and_unobserved() -> None:
     grid = VoxelGrid((-1.0, -1.0, 0.0 - vs / 2), vs, (100, 100, 100))  # z centres at k * vs
     pose = np.eye(4)
     depth = np.full((H, W), 1.0, np.float32)
-    frame = RGBDFrame(np.zeros((H, W, 3), np.uint8), depth, Camera(Camera.from_fov(W, H, F), W,
-                                                                     H, pose))
+    frame = RGBDFrame(
+        np.zeros((H, W, 3), np.uint8), depth, Camera(Camera.from_fov(W, H, F), W, H, pose)
+    )
     for culling in (True, False):
         b = DenseBackend(grid, truncation=3.0, culling=culling)
         b.integrate(frame)
@@ -146,20 +147,20 @@ def test_constant_colour_recovered(fused) -> None:
     torch.testing.assert_close(c, expect.expand_as(c), atol=1e-5, rtol=0)
     mesh = fused.extract_mesh()
     assert mesh.vertex_colors is not None
-    np.testing.assert_allclose(mesh.vertex_colors, np.broadcast_to(expect.T.numpy(),
-                                                                   mesh.vertex_colors.shape),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        mesh.vertex_colors, np.broadcast_to(expect.T.numpy(), mesh.vertex_colors.shape), atol=1e-5
+    )
 
 
 def test_colour_at_other_resolution(grid) -> None:
     """A 2x colour image (registered, intrinsics scaled) gives the same colours."""
     f = scene_frames(2)[0]
     rgb = np.zeros((2 * H, 2 * W, 3), np.uint8)
-    rgb[:, : W] = (255, 0, 0)  # left half red, right half blue
+    rgb[:, :W] = (255, 0, 0)  # left half red, right half blue
     rgb[:, W:] = (0, 0, 255)
     small = np.zeros((H, W, 3), np.uint8)
     small[:, : W // 2] = (255, 0, 0)
-    small[:, W // 2:] = (0, 0, 255)
+    small[:, W // 2 :] = (0, 0, 255)
     a, b = DenseBackend(grid), DenseBackend(grid)
     a.integrate(RGBDFrame(rgb, f.depth, f.camera, "big"))
     b.integrate(RGBDFrame(small, f.depth, f.camera, "small"))
@@ -265,8 +266,12 @@ def open3d_fuse(frames: list[RGBDFrame], voxel_size: float, trunc: float, depth_
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"),
         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-        attr_channels=((1), (1), (3)), voxel_size=voxel_size, block_resolution=8,
-        block_count=40000, device=o3c.Device("CPU:0"))
+        attr_channels=((1), (1), (3)),
+        voxel_size=voxel_size,
+        block_resolution=8,
+        block_count=40000,
+        device=o3c.Device("CPU:0"),
+    )
     for f in frames:
         k = o3c.Tensor(f.camera.intrinsics, o3c.float64)
         e = o3c.Tensor(f.camera.world_to_camera, o3c.float64)

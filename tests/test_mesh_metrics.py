@@ -23,8 +23,7 @@ def plane(size: float = 1.0, n: int = 20, z: float = 0.0) -> Mesh:
     """A ``size`` x ``size`` square at height ``z`` (centred), ``2 n^2`` faces."""
     import open3d as o3d
 
-    m = o3d.geometry.TriangleMesh.create_box(size, size, 1e-3).translate((-size / 2, -size / 2,
-                                                                            z))
+    m = o3d.geometry.TriangleMesh.create_box(size, size, 1e-3).translate((-size / 2, -size / 2, z))
     m = m.subdivide_midpoint(3)
     return Mesh.from_open3d(m)
 
@@ -80,8 +79,9 @@ def camera_frame(depth_value: float, pose: np.ndarray | None = None) -> RGBDFram
     w, h = 64, 48
     k = Camera.from_fov(w, h, 50.0)
     depth = np.full((h, w), depth_value, np.float32)
-    return RGBDFrame(np.zeros((h, w, 3), np.uint8), depth,
-                     Camera(k, w, h, np.eye(4) if pose is None else pose))
+    return RGBDFrame(
+        np.zeros((h, w, 3), np.uint8), depth, Camera(k, w, h, np.eye(4) if pose is None else pose)
+    )
 
 
 def test_culling_removes_unseen_faces() -> None:

@@ -38,8 +38,9 @@ def torch_dtype(name: Any) -> Any:
         return name
     dtype = getattr(torch, str(name), None)
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise ConfigError(f"backend.dtype: {name!r} is not a torch floating dtype (float16, "
-                          "bfloat16, float32)")
+        raise ConfigError(
+            f"backend.dtype: {name!r} is not a torch floating dtype (float16, bfloat16, float32)"
+        )
     return dtype
 
 

@@ -51,13 +51,15 @@ class VolumeBackend(ABC):
         if not isinstance(grid, VoxelGrid):
             raise InputError(f"backend: grid must be a VoxelGrid, got {type(grid).__name__}")
         if not (truncation > 0 and math.isfinite(truncation)):
-            raise InputError(f"backend: truncation must be a positive number of voxels, got "
-                             f"{truncation}")
+            raise InputError(
+                f"backend: truncation must be a positive number of voxels, got {truncation}"
+            )
         if not max_weight >= 1:
             raise InputError(f"backend: max_weight must be >= 1, got {max_weight}")
         if not 0 <= depth_min < depth_max:
-            raise InputError(f"backend: need 0 <= depth_min < depth_max, got {depth_min}, "
-                             f"{depth_max}")
+            raise InputError(
+                f"backend: need 0 <= depth_min < depth_max, got {depth_min}, {depth_max}"
+            )
         self.grid = grid
         self.truncation = float(truncation)
         self.max_weight = float(max_weight)
@@ -77,8 +79,9 @@ class VolumeBackend(ABC):
         """Truncation distance in metres."""
         return self.truncation * self.grid.voxel_size
 
-    def add_volume(self, name: str, channels: int, fill: float = 0.0,
-                   dtype: torch.dtype | None = None) -> Tensor:
+    def add_volume(
+        self, name: str, channels: int, fill: float = 0.0, dtype: torch.dtype | None = None
+    ) -> Tensor:
         """Allocate a ``(channels, X, Y, Z)`` volume filled with ``fill`` and return it.
 
         Raises:
@@ -141,8 +144,9 @@ class VolumeBackend(ABC):
         ``min_weight`` (see :func:`uniffield.geometry.mesh.extract_mesh`)."""
         from uniffield.geometry.mesh import extract_mesh
 
-        return extract_mesh(self.tsdf(), self.weight(), self.grid, color=self.color(),
-                            min_weight=min_weight)
+        return extract_mesh(
+            self.tsdf(), self.weight(), self.grid, color=self.color(), min_weight=min_weight
+        )
 
     def memory_bytes(self) -> int:
         """Bytes held by all volumes."""
@@ -169,18 +173,22 @@ class VolumeBackend(ABC):
                 wrong spatial shape.
         """
         try:
-            grid = VoxelGrid(tuple(torch.as_tensor(state["grid.origin"]).tolist()),
-                             float(state["grid.voxel_size"]),
-                             tuple(torch.as_tensor(state["grid.dims"]).tolist()))
+            grid = VoxelGrid(
+                tuple(torch.as_tensor(state["grid.origin"]).tolist()),
+                float(state["grid.voxel_size"]),
+                tuple(torch.as_tensor(state["grid.dims"]).tolist()),
+            )
         except KeyError as e:
             raise InputError(f"backend state: missing key {e}") from None
         if grid != self.grid:
             raise InputError(f"backend state: grid {grid} differs from this backend's {self.grid}")
-        vols = {k[len("volumes."):]: v for k, v in state.items() if k.startswith("volumes.")}
+        vols = {k[len("volumes.") :]: v for k, v in state.items() if k.startswith("volumes.")}
         for name, v in vols.items():
             if tuple(v.shape[1:]) != self.grid.dims or v.ndim != 4:
-                raise InputError(f"backend state: volume {name!r} has shape {tuple(v.shape)}, "
-                                 f"expected (C, {', '.join(map(str, self.grid.dims))})")
+                raise InputError(
+                    f"backend state: volume {name!r} has shape {tuple(v.shape)}, "
+                    f"expected (C, {', '.join(map(str, self.grid.dims))})"
+                )
         self._volumes = {k: v.to(self.device).clone() for k, v in vols.items()}
         if "settings" in state:
             s = torch.as_tensor(state["settings"]).tolist()

@@ -46,8 +46,7 @@ class DenseBackend(VolumeBackend):
     ) -> None:
         super().__init__(grid, truncation, max_weight, depth_min, depth_max, device, dtype)
         if int(block_size) < 1 or int(tile) < 1:
-            raise InputError(f"backend: block_size and tile must be >= 1, got {block_size}, "
-                             f"{tile}")
+            raise InputError(f"backend: block_size and tile must be >= 1, got {block_size}, {tile}")
         self.culling = bool(culling)
         self.block_size = int(block_size)
         self.tile = int(tile)
@@ -62,11 +61,20 @@ class DenseBackend(VolumeBackend):
         weight = self.volume("weight").view(-1)
         color = self.volume("color").view(3, -1)
         if self.culling:
-            n = fusion.integrate_surface_blocks(tsdf, weight, color, self.grid, ff,
-                                                self.truncation_m, self.max_weight,
-                                                self.block_size, self.tile)
+            n = fusion.integrate_surface_blocks(
+                tsdf,
+                weight,
+                color,
+                self.grid,
+                ff,
+                self.truncation_m,
+                self.max_weight,
+                self.block_size,
+                self.tile,
+            )
         else:
-            n = fusion.integrate_reference(tsdf, weight, color, self.grid, ff,
-                                           self.truncation_m, self.max_weight)
+            n = fusion.integrate_reference(
+                tsdf, weight, color, self.grid, ff, self.truncation_m, self.max_weight
+            )
         self.last_updated = n
         self.frames_integrated += 1

@@ -36,8 +36,9 @@ def face_areas(mesh: Mesh) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
 
 
-def sample_surface(mesh: Mesh, density: float = 1e4, max_points: int = 2_000_000,
-                   seed: int = 0) -> np.ndarray:
+def sample_surface(
+    mesh: Mesh, density: float = 1e4, max_points: int = 2_000_000, seed: int = 0
+) -> np.ndarray:
     """Points sampled uniformly on a mesh's surface (area weighted), reproducibly.
 
     Args:
@@ -120,9 +121,15 @@ def point_metrics(pred: np.ndarray, gt: np.ndarray, threshold: float = 0.05) -> 
     }
 
 
-def mesh_metrics(pred: Mesh, gt: Mesh, threshold: float = 0.05, sample_spacing: float = 0.02,
-                 density: float = 1e4, max_points: int = 2_000_000,
-                 seed: int = 0) -> dict[str, float]:
+def mesh_metrics(
+    pred: Mesh,
+    gt: Mesh,
+    threshold: float = 0.05,
+    sample_spacing: float = 0.02,
+    density: float = 1e4,
+    max_points: int = 2_000_000,
+    seed: int = 0,
+) -> dict[str, float]:
     """Atlas mesh metrics of a predicted mesh against a reference (ground-truth) mesh.
 
     Args:
@@ -148,8 +155,12 @@ def mesh_metrics(pred: Mesh, gt: Mesh, threshold: float = 0.05, sample_spacing: 
     return point_metrics(p, g, threshold)
 
 
-def visible_points_mask(points: np.ndarray, frames: Iterable[RGBDFrame],
-                        tolerance: float = 0.05, depth_max: float = math.inf) -> np.ndarray:
+def visible_points_mask(
+    points: np.ndarray,
+    frames: Iterable[RGBDFrame],
+    tolerance: float = 0.05,
+    depth_max: float = math.inf,
+) -> np.ndarray:
     """Which points are seen by at least one frame's depth camera.
 
     A point is seen by a frame when it projects (nearest pixel) inside the depth image, in front
@@ -186,8 +197,13 @@ def visible_points_mask(points: np.ndarray, frames: Iterable[RGBDFrame],
     return seen
 
 
-def cull_mesh_to_observed(gt: Mesh, frames: Iterable[RGBDFrame], tolerance: float = 0.05,
-                          depth_max: float = math.inf, max_edge: float | None = 0.05) -> Mesh:
+def cull_mesh_to_observed(
+    gt: Mesh,
+    frames: Iterable[RGBDFrame],
+    tolerance: float = 0.05,
+    depth_max: float = math.inf,
+    max_edge: float | None = 0.05,
+) -> Mesh:
     """The part of a reference mesh that the frames observed.
 
     Large faces are first split (midpoint subdivision) until no edge exceeds ``max_edge``; then a
@@ -236,8 +252,9 @@ def subdivide_to_edge(mesh: Mesh, max_edge: float, max_iterations: int = 12) -> 
     for _ in range(max_iterations):
         if len(f) == 0:
             break
-        e = np.stack([np.linalg.norm(v[f[:, i]] - v[f[:, (i + 1) % 3]], axis=1)
-                      for i in range(3)], axis=1)
+        e = np.stack(
+            [np.linalg.norm(v[f[:, i]] - v[f[:, (i + 1) % 3]], axis=1) for i in range(3)], axis=1
+        )
         big = e.max(axis=1) > max_edge
         if not big.any():
             break
@@ -247,12 +264,17 @@ def subdivide_to_edge(mesh: Mesh, max_edge: float, max_iterations: int = 12) -> 
         mids = [0.5 * (v[fb[:, i]] + v[fb[:, (i + 1) % 3]]) for i in range(3)]
         v = np.concatenate([v, *mids])
         if c is not None:
-            c = np.concatenate([c, *[0.5 * (c[fb[:, i]] + c[fb[:, (i + 1) % 3]])
-                                     for i in range(3)]])
+            c = np.concatenate(
+                [c, *[0.5 * (c[fb[:, i]] + c[fb[:, (i + 1) % 3]]) for i in range(3)]]
+            )
         m01, m12, m20 = (n0 + i * k + np.arange(k) for i in range(3))
         a, b, cc = fb[:, 0], fb[:, 1], fb[:, 2]
-        new = np.concatenate([np.stack(t, axis=1) for t in (
-            (a, m01, m20), (m01, b, m12), (m20, m12, cc), (m01, m12, m20))])
+        new = np.concatenate(
+            [
+                np.stack(t, axis=1)
+                for t in ((a, m01, m20), (m01, b, m12), (m20, m12, cc), (m01, m12, m20))
+            ]
+        )
         f = np.concatenate([f[~big], new])
         if lab is not None:
             lab = np.concatenate([lab[~big], np.tile(lab[big], 4)])

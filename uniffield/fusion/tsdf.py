@@ -91,8 +91,12 @@ def check_frame(frame: RGBDFrame) -> None:
             )
 
 
-def prepare_frame(frame: RGBDFrame, device: str | torch.device = "cpu",
-                  depth_min: float = 0.1, depth_max: float = 5.0) -> FusionFrame:
+def prepare_frame(
+    frame: RGBDFrame,
+    device: str | torch.device = "cpu",
+    depth_min: float = 0.1,
+    depth_max: float = 5.0,
+) -> FusionFrame:
     """Move a validated frame to ``device`` and zero the depths that are not usable.
 
     Args:
@@ -173,8 +177,15 @@ def linear_index(coords: Tensor, dims: tuple[int, int, int]) -> Tensor:
     return (coords[..., 0] * y + coords[..., 1]) * z + coords[..., 2]
 
 
-def fuse_observations(tsdf: Tensor, weight: Tensor, color: Tensor | None, index: Tensor,
-                      obs_tsdf: Tensor, obs_color: Tensor | None, max_weight: float) -> None:
+def fuse_observations(
+    tsdf: Tensor,
+    weight: Tensor,
+    color: Tensor | None,
+    index: Tensor,
+    obs_tsdf: Tensor,
+    obs_color: Tensor | None,
+    max_weight: float,
+) -> None:
     """Running weighted average of unit-weight observations into flat volumes, in place.
 
     ``v <- (v * w + obs) / (w + 1)`` for the TSDF and the colour, then
@@ -199,8 +210,9 @@ def fuse_observations(tsdf: Tensor, weight: Tensor, color: Tensor | None, index:
     weight[index] = w1.clamp_(max=max_weight).to(weight.dtype)
 
 
-def _nearest_pixel_index(points_cam: Tensor, k: Tensor, width: int,
-                         height: int) -> tuple[Tensor, Tensor]:
+def _nearest_pixel_index(
+    points_cam: Tensor, k: Tensor, width: int, height: int
+) -> tuple[Tensor, Tensor]:
     """Flat index of the nearest pixel and whether it is inside the image and ``z > 0``.
 
     Same result as :func:`~uniffield.geometry.projection.nearest_pixel` on
@@ -216,9 +228,17 @@ def _nearest_pixel_index(points_cam: Tensor, k: Tensor, width: int,
     return vi * width + ui, ok
 
 
-def integrate_voxels(tsdf: Tensor, weight: Tensor, color: Tensor | None, index: Tensor,
-                     points_cam: Tensor, frame: FusionFrame, truncation: float,
-                     max_weight: float, mask: Tensor | None = None) -> int:
+def integrate_voxels(
+    tsdf: Tensor,
+    weight: Tensor,
+    color: Tensor | None,
+    index: Tensor,
+    points_cam: Tensor,
+    frame: FusionFrame,
+    truncation: float,
+    max_weight: float,
+    mask: Tensor | None = None,
+) -> int:
     """Fuse one frame into the given voxels (steps 1-4 of the module docstring).
 
     Args:
@@ -256,9 +276,17 @@ def integrate_voxels(tsdf: Tensor, weight: Tensor, color: Tensor | None, index: 
     return int(sel.numel())
 
 
-def integrate_reference(tsdf: Tensor, weight: Tensor, color: Tensor | None, grid: VoxelGrid,
-                        frame: FusionFrame, truncation: float, max_weight: float,
-                        block_size: int = 8, chunk: int = 1 << 20) -> int:
+def integrate_reference(
+    tsdf: Tensor,
+    weight: Tensor,
+    color: Tensor | None,
+    grid: VoxelGrid,
+    frame: FusionFrame,
+    truncation: float,
+    max_weight: float,
+    block_size: int = 8,
+    chunk: int = 1 << 20,
+) -> int:
     """Exact reference: fuse one frame into every voxel of the grid (slow; for tests).
 
     Voxels are enumerated by linear index; each one's centre comes from
@@ -291,8 +319,9 @@ def integrate_reference(tsdf: Tensor, weight: Tensor, color: Tensor | None, grid
     return total
 
 
-def surface_blocks(frame: FusionFrame, grid: VoxelGrid, truncation: float, block_size: int = 8,
-                   tile: int = 8) -> Tensor:
+def surface_blocks(
+    frame: FusionFrame, grid: VoxelGrid, truncation: float, block_size: int = 8, tile: int = 8
+) -> Tensor:
     """Blocks of the grid within the truncation distance of the frame's depth points.
 
     The depth image is cut into ``tile`` x ``tile`` pixel tiles; each tile contributes two points on
@@ -395,9 +424,17 @@ def _block_offsets(block_size: int, device: torch.device) -> Tensor:
     return g.reshape(-1, 3)  # [bs^3, 3]
 
 
-def integrate_surface_blocks(tsdf: Tensor, weight: Tensor, color: Tensor | None,
-                             grid: VoxelGrid, frame: FusionFrame, truncation: float,
-                             max_weight: float, block_size: int = 8, tile: int = 8) -> int:
+def integrate_surface_blocks(
+    tsdf: Tensor,
+    weight: Tensor,
+    color: Tensor | None,
+    grid: VoxelGrid,
+    frame: FusionFrame,
+    truncation: float,
+    max_weight: float,
+    block_size: int = 8,
+    tile: int = 8,
+) -> int:
     """Fast path: fuse one frame into the voxels of the blocks near its surfaces.
 
     Args:

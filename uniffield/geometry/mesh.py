@@ -22,8 +22,11 @@ def _numpy(x: Tensor | np.ndarray) -> np.ndarray:
 
 def empty_mesh(with_colors: bool = False) -> Mesh:
     """A mesh without vertices or faces."""
-    return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32),
-                np.zeros((0, 3), np.float32) if with_colors else None)
+    return Mesh(
+        np.zeros((0, 3), np.float32),
+        np.zeros((0, 3), np.int32),
+        np.zeros((0, 3), np.float32) if with_colors else None,
+    )
 
 
 def trilinear_sample(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
@@ -46,8 +49,11 @@ def trilinear_sample(volume: np.ndarray, coords: np.ndarray) -> np.ndarray:
         for dy in (0, 1):
             for dz in (0, 1):
                 idx = np.minimum(lo + [dx, dy, dz], dims - 1)
-                wgt = (np.where(dx, f[:, 0], 1 - f[:, 0]) * np.where(dy, f[:, 1], 1 - f[:, 1])
-                       * np.where(dz, f[:, 2], 1 - f[:, 2]))
+                wgt = (
+                    np.where(dx, f[:, 0], 1 - f[:, 0])
+                    * np.where(dy, f[:, 1], 1 - f[:, 1])
+                    * np.where(dz, f[:, 2], 1 - f[:, 2])
+                )
                 out += wgt[:, None] * volume[:, idx[:, 0], idx[:, 1], idx[:, 2]].T
     return out.astype(np.float32)
 
@@ -62,9 +68,14 @@ def _edge_endpoints_observed(verts: np.ndarray, observed: np.ndarray) -> np.ndar
     return observed[a[:, 0], a[:, 1], a[:, 2]] & observed[b[:, 0], b[:, 1], b[:, 2]]
 
 
-def extract_mesh(tsdf: Tensor | np.ndarray, weight: Tensor | np.ndarray, grid: VoxelGrid,
-                 color: Tensor | np.ndarray | None = None, level: float = 0.0,
-                 min_weight: float = 0.0) -> Mesh:
+def extract_mesh(
+    tsdf: Tensor | np.ndarray,
+    weight: Tensor | np.ndarray,
+    grid: VoxelGrid,
+    color: Tensor | np.ndarray | None = None,
+    level: float = 0.0,
+    min_weight: float = 0.0,
+) -> Mesh:
     """The ``level`` iso-surface of a TSDF volume, over observed voxels only.
 
     A marching-cubes vertex lies on the edge between two voxel centres; it is kept only when both
@@ -87,8 +98,9 @@ def extract_mesh(tsdf: Tensor | np.ndarray, weight: Tensor | np.ndarray, grid: V
     t = _numpy(tsdf)
     w = _numpy(weight)
     if t.shape != tuple(grid.dims) or w.shape != t.shape:
-        raise InputError(f"extract_mesh: tsdf {t.shape} and weight {w.shape} must both be "
-                         f"{tuple(grid.dims)}")
+        raise InputError(
+            f"extract_mesh: tsdf {t.shape} and weight {w.shape} must both be {tuple(grid.dims)}"
+        )
     observed = w > min_weight
     if not observed.any():
         return empty_mesh(color is not None)
@@ -104,8 +116,9 @@ def extract_mesh(tsdf: Tensor | np.ndarray, weight: Tensor | np.ndarray, grid: V
         return empty_mesh(color is not None)
     from skimage.measure import marching_cubes
 
-    verts, faces, _, _ = marching_cubes(vol, level=level, gradient_direction="descent",
-                                        allow_degenerate=False)
+    verts, faces, _, _ = marching_cubes(
+        vol, level=level, gradient_direction="descent", allow_degenerate=False
+    )
     keep_v = _edge_endpoints_observed(verts, obs)
     faces = faces[keep_v[faces].all(axis=1)]
     if len(faces) == 0:
@@ -148,8 +161,14 @@ def write_ply(mesh: Mesh, path: str | Path) -> Path:
     f = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     f["n"] = 3
     f["i"] = mesh.faces
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}",
-              "property float x", "property float y", "property float z"]
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        f"element vertex {len(v)}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ]
     if has_c:
         header += ["property uchar red", "property uchar green", "property uchar blue"]
     header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]

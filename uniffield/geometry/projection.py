@@ -17,8 +17,9 @@ from uniffield.errors import InputError
 from uniffield.types import RGBDFrame
 
 
-def as_tensor(x: np.ndarray | Tensor, device: str | torch.device = "cpu",
-              dtype: torch.dtype = torch.float32) -> Tensor:
+def as_tensor(
+    x: np.ndarray | Tensor, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32
+) -> Tensor:
     """``x`` as a tensor of ``dtype`` on ``device`` (no copy when it already is one)."""
     if isinstance(x, Tensor):
         return x.to(device=device, dtype=dtype)
@@ -79,8 +80,9 @@ def nearest_pixel(uv: Tensor, width: int, height: int) -> tuple[Tensor, Tensor, 
     return ui, vi, inside
 
 
-def pixel_rays(width: int, height: int, intrinsics: Tensor, stride: int = 1,
-               offset: float = 0.0) -> Tensor:
+def pixel_rays(
+    width: int, height: int, intrinsics: Tensor, stride: int = 1, offset: float = 0.0
+) -> Tensor:
     """Camera-frame rays ``(x/z, y/z, 1)`` through a (strided) grid of pixels.
 
     Args:
@@ -103,9 +105,14 @@ def pixel_rays(width: int, height: int, intrinsics: Tensor, stride: int = 1,
     return torch.stack([x, y, torch.ones_like(x)], dim=-1)
 
 
-def backproject_depth(depth: Tensor, intrinsics: Tensor, pose: Tensor | None = None,
-                      stride: int = 1, depth_min: float = 0.0,
-                      depth_max: float = float("inf")) -> Tensor:
+def backproject_depth(
+    depth: Tensor,
+    intrinsics: Tensor,
+    pose: Tensor | None = None,
+    stride: int = 1,
+    depth_min: float = 0.0,
+    depth_max: float = float("inf"),
+) -> Tensor:
     """Back-project the valid pixels of a depth image into 3D points.
 
     Args:
@@ -129,8 +136,13 @@ def backproject_depth(depth: Tensor, intrinsics: Tensor, pose: Tensor | None = N
     return pts
 
 
-def estimate_bounds(frames: Iterable[RGBDFrame], percentile: float = 1.0, margin: float = 0.2,
-                    stride: int = 8, depth_max: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+def estimate_bounds(
+    frames: Iterable[RGBDFrame],
+    percentile: float = 1.0,
+    margin: float = 0.2,
+    stride: int = 8,
+    depth_max: float = 5.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned scene bounds from back-projected depth (robust to outliers).
 
     Args:
