@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -24,7 +25,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "7scenes-redkitchen"
+DATA = (
+    Path(
+        os.environ.get(
+            "UNIFFIELD_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"
+        )
+    )
+    / "7scenes-redkitchen"
+)
 
 
 def load_frames(root: Path, n: int, stride: int) -> list:
@@ -58,37 +66,14 @@ def run_ours(frames: list, grid, trunc: float, depth_max: float, device: str) ->
     return (time.perf_counter() - t) / len(frames)
 
 
-def open3d_inputs(frames: list) -> list:
-    import open3d as o3d
-    import open3d.core as o3c
+def run_open3d(frames: list, voxel_size: float, trunc: float, depth_max: float) -> float:
+    from uniffield.fusion.open3d_reference import Open3DFusion
 
-    out = []
-    for f in frames:
-        d = o3d.t.geometry.Image(o3c.Tensor(np.round(f.depth * 1000).astype(np.uint16)))
-        c = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.rgb)))
-        k = o3c.Tensor(f.camera.intrinsics, o3c.float64)
-        e = o3c.Tensor(f.camera.world_to_camera, o3c.float64)
-        out.append((d, c, k, e))
-    return out
-
-
-def run_open3d(inputs: list, voxel_size: float, trunc: float, depth_max: float) -> float:
-    import open3d as o3d
-    import open3d.core as o3c
-
-    vbg = o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight", "color"),
-        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-        attr_channels=((1), (1), (3)),
-        voxel_size=voxel_size,
-        block_resolution=8,
-        block_count=50000,
-        device=o3c.Device("CPU:0"),
-    )
+    fusion = Open3DFusion(voxel_size, truncation=trunc, depth_max=depth_max)
+    inputs = [fusion.prepare(f) for f in frames]  # conversion to Open3D images is not timed
     t = time.perf_counter()
-    for d, c, k, e in inputs:
-        bc = vbg.compute_unique_block_coordinates(d, k, e, 1000.0, depth_max, trunc)
-        vbg.integrate(bc, d, c, k, e, 1000.0, depth_max, trunc)
+    for args in inputs:
+        fusion.integrate_prepared(*args)
     return (time.perf_counter() - t) / len(inputs)
 
 
@@ -105,13 +90,12 @@ def main() -> None:
     vs, trunc, depth_max, dims = 0.04, 3.0, 5.0, (240, 240, 96)
     frames = load_frames(args.data, args.frames, args.stride)
     grid = make_grid(frames, vs, dims)
-    inputs = open3d_inputs(frames)
     run_ours(frames, grid, trunc, depth_max, args.device)  # warm-up
-    run_open3d(inputs, vs, trunc, depth_max)
+    run_open3d(frames, vs, trunc, depth_max)
     ours, o3d_t = [], []
     for _ in range(args.runs):
         ours.append(run_ours(frames, grid, trunc, depth_max, args.device))
-        o3d_t.append(run_open3d(inputs, vs, trunc, depth_max))
+        o3d_t.append(run_open3d(frames, vs, trunc, depth_max))
     ours_ms = 1000 * statistics.median(ours)
     o3d_ms = 1000 * statistics.median(o3d_t)
     print(

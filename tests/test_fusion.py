@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,11 +11,13 @@ import torch
 from uniffield.backends.dense import DenseBackend
 from uniffield.errors import InputError
 from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
+from uniffield.fusion.open3d_reference import fuse_open3d
 from uniffield.geometry.mesh import extract_mesh, read_mesh, write_ply
 from uniffield.geometry.projection import estimate_bounds
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
 
-DATA = Path(__file__).parents[1] / ".." / "shared" / "data" / "7scenes-redkitchen"
+from .conftest import SEVENSCENES, needs_7scenes
+
 W, H, F = 160, 120, 120.0
 
 
@@ -259,35 +260,12 @@ def test_ply_roundtrip(tmp_path, fused) -> None:
 
 
 # ------------------------------------------------------------------ 7-Scenes vs Open3D
-def open3d_fuse(frames: list[RGBDFrame], voxel_size: float, trunc: float, depth_max: float):
-    import open3d as o3d
-    import open3d.core as o3c
-
-    vbg = o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight", "color"),
-        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-        attr_channels=((1), (1), (3)),
-        voxel_size=voxel_size,
-        block_resolution=8,
-        block_count=40000,
-        device=o3c.Device("CPU:0"),
-    )
-    for f in frames:
-        k = o3c.Tensor(f.camera.intrinsics, o3c.float64)
-        e = o3c.Tensor(f.camera.world_to_camera, o3c.float64)
-        d = o3d.t.geometry.Image(o3c.Tensor(np.round(f.depth * 1000).astype(np.uint16)))
-        c = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.rgb)))
-        bc = vbg.compute_unique_block_coordinates(d, k, e, 1000.0, depth_max, trunc)
-        vbg.integrate(bc, d, c, k, e, 1000.0, depth_max, trunc)
-    return Mesh.from_open3d(vbg.extract_triangle_mesh(weight_threshold=1.0).to_legacy())
-
-
 @pytest.mark.data
-@pytest.mark.skipif(not DATA.is_dir(), reason=f"7-Scenes data not found at {DATA}")
+@needs_7scenes
 def test_sevenscenes_matches_open3d() -> None:
     from uniffield.data.sevenscenes import SevenScenes
 
-    scene = SevenScenes(DATA, stride=5, max_frames=40)
+    scene = SevenScenes(SEVENSCENES, stride=5, max_frames=40)
     frames = list(scene)
     vs, depth_max = 0.04, 5.0
     lo, hi = estimate_bounds(frames, percentile=1.0, margin=0.3)
@@ -299,6 +277,6 @@ def test_sevenscenes_matches_open3d() -> None:
     for f in frames:
         ours.integrate(f)
     pred = ours.extract_mesh()
-    ref = open3d_fuse(frames, vs, 3.0, depth_max)
+    ref = fuse_open3d(frames, vs, 3.0, depth_max)
     m = mesh_metrics(pred, ref, threshold=0.05)
     assert m["mesh/fscore"] >= 0.90, m

@@ -81,14 +81,18 @@ def test_color_camera_scales_with_resolution() -> None:
     size=st.tuples(*[st.floats(0.05, 5)] * 3),
     vs=st.floats(0.01, 0.5),
     mult=st.sampled_from([1, 4, 8]),
+    align=st.booleans(),
 )
-def test_grid_from_bounds_covers_the_box(lo, size, vs, mult) -> None:
+def test_grid_from_bounds_covers_the_box(lo, size, vs, mult, align) -> None:
     lower = np.array(lo)
     upper = lower + np.array(size)
-    g = VoxelGrid.from_bounds(lower, upper, vs, multiple_of=mult)
+    g = VoxelGrid.from_bounds(lower, upper, vs, multiple_of=mult, align=align)
     assert np.all(g.lower <= lower + 1e-9) and np.all(g.upper >= upper - 1e-9)
     assert all(d % mult == 0 for d in g.dims)
-    assert np.all(np.array(g.dims) * vs < np.array(size) + (mult + 1) * vs)
+    assert np.all(np.array(g.dims) * vs < np.array(size) + (2 * mult + 1) * vs)
+    if align:  # voxel centres on integer multiples of the voxel size
+        c = (g.lower + 0.5 * vs) / vs
+        np.testing.assert_allclose(c, np.round(c), atol=1e-6)
     # voxel centres map to integer indices
     centres = g.lower + (np.array([[0, 0, 0], [1, 2, 3]]) + 0.5) * vs
     np.testing.assert_allclose(g.world_to_index(centres), [[0, 0, 0], [1, 2, 3]], atol=1e-6)

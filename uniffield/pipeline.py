@@ -69,22 +69,26 @@ def frame_indices(scene: Scene, stride: int, max_frames: int | None) -> list[int
     return idx
 
 
-def resolve_grid(gcfg: DictConfig, scene: Scene, frames: FrameStream) -> VoxelGrid:
+def resolve_grid(
+    gcfg: DictConfig, scene: Scene, frames: FrameStream, depth_max: float = 5.0
+) -> VoxelGrid:
     """The voxel grid: given by ``grid.origin`` + ``grid.dims``, else fitted to the bounds."""
     vs = float(gcfg.voxel_size)
     if gcfg.origin is not None and gcfg.dims is not None:
         return VoxelGrid(tuple(gcfg.origin), vs, tuple(gcfg.dims))
     bounds = scene.bounds()
     if bounds is None:
-        from uniffield.geometry.bounds import estimate_bounds
+        from uniffield.geometry.projection import estimate_bounds
 
         n = len(frames.indices)
         step = max(1, n // int(gcfg.bounds_frames))
         sub = FrameStream(frames.scene, list(frames.indices)[::step], frames.strict, frames.skipped)
-        bounds = estimate_bounds(sub, percentile=float(gcfg.percentile), margin=0.0)
+        bounds = estimate_bounds(
+            sub, percentile=float(gcfg.percentile), margin=0.0, depth_max=depth_max
+        )
     lower = np.asarray(bounds[0], dtype=np.float64) - float(gcfg.margin)
     upper = np.asarray(bounds[1], dtype=np.float64) + float(gcfg.margin)
-    grid = VoxelGrid.from_bounds(lower, upper, vs, multiple_of=int(gcfg.multiple_of))
+    grid = VoxelGrid.from_bounds(lower, upper, vs, multiple_of=int(gcfg.multiple_of), align=True)
     if gcfg.dims is not None:  # dims given without an origin: centred on the bounds
         dims = np.asarray(gcfg.dims, dtype=int)
         origin = (lower + upper) / 2.0 - dims * vs / 2.0
@@ -143,7 +147,8 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
     regs = plugins.registries()
     scene = regs.build("dataset", cfg.dataset)
     frames = FrameStream(scene, frame_indices(scene, int(cfg.stride), cfg.max_frames), cfg.strict)
-    grid = resolve_grid(cfg.grid, scene, frames)
+    depth_max = float(cfg.backend.get("depth_max", 5.0))
+    grid = resolve_grid(cfg.grid, scene, frames, depth_max)
     backend_cls_bytes = 20  # tsdf, weight (float32) and colour (3 x float32) per voxel
     check_memory(grid, backend_cls_bytes, float(cfg.grid.memory_budget_gb))
     backend = regs.build("backend", cfg.backend, grid=grid, device=str(cfg.device))
@@ -211,7 +216,8 @@ def score_mesh(cfg: DictConfig, res: FuseResult) -> Any:
         from uniffield.fusion.open3d_reference import fuse_open3d
 
         kind = "open3d"
-        ref = fuse_open3d(res.frames, res.grid, res.backend)
+        b = res.backend
+        ref = fuse_open3d(res.frames, res.grid.voxel_size, b.truncation, b.depth_max)
     kw = dict(
         threshold=float(cfg.metrics.threshold), sample_spacing=float(cfg.metrics.sample_spacing)
     )
@@ -244,9 +250,14 @@ def novel_cameras(frames: FrameStream, count: int, seed: int) -> list[Camera]:
 
 
 def render_views(cfg: DictConfig, res: FuseResult, ref: Any) -> None:
-    """Render novel views of the result and of the reference; write PNG panels and metrics."""
+    """Render novel views of the result next to the ground truth; write PNG panels and metrics.
+
+    The ground truth at a view is the data set's own rendering when it has one (synthetic
+    scenes: shaded, textured), else the reference mesh ray-cast at that view.
+    """
     from uniffield import plugins
     from uniffield.eval.images import depth_to_rgb, psnr, save_png
+    from uniffield.rendering.mesh_raycast import MeshRaycaster
 
     count = int(cfg.render.views)
     if count <= 0 or res.mesh.is_empty:
@@ -254,25 +265,26 @@ def render_views(cfg: DictConfig, res: FuseResult, ref: Any) -> None:
     renderer = plugins.registries().build("renderer", cfg.renderer)
     if renderer is None:
         return
-    from uniffield.rendering.mesh_raycast import MeshRaycaster
-
     ref_caster = MeshRaycaster(ref) if ref is not None and not ref.is_empty else None
     psnrs, depth_l1 = [], []
     for k, cam in enumerate(novel_cameras(res.frames, count, int(cfg.seed))):
         ours = renderer.render(res.mesh, cam)
-        panels = [ours["rgb"], depth_to_rgb(ours["depth"])]
-        if ref_caster is not None:
+        gt = res.scene.render_view(cam)
+        if gt is None and ref_caster is not None:
             gt = ref_caster.render(cam)
+        panels = [ours["rgb"], depth_to_rgb(ours["depth"])]
+        if gt is not None:
             valid = (gt["depth"] > 0) & (ours["depth"] > 0)
             if valid.any():
                 psnrs.append(psnr(ours["rgb"][valid], gt["rgb"][valid]))
                 depth_l1.append(float(np.abs(ours["depth"] - gt["depth"])[valid].mean()))
             err = np.where(valid, np.abs(ours["depth"] - gt["depth"]), 0.0)
+            vmax = float(np.percentile(gt["depth"][gt["depth"] > 0], 99)) if valid.any() else None
             panels = [
                 gt["rgb"],
                 ours["rgb"],
-                depth_to_rgb(gt["depth"]),
-                panels[1],
+                depth_to_rgb(gt["depth"], vmax),
+                depth_to_rgb(ours["depth"], vmax),
                 depth_to_rgb(err, vmax=0.1),
             ]
         save_png(res.out / f"view_{k:02d}.png", np.concatenate(panels, axis=1))

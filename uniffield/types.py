@@ -267,11 +267,18 @@ class VoxelGrid:
 
     @classmethod
     def from_bounds(
-        cls, lower: Any, upper: Any, voxel_size: float, multiple_of: int = 1
+        cls, lower: Any, upper: Any, voxel_size: float, multiple_of: int = 1, align: bool = False
     ) -> VoxelGrid:
         """The smallest grid of ``voxel_size`` covering the box ``[lower, upper]``.
 
-        ``multiple_of`` rounds each dimension up to a multiple (for networks with down-sampling).
+        Args:
+            lower: ``(3,)`` minimum corner, metres.
+            upper: ``(3,)`` maximum corner, metres.
+            voxel_size: metres.
+            multiple_of: round each dimension up to a multiple (networks with down-sampling).
+            align: put voxel centres on integer multiples of ``voxel_size`` (the lattice of
+                Open3D's voxel block grid, and the same for every scan of a scene); otherwise the
+                grid is centred on the box.
         """
         lo = np.asarray(lower, dtype=np.float64)
         hi = np.asarray(upper, dtype=np.float64)
@@ -282,6 +289,10 @@ class VoxelGrid:
         n = ((n + multiple_of - 1) // multiple_of) * multiple_of
         centre = (lo + hi) / 2.0
         origin = centre - n * voxel_size / 2.0
+        if align:  # shift down onto the lattice, then grow by one voxel where needed
+            origin = (np.floor(origin / voxel_size - 0.5) + 0.5) * voxel_size
+            short = origin + n * voxel_size < hi - 1e-9
+            n = n + np.where(short, multiple_of, 0)
         return cls(tuple(origin), voxel_size, tuple(int(v) for v in n))
 
     @property

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from uniffield.types import Mesh, RGBDFrame
+from uniffield.types import Camera, Mesh, RGBDFrame
 
 
 class Scene(ABC):
@@ -37,6 +37,15 @@ class Scene(ABC):
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Axis-aligned scene bounds ``(lower, upper)`` in metres, when the data set knows them."""
+        return None
+
+    def render_view(self, camera: Camera) -> dict[str, np.ndarray] | None:
+        """Ground truth at any camera, when the data set can render it (synthetic scenes).
+
+        Returns:
+            ``rgb`` (H, W, 3) float32 in [0, 1] and ``depth`` (H, W) float32 z-depth in metres
+            (0 = no surface), or ``None``.
+        """
         return None
 
     def class_names(self) -> list[str] | None:

@@ -57,7 +57,8 @@ class SevenScenes(Scene):
             ids = ids[: int(max_frames)]
         self.ids = ids
         self.depth_scale = float(depth_scale)
-        self.name = f"7scenes-{self.root.name}"
+        stem = self.root.name
+        self.name = stem if stem.lower().startswith("7scenes") else f"7scenes-{stem}"
         kfile = self.root / "camera-intrinsics.txt"
         self.intrinsics = read_matrix(kfile, (3, 3)) if kfile.exists() else DEFAULT_INTRINSICS
 

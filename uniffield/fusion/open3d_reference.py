@@ -79,18 +79,25 @@ class Open3DFusion:
     def integrate(self, frame: RGBDFrame) -> None:
         self.integrate_prepared(*self.prepare(frame))
 
-    def extract_mesh(self, weight_threshold: float = 0.0) -> Mesh:
+    def extract_mesh(self, weight_threshold: float = 1.0) -> Mesh:
+        """The zero crossing of voxels observed ``weight_threshold`` times or more (Open3D's
+        default is 3; 1 matches :meth:`uniffield.backends.base.VolumeBackend.extract_mesh`)."""
         m = self.vbg.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
         return Mesh.from_open3d(m)
 
 
-def fuse_open3d(frames: Iterable[RGBDFrame], grid: Any, backend: Any = None) -> Mesh:
-    """Fuse ``frames`` with Open3D at ``grid``'s voxel size and ``backend``'s settings."""
-    fusion = Open3DFusion(
-        grid.voxel_size,
-        truncation=float(getattr(backend, "truncation", 3.0)),
-        depth_max=float(getattr(backend, "depth_max", 5.0)),
-    )
+def fuse_open3d(
+    frames: Iterable[RGBDFrame], voxel_size: float, truncation: float = 3.0, depth_max: float = 5.0
+) -> Mesh:
+    """Fuse ``frames`` with Open3D's ``VoxelBlockGrid`` and extract its mesh.
+
+    Args:
+        frames: the frames.
+        voxel_size: metres.
+        truncation: in voxels.
+        depth_max: metres.
+    """
+    fusion = Open3DFusion(voxel_size, truncation=truncation, depth_max=depth_max)
     for frame in frames:
         fusion.integrate(frame)
     return fusion.extract_mesh()

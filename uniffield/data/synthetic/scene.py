@@ -323,6 +323,13 @@ class SyntheticScene(Scene):
             "K": self.intrinsics.copy(),
         }
 
+    def render_view(self, camera: Camera) -> dict[str, np.ndarray]:
+        """Noise-free ground truth at any camera: ``rgb`` float32 in [0, 1], ``depth`` metres."""
+        out = self.renderer().render(
+            camera.intrinsics, camera.pose, camera.width, camera.height, self.depth_max
+        )
+        return {"rgb": out.rgb.astype(np.float32) / 255.0, "depth": out.depth}
+
     def _load(self, path: Path) -> dict[str, np.ndarray] | None:
         if not path.exists():
             return None
