@@ -463,3 +463,23 @@ def test_quaternion_special_cases() -> None:
         rotation_to_quaternion(np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(InputError):
         quaternion_to_rotation([0, 0, 0, 0])
+
+
+def test_sevenscenes_scene_folder_with_splits(tmp_path: Path) -> None:
+    """A 7-Scenes scene folder of seq-NN folders: dataset.scene / dataset.split pick one."""
+    from uniffield.data.sevenscenes import SevenScenes
+
+    scene = TinyScene()
+    top = tmp_path / "chess"
+    for i in (1, 2, 3):
+        export_scene(scene, top / f"seq-{i:02d}", "sevenscenes")
+    (top / "TrainSplit.txt").write_text("sequence1\nsequence3\n")
+    (top / "TestSplit.txt").write_text("sequence2\n")
+    assert SevenScenes(top).root.name == "seq-01"
+    assert SevenScenes(top, scene=1, split="train").root.name == "seq-03"
+    assert SevenScenes(top, scene="seq-02").root.name == "seq-02"
+    assert SevenScenes(top, split="test").root.name == "seq-02"
+    with pytest.raises(InputError, match=r"dataset.scene=1 out of range"):
+        SevenScenes(top, scene=1, split="test")
+    with pytest.raises(InputError, match="sequence folder .* leave them null"):
+        SevenScenes(top / "seq-01", split="train")

@@ -17,6 +17,44 @@ DEFAULT_INTRINSICS = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0
 _FRAME_RE = re.compile(r"^frame-(\d+)\.pose\.txt$")
 
 
+def _sequence_folder(root: Path, scene: int | str | None, split: str | None) -> Path:
+    """Resolve ``root`` (a sequence or a scene folder) with ``scene`` / ``split`` to a sequence."""
+    if not root.is_dir():
+        raise InputError(f"dataset.root: {root} is not a folder")
+    seqs = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("seq-"))
+    if not seqs:
+        if scene not in (None, 0, "0") or split is not None:
+            raise InputError(
+                f"dataset.root: {root} is a sequence folder (no seq-NN folders inside), so "
+                "dataset.scene and dataset.split do not apply; leave them null"
+            )
+        return root
+    if split is not None:
+        if split not in ("train", "test"):
+            raise InputError(f"dataset.split must be train, test or null, got {split!r}")
+        listing = root / f"{split.capitalize()}Split.txt"
+        if not listing.is_file():
+            raise InputError(f"dataset.split={split}: {listing} not found")
+        wanted = {
+            f"seq-{int(m.group(1)):02d}"
+            for m in re.finditer(r"sequence(\d+)", listing.read_text(errors="replace"))
+        }
+        seqs = [s for s in seqs if s in wanted]
+    if scene is None:
+        scene = 0
+    if isinstance(scene, str) and not scene.isdigit():
+        if scene not in seqs:
+            raise InputError(f"dataset.scene: no sequence {scene!r} in {root}; have {seqs}")
+        return root / scene
+    i = int(scene)
+    if not 0 <= i < len(seqs):
+        raise InputError(
+            f"dataset.scene={i} out of range: {root} has {len(seqs)} sequences "
+            f"{seqs}" + (f" in split {split}" if split else "")
+        )
+    return root / seqs[i]
+
+
 class SevenScenes(Scene):
     """A 7-Scenes sequence folder.
 
@@ -25,6 +63,13 @@ class SevenScenes(Scene):
             ``frame-NNNNNN.depth.png`` (uint16 mm, 0 and 65535 = no measurement),
             ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world) and
             optionally ``camera-intrinsics.txt`` (3x3; the documented Kinect calibration otherwise).
+            ``root`` may also be a scene folder of the original data set, holding ``seq-NN``
+            sequence folders (and ``TrainSplit.txt`` / ``TestSplit.txt``); then ``scene`` and
+            ``split`` pick the sequence.
+        scene: which sequence of a scene folder: an index into the (split's) sorted sequences,
+            or a folder name (``seq-01``); ``None`` when ``root`` is a sequence folder.
+        split: ``train`` or ``test``: only the sequences ``TrainSplit.txt`` / ``TestSplit.txt``
+            list (``sequence1`` means ``seq-01``); ``None``: all sequences.
         stride: use every ``stride``-th frame.
         max_frames: stop after this many frames (``None``: all).
         depth_scale: raw depth units per metre.
@@ -33,16 +78,15 @@ class SevenScenes(Scene):
     def __init__(
         self,
         root: str | Path,
+        scene: int | str | None = None,
+        split: str | None = None,
         stride: int = 1,
         max_frames: int | None = None,
         depth_scale: float = 1000.0,
-        **_: object,
     ) -> None:
         if root is None:
             raise InputError("dataset.root: the 7-Scenes reader needs the sequence folder")
-        self.root = Path(root).expanduser()
-        if not self.root.is_dir():
-            raise InputError(f"dataset.root: {self.root} is not a folder")
+        self.root = _sequence_folder(Path(root).expanduser(), scene, split)
         if stride < 1:
             raise InputError(f"dataset.stride must be >= 1, got {stride}")
         ids = sorted(

@@ -1,6 +1,8 @@
-# Microsoft 7-Scenes sequence folder (see docs/data.md).
+# Microsoft 7-Scenes (see docs/data.md).
 name: sevenscenes
-root: null          # folder with frame-NNNNNN.{color.jpg,depth.png,pose.txt}; required
+root: null          # a sequence folder (frame-NNNNNN.{color,depth,pose}), or a scene folder of seq-NN folders; required
+scene: null         # in a scene folder: sequence index (into the split's sorted list) or name (seq-01)
+split: null         # in a scene folder: train / test (TrainSplit.txt / TestSplit.txt), null: all
 stride: 1           # use every stride-th frame
 max_frames: null    # stop after this many frames (null: all)
 depth_scale: 1000.0 # raw depth units per metre (7-Scenes: millimetres)
