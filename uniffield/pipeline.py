@@ -149,8 +149,11 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
     frames = FrameStream(scene, frame_indices(scene, int(cfg.stride), cfg.max_frames), cfg.strict)
     depth_max = float(cfg.backend.get("depth_max", 5.0))
     grid = resolve_grid(cfg.grid, scene, frames, depth_max)
-    backend_cls_bytes = 20  # tsdf, weight (float32) and colour (3 x float32) per voxel
-    check_memory(grid, backend_cls_bytes, float(cfg.grid.memory_budget_gb))
+    # The TSDF volumes: tsdf, weight and colour (3) channels in the storage dtype.
+    from uniffield.builtin import torch_dtype
+
+    itemsize = torch_dtype(cfg.backend.get("dtype", "float32")).itemsize
+    check_memory(grid, 5 * itemsize, float(cfg.grid.memory_budget_gb))
     backend = regs.build("backend", cfg.backend, grid=grid, device=str(cfg.device))
     log.info("grid %s at %.3f m, origin %s", grid.dims, grid.voxel_size, grid.origin)
 
