@@ -44,6 +44,47 @@ def torch_dtype(name: Any) -> Any:
     return dtype
 
 
+def _reader(module: str, cls: str, doc: str) -> Any:
+    """A lazily importing factory for the reader class ``module.cls``."""
+
+    def factory(**kw: Any) -> Any:
+        import importlib
+
+        return getattr(importlib.import_module(module), cls)(**kw)
+
+    factory.__doc__ = doc
+    return factory
+
+
+READERS = {
+    "scannet": (
+        "uniffield.data.scannet",
+        "ScanNet",
+        "ScanNet export layout (color/, depth/, pose/, intrinsic/).",
+    ),
+    "tum": (
+        "uniffield.data.tum",
+        "TUM",
+        "TUM RGB-D (rgb.txt, depth.txt, groundtruth.txt; associated by timestamp).",
+    ),
+    "redwood": (
+        "uniffield.data.redwood",
+        "Redwood",
+        "Open3D reconstruction-system layout (image/, depth/, .log trajectory).",
+    ),
+    "replica": (
+        "uniffield.data.replica",
+        "Replica",
+        "NICE-SLAM Replica renders (results/frame*.jpg, depth*.png, traj.txt).",
+    ),
+    "folder": (
+        "uniffield.data.folder",
+        "Folder",
+        "A simple documented layout for your own robot logs (docs/data.md).",
+    ),
+}
+
+
 def _dense(**kw: Any) -> Any:
     """Dense torch voxel volumes with KinectFusion-style TSDF and colour fusion."""
     from uniffield.backends.dense import DenseBackend
@@ -78,6 +119,8 @@ def _mesh_renderer(**kw: Any) -> Any:
 def uniffield_register(registry: Registries) -> None:
     registry.dataset.register("synthetic", _synthetic)
     registry.dataset.register("sevenscenes", _sevenscenes)
+    for name, (module, cls, doc) in READERS.items():
+        registry.dataset.register(name, _reader(module, cls, doc))
     registry.backend.register("dense", _dense)
     registry.encoder.register("cnn_small", _cnn_small)
     registry.text_encoder.register("hashing", _hashing)

@@ -72,3 +72,28 @@ def read_matrix(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
     if values.size != n:
         raise InputError(f"{p}: expected {n} values ({shape[0]}x{shape[1]}), found {values.size}")
     return values.reshape(shape)
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """``(width, height)`` of an image file, read from its header only."""
+    from PIL import Image, UnidentifiedImageError
+
+    p = Path(path)
+    try:
+        with Image.open(p) as im:
+            return int(im.width), int(im.height)
+    except FileNotFoundError:
+        raise InputError(f"{p}: image not found") from None
+    except (UnidentifiedImageError, OSError, ValueError) as e:
+        raise InputError(f"{p}: cannot read image ({e})") from None
+
+
+def first_readable_size(paths: list[Path], what: str) -> tuple[int, int]:
+    """The size of the first readable image among ``paths`` (a broken first frame is skipped)."""
+    errors = []
+    for p in paths[:20]:
+        try:
+            return image_size(p)
+        except InputError as e:
+            errors.append(str(e))
+    raise InputError(f"no readable {what} image among the first frames: {'; '.join(errors[:3])}")

@@ -7,10 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from uniffield.data.base import Scene
-from uniffield.data.io import read_depth_png, read_matrix, read_rgb
+from uniffield.data.files import FileScene, FrameRecord, select
+from uniffield.data.io import first_readable_size, read_matrix
 from uniffield.errors import InputError
-from uniffield.types import Camera, RGBDFrame
 
 #: The Kinect depth camera of 7-Scenes (the data set's documented calibration).
 DEFAULT_INTRINSICS = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
@@ -55,14 +54,14 @@ def _sequence_folder(root: Path, scene: int | str | None, split: str | None) -> 
     return root / seqs[i]
 
 
-class SevenScenes(Scene):
+class SevenScenes(FileScene):
     """A 7-Scenes sequence folder.
 
     Args:
         root: folder holding ``frame-NNNNNN.color.png`` (or ``.jpg``),
             ``frame-NNNNNN.depth.png`` (uint16 mm, 0 and 65535 = no measurement),
-            ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world) and
-            optionally ``camera-intrinsics.txt`` (3x3; the documented Kinect calibration otherwise).
+            ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world) and optionally
+            ``camera-intrinsics.txt`` (3x3; the documented Kinect calibration otherwise).
             ``root`` may also be a scene folder of the original data set, holding ``seq-NN``
             sequence folders (and ``TrainSplit.txt`` / ``TestSplit.txt``); then ``scene`` and
             ``split`` pick the sequence.
@@ -73,6 +72,7 @@ class SevenScenes(Scene):
         stride: use every ``stride``-th frame.
         max_frames: stop after this many frames (``None``: all).
         depth_scale: raw depth units per metre.
+        gt_mesh: optional ground-truth mesh file.
     """
 
     def __init__(
@@ -83,12 +83,11 @@ class SevenScenes(Scene):
         stride: int = 1,
         max_frames: int | None = None,
         depth_scale: float = 1000.0,
+        gt_mesh: str | None = None,
     ) -> None:
         if root is None:
             raise InputError("dataset.root: the 7-Scenes reader needs the sequence folder")
         self.root = _sequence_folder(Path(root).expanduser(), scene, split)
-        if stride < 1:
-            raise InputError(f"dataset.stride must be >= 1, got {stride}")
         ids = sorted(
             m.group(1) for f in self.root.iterdir() if (m := _FRAME_RE.match(f.name)) is not None
         )
@@ -96,30 +95,25 @@ class SevenScenes(Scene):
             raise InputError(
                 f"{self.root}: no frame-NNNNNN.pose.txt files; is this a 7-Scenes folder?"
             )
-        ids = ids[::stride]
-        if max_frames is not None:
-            ids = ids[: int(max_frames)]
-        self.ids = ids
-        self.depth_scale = float(depth_scale)
-        stem = self.root.name
-        self.name = stem if stem.lower().startswith("7scenes") else f"7scenes-{stem}"
+        records = [self._record(i) for i in select(ids, stride, max_frames)]
         kfile = self.root / "camera-intrinsics.txt"
-        self.intrinsics = read_matrix(kfile, (3, 3)) if kfile.exists() else DEFAULT_INTRINSICS
+        k = read_matrix(kfile, (3, 3)) if kfile.exists() else DEFAULT_INTRINSICS
+        stem = self.root.name
+        super().__init__(
+            records,
+            k,
+            first_readable_size([r.depth for r in records], "depth"),
+            depth_scale,
+            name=stem if stem.lower().startswith("7scenes") else f"7scenes-{stem}",
+            invalid_depth=(0, 65535),
+            gt_mesh=gt_mesh,
+        )
 
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    def get_frame(self, index: int) -> RGBDFrame:
-        fid = self.ids[index]
+    def _record(self, fid: str) -> FrameRecord:
         base = self.root / f"frame-{fid}"
-        pose_file = Path(f"{base}.pose.txt")
-        pose = read_matrix(pose_file, (4, 4))
-        depth = read_depth_png(f"{base}.depth.png", self.depth_scale, invalid=(0, 65535))
         color = Path(f"{base}.color.png")  # the original data set; the shared copy has .jpg
-        rgb = read_rgb(color if color.is_file() else f"{base}.color.jpg")
-        h, w = depth.shape
-        try:
-            camera = Camera(self.intrinsics, w, h, pose)
-            return RGBDFrame(rgb=rgb, depth=depth, camera=camera, frame_id=f"frame-{fid}")
-        except InputError as e:
-            raise InputError(f"{pose_file.parent / ('frame-' + fid)}: {e}") from None
+        if not color.is_file():
+            color = Path(f"{base}.color.jpg")
+        return FrameRecord(
+            f"frame-{fid}", color, Path(f"{base}.depth.png"), Path(f"{base}.pose.txt")
+        )

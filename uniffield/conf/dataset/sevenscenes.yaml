@@ -6,3 +6,4 @@ split: null         # in a scene folder: train / test (TrainSplit.txt / TestSpli
 stride: 1           # use every stride-th frame
 max_frames: null    # stop after this many frames (null: all)
 depth_scale: 1000.0 # raw depth units per metre (7-Scenes: millimetres)
+gt_mesh: null       # optional ground-truth mesh file (PLY) to score against
