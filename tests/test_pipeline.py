@@ -72,6 +72,7 @@ def test_fuse_sevenscenes_against_open3d(tmp_path: Path) -> None:
     m = metrics_of(out)
     assert m["mesh/reference"] == "open3d"
     assert m["fuse/frames"] == 50 and m["fuse/skipped_frames"] == 0
+    assert m["bounds/coverage"] >= 0.99  # automatic bounds do not clip the kitchen
     assert m["mesh/fscore"] >= 0.90, m
 
 

@@ -13,6 +13,7 @@ from typing import Any
 
 SUBCOMMANDS: dict[str, str] = {
     "demo": "the whole pipeline on an unseen synthetic test scene (the main job)",
+    "export": "write a scene (default: synthetic) in a real-data layout (scannet, tum, ...)",
     "fuse": "fuse a scene's RGB-D frames into a volume, extract and score the mesh",
     "plugins": "list registered components by kind, their distributions, and plugin errors",
 }
@@ -29,6 +30,7 @@ examples:
   uniffield demo
   uniffield fuse dataset=synthetic dataset.split=test dataset.scene=0 out=runs/fuse-synthetic
   uniffield fuse dataset=sevenscenes dataset.root=../shared/data/7scenes-redkitchen
+  uniffield export layout=tum dataset.scene=3 out=runs/export-tum
   uniffield fuse --cfg job          # print the composed config
   uniffield fuse -m grid.voxel_size=0.04,0.08   # a sweep
 

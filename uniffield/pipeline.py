@@ -96,6 +96,25 @@ def resolve_grid(
     return grid
 
 
+def points_in_grid(frame: RGBDFrame, grid: VoxelGrid, depth_max: float, stride: int = 8) -> Any:
+    """``[inside, total]``: the frame's valid depth points (every ``stride``-th pixel, up to
+    ``depth_max``) that lie inside the grid, and all of them."""
+    import torch
+
+    from uniffield.geometry.projection import backproject_depth
+
+    pts = backproject_depth(
+        torch.from_numpy(frame.depth),
+        torch.from_numpy(frame.camera.intrinsics).float(),
+        torch.from_numpy(frame.camera.pose).float(),
+        stride,
+        0.0,
+        depth_max,
+    ).numpy()
+    inside = np.all((pts >= grid.lower) & (pts <= grid.upper), axis=1)
+    return np.array([int(inside.sum()), len(pts)], dtype=np.int64)
+
+
 def check_memory(grid: VoxelGrid, bytes_per_voxel: int, budget_gb: float) -> None:
     need = grid.num_voxels * bytes_per_voxel
     if need > budget_gb * 1e9:
@@ -159,6 +178,7 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
 
     t_fuse = 0.0
     n = 0
+    coverage = np.zeros(2, dtype=np.int64)  # depth points inside the grid, all depth points
     with _progress(bool(cfg.progress)) as progress:
         task = progress.add_task(f"fusing {scene.name}", total=len(frames.indices))
         for frame in frames:
@@ -173,6 +193,7 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
             else:
                 n += 1
                 t_fuse += time.perf_counter() - t0
+                coverage += points_in_grid(frame, grid, depth_max)
             progress.advance(task)
         progress.update(task, completed=len(frames.indices))
     if n == 0:
@@ -193,6 +214,7 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
         "mesh/vertices": len(mesh.vertices),
         "mesh/faces": len(mesh.faces),
         "grid/voxel_size": grid.voxel_size,
+        "bounds/coverage": float(coverage[0] / max(coverage[1], 1)),
         "grid/dims_x": grid.dims[0],
         "grid/dims_y": grid.dims[1],
         "grid/dims_z": grid.dims[2],
@@ -338,3 +360,33 @@ def run_demo(cfg: DictConfig) -> dict[str, Any]:
     """``uniffield demo``: the fuse pipeline on an unseen synthetic test scene, with novel views
     (ground truth | ours | depths | depth error) written as PNG panels."""
     return _fuse_score_render(cfg, "demo")
+
+
+def run_export(cfg: DictConfig) -> dict[str, Any]:
+    """``uniffield export``: write the configured scene in ``layout`` under ``out/<layout>``."""
+    from omegaconf import OmegaConf
+
+    from uniffield import plugins
+    from uniffield.data.export import export_scene
+    from uniffield.geometry.mesh import write_ply
+
+    out = run_dir(cfg)
+    scene = plugins.registries().build("dataset", cfg.dataset)
+    options = OmegaConf.to_container(cfg.options, resolve=True) or {}
+    if not isinstance(options, dict):
+        raise ConfigError(f"options must be a mapping of layout keywords, got {options!r}")
+    target = export_scene(
+        scene,
+        out / str(cfg.layout),
+        str(cfg.layout),
+        stride=int(cfg.stride),
+        progress=bool(cfg.progress),
+        **{str(k): v for k, v in options.items()},
+    )
+    mesh = scene.gt_mesh() if cfg.gt_mesh else None
+    if mesh is not None:
+        write_ply(mesh, out / "gt_mesh.ply")
+    print(f"uniffield export: {scene.name} written as {cfg.layout} to {target.resolve()}")
+    if mesh is not None:
+        print(f"uniffield export: ground-truth mesh in {(out / 'gt_mesh.ply').resolve()}")
+    return {"export/frames": len(range(0, len(scene), int(cfg.stride)))}
