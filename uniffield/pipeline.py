@@ -14,7 +14,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from uniffield.data.base import Scene
-from uniffield.errors import ConfigError, InputError, MemoryBudgetError
+from uniffield.errors import ConfigError, InputError
 from uniffield.types import Camera, RGBDFrame, VoxelGrid
 
 log = logging.getLogger("uniffield")
@@ -115,17 +115,6 @@ def points_in_grid(frame: RGBDFrame, grid: VoxelGrid, depth_max: float, stride: 
     return np.array([int(inside.sum()), len(pts)], dtype=np.int64)
 
 
-def check_memory(grid: VoxelGrid, bytes_per_voxel: int, budget_gb: float) -> None:
-    need = grid.num_voxels * bytes_per_voxel
-    if need > budget_gb * 1e9:
-        raise MemoryBudgetError(
-            f"the grid {grid.dims} at {grid.voxel_size} m needs about {need / 1e9:.2f} GB "
-            f"({bytes_per_voxel} bytes per voxel), more than grid.memory_budget_gb={budget_gb}; "
-            "use coarser voxels (grid.voxel_size), crop the scene (grid.origin / grid.dims), "
-            "or raise the budget"
-        )
-
-
 def _progress(enabled: bool) -> Any:
     from rich.progress import (
         BarColumn,
@@ -161,6 +150,7 @@ class FuseResult:
 def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
     """Stream the configured scene into the configured backend and extract the mesh."""
     from uniffield import plugins
+    from uniffield.backends.base import check_memory_budget
     from uniffield.geometry.mesh import write_ply
 
     regs = plugins.registries()
@@ -171,8 +161,12 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
     # The TSDF volumes: tsdf, weight and colour (3) channels in the storage dtype.
     from uniffield.builtin import torch_dtype
 
-    itemsize = torch_dtype(cfg.backend.get("dtype", "float32")).itemsize
-    check_memory(grid, 5 * itemsize, float(cfg.grid.memory_budget_gb))
+    check_memory_budget(
+        grid,
+        {"tsdf": 1, "weight": 1, "color": 3},
+        torch_dtype(cfg.backend.get("dtype", "float32")).itemsize,
+        float(cfg.grid.memory_budget_gb),
+    )
     backend = regs.build("backend", cfg.backend, grid=grid, device=str(cfg.device))
     log.info("grid %s at %.3f m, origin %s", grid.dims, grid.voxel_size, grid.origin)
 

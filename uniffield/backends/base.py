@@ -16,11 +16,48 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from uniffield.errors import InputError
+from uniffield.errors import InputError, MemoryBudgetError
 from uniffield.types import Mesh, RGBDFrame, VoxelGrid
 
 #: Names of the volumes the TSDF fusion owns.
 TSDF_VOLUMES = ("tsdf", "weight", "color")
+
+
+def estimate_bytes(grid: VoxelGrid, channels: int, bytes_per_value: int = 4) -> int:
+    """Bytes that ``channels`` dense volumes on ``grid`` need (before allocating them)."""
+    return grid.num_voxels * int(channels) * int(bytes_per_value)
+
+
+def check_memory_budget(
+    grid: VoxelGrid, channels: dict[str, int], bytes_per_value: int, budget_gb: float
+) -> int:
+    """Refuse, before allocating, volumes that would need more than ``budget_gb``.
+
+    Args:
+        grid: the voxel grid.
+        channels: channels per volume (``{"tsdf": 1, "weight": 1, "color": 3, "feature": 32}``).
+        bytes_per_value: storage size of one value (4 for float32, 2 for float16).
+        budget_gb: the budget in GB (1e9 bytes).
+
+    Returns:
+        The estimate in bytes.
+
+    Raises:
+        MemoryBudgetError: with the estimate and what to change.
+    """
+    total = sum(channels.values())
+    need = estimate_bytes(grid, total, bytes_per_value)
+    if need > budget_gb * 1e9:
+        parts = ", ".join(f"{k} {v}" for k, v in channels.items())
+        raise MemoryBudgetError(
+            f"the grid {grid.dims} ({grid.num_voxels:,} voxels at {grid.voxel_size} m) with "
+            f"{total} channels ({parts}) of {bytes_per_value} bytes needs about "
+            f"{need / 1e9:.2f} GB, more than grid.memory_budget_gb={budget_gb:g}. Options: "
+            "coarser voxels (grid.voxel_size; doubling it needs 8x less), a crop of the scene "
+            "(grid.origin and grid.dims), fewer channels, a 16-bit storage dtype "
+            "(backend.dtype=float16), or a larger budget"
+        )
+    return need
 
 
 class VolumeBackend(ABC):
