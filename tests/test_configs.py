@@ -10,9 +10,17 @@ from uniffield import plugins
 from uniffield.registry import KINDS
 from uniffield.types import VoxelGrid
 
-from .conftest import SEVENSCENES
-
 GROUPS = [*KINDS, "experiment", "trainer", "debug"]
+
+
+def _export(layout: str, tmp_path) -> str:
+    """A tiny synthetic scene written in ``layout``, for readers that need a folder."""
+    from uniffield.data.export import LAYOUTS, export_scene
+    from uniffield.data.synthetic import SyntheticScene
+
+    assert layout in LAYOUTS, f"dataset option {layout!r} has no exporter to test it with"
+    scene = SyntheticScene("test", 0, num_frames=2, width=64, height=48, root=tmp_path / "syn")
+    return str(export_scene(scene, tmp_path / layout, layout))
 
 
 def _options(compose, group: str) -> list[str]:
@@ -30,10 +38,8 @@ def test_every_component_option_instantiates(compose, kind: str, tmp_path) -> No
     regs = plugins.registries()
     for option in _options(compose, kind):
         overrides = [f"{kind}={option}"]
-        if kind == "dataset" and option == "sevenscenes":
-            if not SEVENSCENES.exists():
-                pytest.skip(f"no 7-Scenes data at {SEVENSCENES}")
-            overrides.append(f"dataset.root={SEVENSCENES}")
+        if kind == "dataset" and option != "synthetic":
+            overrides.append(f"dataset.root={_export(option, tmp_path)}")
         if kind == "dataset" and option == "synthetic":
             overrides += ["dataset.num_frames=2", "dataset.width=64", "dataset.height=48"]
         cfg = (

@@ -145,9 +145,11 @@ def no_leftovers(parent: Path) -> None:
 
 
 def test_layouts_and_unknown_layout(tmp_path: Path) -> None:
-    assert sorted(LAYOUTS) == ["scannet", "sevenscenes", "tum"]
-    with pytest.raises(InputError, match="available: scannet, sevenscenes, tum"):
-        export_scene(TinyScene(), tmp_path / "x", "replica")
+    assert sorted(LAYOUTS) == ["folder", "redwood", "replica", "scannet", "sevenscenes", "tum"]
+    with pytest.raises(
+        InputError, match="available: folder, redwood, replica, scannet, sevenscenes, tum"
+    ):
+        export_scene(TinyScene(), tmp_path / "x", "matterport")
     with pytest.raises(InputError, match="unknown option"):
         export_scene(TinyScene(), tmp_path / "x", "tum", invalid_pose_frames=[1])
     with pytest.raises(InputError, match="stride"):

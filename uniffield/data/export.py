@@ -1,6 +1,6 @@
 """Export any :class:`~uniffield.data.base.Scene` to the on-disk layouts of real data sets.
 
-Three layouts are written, each as its real-data reader expects it:
+Six layouts are written, each as its real-data reader expects it:
 
 - ``scannet``: the folder ScanNet's ``SensReader`` produces (``color/N.jpg``, ``depth/N.png``,
   ``pose/N.txt``, ``intrinsic/*.txt``) plus the ground-truth mesh ``<name>_vh_clean_2.ply``.
@@ -8,6 +8,12 @@ Three layouts are written, each as its real-data reader expects it:
   ``groundtruth.txt``) plus ``intrinsics.txt``.
 - ``sevenscenes``: a Microsoft 7-Scenes sequence (``frame-NNNNNN.{color.png,depth.png,pose.txt}``,
   ``camera-intrinsics.txt``).
+- ``redwood``: Open3D's reconstruction-system layout (``image/``, ``depth/``, ``trajectory.log``,
+  ``camera_intrinsic.json``).
+- ``replica``: a NICE-SLAM Replica scene (``results/frameNNNNNN.jpg``, ``results/depthNNNNNN.png``,
+  ``traj.txt``, ``cam_params.json``).
+- ``folder``: UniFField's generic folder layout (``rgb/``, ``depth/``, ``poses.txt``,
+  ``intrinsics.txt``, ``config.yaml``; see ``docs/data.md``).
 
 Frames keep the scene's frame index in their names (``stride`` skips frames but does not
 renumber), so exports of scenes with exactly known poses test the readers. Every export is written
@@ -23,6 +29,7 @@ Example::
 from __future__ import annotations
 
 import inspect
+import json
 import math
 import os
 import re
@@ -47,6 +54,9 @@ __all__ = [
     "TUM_START_TIME",
     "ExportExistsError",
     "depth_to_uint16",
+    "export_folder",
+    "export_redwood",
+    "export_replica",
     "export_scannet",
     "export_scene",
     "export_sevenscenes",
@@ -723,8 +733,290 @@ def export_sevenscenes(
     return Path(root)
 
 
+def _image_ext(color_format: str, allowed: tuple[str, ...] = ("png", "jpg")) -> str:
+    """Normalise a colour format name (``"jpeg"`` is ``"jpg"``) and check it is allowed."""
+    ext = str(color_format).lower().lstrip(".")
+    ext = "jpg" if ext == "jpeg" else ext
+    if ext not in allowed:
+        raise InputError(f"color_format must be one of {list(allowed)}, got {color_format!r}")
+    return ext
+
+
+def _choice(key: str, value: str, allowed: tuple[str, ...]) -> str:
+    v = str(value).strip().lower()
+    if v not in allowed:
+        raise InputError(f"{key} must be one of {list(allowed)}, got {value!r}")
+    return v
+
+
+def export_redwood(
+    scene: Scene,
+    root: str | Path,
+    *,
+    stride: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    color_format: str = "png",
+) -> Path:
+    """Write ``scene`` in the layout of Open3D's reconstruction system (Redwood data sets).
+
+    Layout (``NNNNNN`` is the scene's frame index, zero-padded to 6 digits)::
+
+        root/
+          image/NNNNNN.png        colour, lossless PNG (``color_format="jpg"``: .jpg, quality 95)
+          depth/NNNNNN.png        uint16 millimetres, 0 = no measurement
+          trajectory.log          Redwood/Open3D .log: per frame a line "k k k+1" (k counts the
+                                  exported frames from 0) and 4 rows of the 4x4 camera-to-world
+          camera_intrinsic.json   Open3D PinholeCameraIntrinsic JSON of the depth camera:
+                                  {"width", "height", "intrinsic_matrix": 9 values column-major}
+
+    The ``.log`` file is what ``open3d.io.write_pinhole_camera_trajectory`` writes (it stores
+    ``extrinsic^-1``, the camera-to-world pose, OpenCV camera axes). Colour is registered to depth;
+    if its resolution differs, its intrinsics are the depth intrinsics scaled to its size.
+
+    Args:
+        scene: the scene to export.
+        root: target folder.
+        stride: export every ``stride``-th frame.
+        overwrite: replace an existing non-empty ``root``.
+        progress: show a ``rich`` progress bar.
+        color_format: ``"png"`` (lossless) or ``"jpg"`` (as the Redwood data sets ship).
+
+    Returns:
+        The target folder.
+
+    Raises:
+        InputError: bad arguments or frames the layout cannot represent.
+        ExportExistsError: ``root`` is not empty and ``overwrite`` is false.
+    """
+    idx = _indices(scene, stride)
+    ext = _image_ext(color_format)
+    name = _safe_name(scene.name)
+    depth_out = _DepthCounter("redwood", _MM_PER_M, _UINT16_MAX)
+    log: list[str] = []
+    with _atomic_dir(root, overwrite) as tmp:
+        (tmp / "image").mkdir()
+        (tmp / "depth").mkdir()
+        calib: _Calibration | None = None
+        with _progress(progress, f"redwood: {name}", len(idx)) as advance:
+            for k, i in enumerate(idx):
+                frame = scene.get_frame(i)
+                if calib is None:
+                    calib = _Calibration("redwood", frame)
+                    calib.require_registered()
+                calib.check(frame, i)
+                _save_rgb(tmp / "image" / f"{i:06d}.{ext}", frame.rgb)
+                _save_uint16(tmp / "depth" / f"{i:06d}.png", depth_out.convert(frame.depth))
+                log.append(f"{k} {k} {k + 1}\n")
+                log.extend(" ".join(_fmt(v) for v in row) + "\n" for row in frame.camera.pose)
+                advance()
+        assert calib is not None
+        (tmp / "trajectory.log").write_text("".join(log))
+        d = calib.depth
+        intrinsic = {
+            "width": d.width,
+            "height": d.height,
+            "intrinsic_matrix": [float(v) for v in d.intrinsics.flatten(order="F")],
+        }
+        (tmp / "camera_intrinsic.json").write_text(json.dumps(intrinsic, indent=4) + "\n")
+    depth_out.warn()
+    return Path(root)
+
+
+def export_replica(
+    scene: Scene,
+    root: str | Path,
+    *,
+    stride: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    color_format: str = "jpg",
+) -> Path:
+    """Write ``scene`` as a NICE-SLAM Replica scene folder.
+
+    Layout (``NNNNNN`` is the scene's frame index, zero-padded to 6 digits)::
+
+        root/
+          results/frameNNNNNN.jpg   colour, JPEG quality 95 (``color_format="png"``: .png)
+          results/depthNNNNNN.png   uint16, 6553.5 units per metre (max 10 m), 0 = no measurement
+          traj.txt                  one line per exported frame, in order: the 4x4
+                                    camera-to-world, 16 numbers row-major
+          cam_params.json           {"camera": {"w", "h", "fx", "fy", "cx", "cy", "scale"}}: the
+                                    depth camera of the scene (not NICE-SLAM's fixed 1200x680 one)
+
+    Colour is registered to depth (one calibration for both, as in Replica).
+
+    Args:
+        scene: the scene to export.
+        root: target folder.
+        stride: export every ``stride``-th frame.
+        overwrite: replace an existing non-empty ``root``.
+        progress: show a ``rich`` progress bar.
+        color_format: ``"jpg"`` (as NICE-SLAM's renders, lossy) or ``"png"`` (lossless).
+
+    Returns:
+        The target folder.
+
+    Raises:
+        InputError: bad arguments or frames the layout cannot represent.
+        ExportExistsError: ``root`` is not empty and ``overwrite`` is false.
+    """
+    from uniffield.data.replica import REPLICA_DEPTH_SCALE
+
+    idx = _indices(scene, stride)
+    ext = _image_ext(color_format)
+    name = _safe_name(scene.name)
+    depth_out = _DepthCounter("replica", REPLICA_DEPTH_SCALE, _UINT16_MAX)
+    traj: list[str] = []
+    with _atomic_dir(root, overwrite) as tmp:
+        res = tmp / "results"
+        res.mkdir()
+        calib: _Calibration | None = None
+        with _progress(progress, f"replica: {name}", len(idx)) as advance:
+            for i in idx:
+                frame = scene.get_frame(i)
+                if calib is None:
+                    calib = _Calibration("replica", frame)
+                    calib.require_registered()
+                calib.check(frame, i)
+                _save_rgb(res / f"frame{i:06d}.{ext}", frame.rgb)
+                _save_uint16(res / f"depth{i:06d}.png", depth_out.convert(frame.depth))
+                traj.append(" ".join(_fmt(v) for v in frame.camera.pose.reshape(-1)) + "\n")
+                advance()
+        assert calib is not None
+        (tmp / "traj.txt").write_text("".join(traj))
+        d = calib.depth
+        cam = {"w": d.width, "h": d.height, "fx": d.fx, "fy": d.fy, "cx": d.cx, "cy": d.cy}
+        cam["scale"] = REPLICA_DEPTH_SCALE
+        (tmp / "cam_params.json").write_text(json.dumps({"camera": cam}, indent=4) + "\n")
+    depth_out.warn()
+    return Path(root)
+
+
+def export_folder(
+    scene: Scene,
+    root: str | Path,
+    *,
+    stride: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    color_format: str = "png",
+    depth_format: str = "png",
+    depth_scale: float = 1000.0,
+    pose_format: str = "quaternion",
+    pose_convention: str = "opencv",
+    pose_type: str = "camera_to_world",
+) -> Path:
+    """Write ``scene`` in UniFField's documented generic folder layout (``docs/data.md``).
+
+    Layout (``NNNNNN`` is the scene's frame index, zero-padded to 6 digits)::
+
+        root/
+          rgb/NNNNNN.png     colour, lossless PNG (``color_format="jpg"``: .jpg, quality 95)
+          depth/NNNNNN.png   uint16, ``depth_scale`` units per metre, 0 = no measurement
+                             (``depth_format="npy"``: depth/NNNNNN.npy, float32 metres, 0 = none)
+          poses.txt          "# ..." header, then per frame "NNNNNN tx ty tz qx qy qz qw"
+                             (``pose_format="matrix"``: "NNNNNN" and 16 numbers row-major)
+          intrinsics.txt     "# ..." header, then "fx fy cx cy width height" of the depth images
+          config.yaml        depth_scale, pose_convention, pose_type
+
+    Args:
+        scene: the scene to export.
+        root: target folder.
+        stride: export every ``stride``-th frame.
+        overwrite: replace an existing non-empty ``root``.
+        progress: show a ``rich`` progress bar.
+        color_format: ``"png"`` or ``"jpg"``.
+        depth_format: ``"png"`` (uint16) or ``"npy"`` (float32 metres).
+        depth_scale: raw units per metre of the uint16 PNGs (1000: millimetres).
+        pose_format: ``"quaternion"`` (translation + Hamilton ``qx qy qz qw``) or ``"matrix"``.
+        pose_convention: camera axes of the written poses: ``"opencv"`` (x right, y down,
+            z forward) or ``"opengl"`` (x right, y up, z backward; ARKit, Blender).
+        pose_type: ``"camera_to_world"`` or ``"world_to_camera"``.
+
+    Returns:
+        The target folder.
+
+    Raises:
+        InputError: bad arguments or frames the layout cannot represent.
+        ExportExistsError: ``root`` is not empty and ``overwrite`` is false.
+    """
+    idx = _indices(scene, stride)
+    cext = _image_ext(color_format)
+    dext = _choice("depth_format", depth_format, ("png", "npy"))
+    pfmt = _choice("pose_format", pose_format, ("quaternion", "matrix"))
+    conv = _choice("pose_convention", pose_convention, ("opencv", "opengl"))
+    ptype = _choice("pose_type", pose_type, ("camera_to_world", "world_to_camera"))
+    if not (math.isfinite(float(depth_scale)) and float(depth_scale) > 0):
+        raise InputError(f"depth_scale must be a positive number, got {depth_scale!r}")
+    name = _safe_name(scene.name)
+    depth_out = _DepthCounter("folder", float(depth_scale), _UINT16_MAX)
+    poses = [f"# {name} (exported by uniffield): {ptype}, {conv} camera axes, metres\n"]
+    poses.append(
+        "# name tx ty tz qx qy qz qw\n" if pfmt == "quaternion" else "# name m00 m01 ... m33\n"
+    )
+    with _atomic_dir(root, overwrite) as tmp:
+        (tmp / "rgb").mkdir()
+        (tmp / "depth").mkdir()
+        calib: _Calibration | None = None
+        with _progress(progress, f"folder: {name}", len(idx)) as advance:
+            for i in idx:
+                frame = scene.get_frame(i)
+                if calib is None:
+                    calib = _Calibration("folder", frame)
+                    calib.require_registered()
+                calib.check(frame, i)
+                stem = f"{i:06d}"
+                _save_rgb(tmp / "rgb" / f"{stem}.{cext}", frame.rgb)
+                if dext == "npy":
+                    d = np.where(frame.valid_depth, frame.depth, 0).astype(np.float32)
+                    np.save(tmp / "depth" / f"{stem}.npy", d)
+                else:
+                    _save_uint16(tmp / "depth" / f"{stem}.png", depth_out.convert(frame.depth))
+                pose = _folder_pose(frame.camera.pose, conv, ptype)
+                poses.append(f"{stem} {_folder_pose_values(pose, pfmt)}\n")
+                advance()
+        assert calib is not None
+        (tmp / "poses.txt").write_text("".join(poses))
+        d = calib.depth
+        (tmp / "intrinsics.txt").write_text(
+            "# fx fy cx cy width height of depth/ (pixels); rgb/ is registered to depth\n"
+            f"{_fmt(d.fx)} {_fmt(d.fy)} {_fmt(d.cx)} {_fmt(d.cy)} {d.width} {d.height}\n"
+        )
+        (tmp / "config.yaml").write_text(
+            f"depth_scale: {_fmt(depth_scale)}  # raw depth PNG units per metre\n"
+            f"pose_convention: {conv}  # camera axes of poses.txt: opencv or opengl\n"
+            f"pose_type: {ptype}  # camera_to_world or world_to_camera\n"
+        )
+    depth_out.warn()
+    return Path(root)
+
+
+def _folder_pose(pose: np.ndarray, convention: str, pose_type: str) -> np.ndarray:
+    """A camera-to-world OpenCV pose in the folder layout's ``convention`` and ``pose_type``."""
+    p = np.asarray(pose, dtype=np.float64)
+    if convention == "opengl":
+        p = p @ np.diag([1.0, -1.0, -1.0, 1.0])  # flip the camera's y and z axes
+    if pose_type == "world_to_camera":
+        inv = np.eye(4)
+        inv[:3, :3] = p[:3, :3].T
+        inv[:3, 3] = -p[:3, :3].T @ p[:3, 3]
+        p = inv
+    return p
+
+
+def _folder_pose_values(pose: np.ndarray, pose_format: str) -> str:
+    if pose_format == "matrix":
+        return " ".join(_fmt(v) for v in pose.reshape(-1))
+    quat = rotation_to_quaternion(pose[:3, :3])
+    return " ".join(_fmt(v) for v in (*pose[:3, 3], *quat))
+
+
 #: Layout name -> export function.
 LAYOUTS: dict[str, Callable[..., Path]] = {
+    "folder": export_folder,
+    "redwood": export_redwood,
+    "replica": export_replica,
     "scannet": export_scannet,
     "sevenscenes": export_sevenscenes,
     "tum": export_tum,
@@ -746,12 +1038,14 @@ def export_scene(
     Args:
         scene: any :class:`~uniffield.data.base.Scene`.
         root: target folder; written atomically (temporary sibling, then :func:`os.replace`).
-        layout: ``"scannet"``, ``"sevenscenes"`` (alias ``"7scenes"``) or ``"tum"``.
+        layout: ``"scannet"``, ``"sevenscenes"`` (alias ``"7scenes"``), ``"tum"``,
+            ``"redwood"``, ``"replica"`` or ``"folder"``.
         stride: export every ``stride``-th frame; names keep the scene's frame index.
         overwrite: replace an existing non-empty ``root``.
         progress: show a ``rich`` progress bar.
         **options: layout-specific keywords (see :func:`export_scannet`, :func:`export_tum`,
-            :func:`export_sevenscenes`).
+            :func:`export_sevenscenes`, :func:`export_redwood`, :func:`export_replica`,
+            :func:`export_folder`).
 
     Returns:
         The target folder.

@@ -1,0 +1,190 @@
+"""The Redwood / Open3D reconstruction-system reader: round trips of synthetic exports, errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uniffield.data.export import export_redwood, export_scene
+from uniffield.data.redwood import PRIMESENSE_DEFAULT, Redwood, read_log
+from uniffield.data.synthetic import SyntheticScene
+from uniffield.errors import InputError
+
+from .test_cli import run
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> SyntheticScene:
+    return SyntheticScene(
+        "test", 0, num_frames=8, width=160, height=120, root=tmp_path_factory.mktemp("syn")
+    )
+
+
+@pytest.fixture(scope="module")
+def export(scene: SyntheticScene, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return export_redwood(scene, tmp_path_factory.mktemp("rw") / "scan")
+
+
+def copy_of(export: Path, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(export, tmp_path / "scan"))
+
+
+def assert_same_frames(reader: Redwood, scene: SyntheticScene, indices: list[int]) -> None:
+    assert len(reader) == len(indices)
+    for n, i in enumerate(indices):
+        got, ref = reader.get_frame(n), scene.get_frame(i)
+        assert got.frame_id == f"{i:06d}"
+        np.testing.assert_allclose(got.camera.pose, ref.camera.pose, rtol=0, atol=1e-5)
+        np.testing.assert_array_equal(got.camera.intrinsics, ref.camera.intrinsics)
+        np.testing.assert_array_equal(got.valid_depth, ref.valid_depth)
+        ok = ref.valid_depth
+        assert np.abs(got.depth[ok] - ref.depth[ok]).max() <= 0.5e-3 + 1e-6  # millimetres
+        np.testing.assert_array_equal(got.rgb, ref.rgb)
+
+
+def test_roundtrip(scene: SyntheticScene, export: Path) -> None:
+    assert sorted(p.name for p in export.iterdir()) == [
+        "camera_intrinsic.json",
+        "depth",
+        "image",
+        "trajectory.log",
+    ]
+    reader = Redwood(export)
+    assert reader.name == "redwood-scan"
+    assert_same_frames(reader, scene, list(range(8)))
+    assert_same_frames(Redwood(str(export), stride=3, max_frames=2), scene, [0, 3])
+
+
+def test_files_written_by_open3d_are_read(scene: SyntheticScene, tmp_path: Path) -> None:
+    """Open3D's own .log writer (it stores extrinsic^-1) and intrinsic JSON give the same poses."""
+    import open3d as o3d
+
+    root = export_redwood(scene, tmp_path / "scan", color_format="jpg")
+    for f in ("trajectory.log", "camera_intrinsic.json"):
+        (root / f).unlink()
+    cam = scene.get_frame(0).camera
+    intr = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.intrinsics)
+    traj = o3d.camera.PinholeCameraTrajectory()
+    params = []
+    for i in range(len(scene)):
+        p = o3d.camera.PinholeCameraParameters()
+        p.intrinsic = intr
+        p.extrinsic = scene.get_frame(i).camera.world_to_camera
+        params.append(p)
+    traj.parameters = params
+    assert o3d.io.write_pinhole_camera_trajectory(str(root / "scan.log"), traj)
+    assert o3d.io.write_pinhole_camera_intrinsic(str(tmp_path / "cam.json"), intr)
+    reader = Redwood(root, intrinsics=tmp_path / "cam.json")
+    np.testing.assert_array_equal(reader.intrinsics, cam.intrinsics)
+    for i in range(len(scene)):
+        got = reader.get_frame(i)
+        np.testing.assert_allclose(got.camera.pose, scene.get_frame(i).camera.pose, atol=1e-5)
+        assert got.rgb.shape == (120, 160, 3)  # jpg colour
+    back = o3d.io.read_pinhole_camera_trajectory(str(root / "scan.log"))
+    assert len(back.parameters) == len(read_log(root / "scan.log"))
+
+
+def test_count_mismatch_names_all_three_counts(export: Path, tmp_path: Path) -> None:
+    root = copy_of(export, tmp_path)
+    (root / "depth" / "000003.png").unlink()
+    with pytest.raises(InputError, match="8 colour images, 7 depth images and 8 poses"):
+        Redwood(root)
+
+
+def test_malformed_log_names_file_and_line(export: Path, tmp_path: Path) -> None:
+    root = copy_of(export, tmp_path)
+    log = root / "trajectory.log"
+    lines = log.read_text().splitlines()
+    lines[7] = "0.5 0.5 0.5"  # second block, second matrix row
+    log.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match=r"trajectory\.log:8: expected a matrix row of 4"):
+        Redwood(root)
+    log.write_text("\n".join(lines[:-1]) + "\n")
+    with pytest.raises(InputError, match="not a multiple of 5"):
+        Redwood(root)
+    lines[5] = "1 1"
+    log.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match=r"trajectory\.log:6: expected a block's metadata"):
+        Redwood(root)
+
+
+def test_default_intrinsics_and_size_check(export: Path, tmp_path: Path) -> None:
+    root = copy_of(export, tmp_path)
+    (root / "camera_intrinsic.json").unlink()
+    with (
+        pytest.warns(UserWarning, match="PrimeSense default"),
+        pytest.raises(InputError, match=r"160x120 but the calibration is 640x480"),
+    ):
+        Redwood(root)
+    np.testing.assert_array_equal(PRIMESENSE_DEFAULT[0], [525.0, 0.0, 319.5])
+
+
+def test_row_major_intrinsic_json_is_recognised(scene: SyntheticScene, export: Path) -> None:
+    k = scene.get_frame(0).camera.intrinsics
+    path = export.parent / "row_major.json"
+    path.write_text(
+        json.dumps({"width": 160, "height": 120, "intrinsic_matrix": k.ravel().tolist()})
+    )
+    with pytest.warns(UserWarning, match="row-major"):
+        reader = Redwood(export, intrinsics=path)
+    np.testing.assert_array_equal(reader.intrinsics, k)
+
+
+def test_numeric_sort_folder_aliases_and_trajectory_choice(export: Path, tmp_path: Path) -> None:
+    root = copy_of(export, tmp_path)
+    (root / "image").rename(root / "color")
+    for sub in ("color", "depth"):
+        for p in (root / sub).iterdir():
+            p.rename(p.with_name(f"f{int(p.stem)}{p.suffix}"))  # f0 ... f7
+    # 2 extra frames f10 and f11: a text sort would put them between f1 and f2
+    for sub in ("color", "depth"):
+        for a, b in (("f0", "f10"), ("f1", "f11")):
+            shutil.copy(root / sub / f"{a}.png", root / sub / f"{b}.png")
+    log = (root / "trajectory.log").read_text().splitlines()
+    (root / "trajectory.log").write_text("\n".join(log + log[:10]) + "\n")
+    (root / "other.log").write_text("")
+    with pytest.raises(InputError, match="exactly one .log"):
+        Redwood(root)
+    reader = Redwood(root, trajectory="trajectory.log")
+    assert [r.frame_id for r in reader.records] == [f"f{i}" for i in (*range(8), 10, 11)]
+
+
+def test_root_and_scene_errors(export: Path, tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="needs a folder"):
+        Redwood(None)
+    with pytest.raises(InputError, match="is not a folder"):
+        Redwood(tmp_path / "missing")
+    with pytest.raises(InputError, match="dataset.scene does not apply"):
+        Redwood(export, scene=1)
+    with pytest.raises(InputError, match="no colour folder"):
+        Redwood(tmp_path)
+
+
+@pytest.mark.slow
+def test_fuse_redwood_export_end_to_end(tmp_path: Path) -> None:
+    from uniffield.geometry.mesh import write_ply
+
+    scene = SyntheticScene("test", 0, num_frames=30, width=320, height=240, root=tmp_path / "s")
+    root = export_scene(scene, tmp_path / "scan", "redwood")
+    gt = write_ply(scene.gt_mesh(), tmp_path / "gt.ply")
+    out = tmp_path / "run"
+    r = run(
+        [
+            "fuse",
+            "dataset=redwood",
+            f"dataset.root={root}",
+            f"dataset.gt_mesh={gt}",
+            "grid.voxel_size=0.04",
+            "progress=false",
+            f"out={out}",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["fuse/frames"] == 30 and m["fuse/skipped_frames"] == 0
+    assert m["mesh/reference"] == "gt"
+    assert m["mesh/fscore"] >= 0.9, m

@@ -1,0 +1,190 @@
+"""The NICE-SLAM Replica reader: round trips of synthetic exports, calibration sources, errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uniffield.data.export import export_replica, export_scene
+from uniffield.data.replica import REPLICA_DEPTH_SCALE, Replica
+from uniffield.data.synthetic import SyntheticScene
+from uniffield.errors import InputError
+from uniffield.types import RGBDFrame
+
+from .test_cli import run
+
+#: Depth quantisation of the layout: half a raw unit, metres.
+HALF_UNIT = 0.5 / REPLICA_DEPTH_SCALE + 1e-6
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> SyntheticScene:
+    return SyntheticScene(
+        "test", 0, num_frames=8, width=160, height=120, root=tmp_path_factory.mktemp("syn")
+    )
+
+
+@pytest.fixture(scope="module")
+def export(scene: SyntheticScene, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return export_replica(scene, tmp_path_factory.mktemp("replica") / "room0")
+
+
+def copy_of(export: Path, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(export, tmp_path / "room0"))
+
+
+def check_frames(reader: Replica, scene: SyntheticScene, indices: list[int], jpg: bool) -> None:
+    assert len(reader) == len(indices)
+    for n, i in enumerate(indices):
+        got, ref = reader.get_frame(n), scene.get_frame(i)
+        assert got.frame_id == f"frame{i:06d}"
+        np.testing.assert_allclose(got.camera.pose, ref.camera.pose, rtol=0, atol=1e-5)
+        np.testing.assert_array_equal(got.camera.intrinsics, ref.camera.intrinsics)
+        np.testing.assert_array_equal(got.valid_depth, ref.valid_depth)
+        ok = ref.valid_depth
+        assert np.abs(got.depth[ok] - ref.depth[ok]).max() <= HALF_UNIT
+        diff = np.abs(got.rgb.astype(int) - ref.rgb.astype(int))
+        if jpg:  # JPEG quality 95: small on average, larger only at edges
+            assert diff.mean() < 3.0, diff.mean()
+        else:
+            assert diff.max() == 0
+
+
+def test_roundtrip_jpg_and_png(scene: SyntheticScene, export: Path, tmp_path: Path) -> None:
+    assert sorted(p.name for p in export.iterdir()) == ["cam_params.json", "results", "traj.txt"]
+    assert (export / "results" / "frame000007.jpg").is_file()
+    assert (export / "results" / "depth000007.png").is_file()
+    reader = Replica(export)
+    assert reader.name == "replica-room0" and reader.depth_scale == REPLICA_DEPTH_SCALE
+    check_frames(reader, scene, list(range(8)), jpg=True)
+    png = export_replica(scene, tmp_path / "office1", color_format="png", stride=2)
+    check_frames(Replica(png), scene, [0, 2, 4, 6], jpg=False)
+    check_frames(Replica(png, max_frames=2, stride=2), scene, [0, 4], jpg=False)
+
+
+def test_replica_folder_with_scenes(scene: SyntheticScene, export: Path, tmp_path: Path) -> None:
+    replica = tmp_path / "Replica"
+    replica.mkdir()
+    shutil.copytree(export, replica / "room0")
+    shutil.copytree(export, replica / "office0")
+    (replica / "cam_params.json").write_text((export / "cam_params.json").read_text())
+    (replica / "office0" / "cam_params.json").unlink()  # read from the Replica folder instead
+    assert Replica(replica, scene="room0").name == "replica-room0"
+    reader = Replica(replica, scene=0)  # sorted: office0, room0
+    assert reader.name == "replica-office0"
+    np.testing.assert_array_equal(reader.intrinsics, scene.get_frame(0).camera.intrinsics)
+    with pytest.raises(InputError, match=r"holds the scenes \['office0', 'room0'\]"):
+        Replica(replica)
+    with pytest.raises(InputError, match="no scene 'kitchen'"):
+        Replica(replica, scene="kitchen")
+    with pytest.raises(InputError, match="out of range"):
+        Replica(replica, scene=2)
+    with pytest.raises(InputError, match="dataset.scene does not apply"):
+        Replica(replica / "room0", scene="office0")
+
+
+def test_calibration_sources(scene: SyntheticScene, export: Path, tmp_path: Path) -> None:
+    root = copy_of(export, tmp_path)
+    (root / "cam_params.json").unlink()
+    # NICE-SLAM's fixed camera is 1200x680: the 160x120 export needs its own calibration
+    with pytest.raises(InputError, match=r"160x120 but the calibration is 1200x680 \(NICE-SLAM"):
+        Replica(root)
+    k = scene.get_frame(0).camera.intrinsics
+    keys = {"fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2], "cy": k[1, 2], "width": 160, "height": 120}
+    np.testing.assert_array_equal(Replica(root, **keys).intrinsics, k)
+    # explicit keys win over cam_params.json
+    cam = json.loads((export / "cam_params.json").read_text())
+    assert cam["camera"]["scale"] == REPLICA_DEPTH_SCALE and cam["camera"]["w"] == 160
+    (root / "cam_params.json").write_text(json.dumps(cam))
+    reader = Replica(root, fx=100.0, depth_scale=1000.0)
+    assert reader.intrinsics[0, 0] == 100.0 and reader.intrinsics[1, 1] == k[1, 1]
+    assert reader.depth_scale == 1000.0
+    cam["camera"]["fx"] = "six hundred"
+    (root / "cam_params.json").write_text(json.dumps(cam))
+    with pytest.raises(InputError, match="camera.fx is not a number"):
+        Replica(root)
+
+
+def test_traj_line_with_wrong_values(export: Path, tmp_path: Path) -> None:
+    root = copy_of(export, tmp_path)
+    lines = (root / "traj.txt").read_text().splitlines()
+    lines[2] = " ".join(lines[2].split()[:12])
+    (root / "traj.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match=r"traj\.txt:3: expected 16 numbers.*got 12"):
+        Replica(root)
+    lines[2] = lines[3].replace(lines[3].split()[0], "nan?", 1)
+    (root / "traj.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match=r"traj\.txt:3: not a number"):
+        Replica(root)
+
+
+def test_count_mismatches(export: Path, tmp_path: Path) -> None:
+    root = copy_of(export, tmp_path)
+    lines = (root / "traj.txt").read_text().splitlines()
+    (root / "traj.txt").write_text("\n".join(lines[:-1]) + "\n")
+    with pytest.raises(InputError, match="8 colour images, 8 depth images and 7 poses"):
+        Replica(root)
+    (root / "traj.txt").write_text("\n".join(lines) + "\n")
+    (root / "results" / "depth000004.png").rename(root / "results" / "depth000009.png")
+    with pytest.raises(InputError, match=r"frame numbers differ \(e.g. \[4, 9\]\)"):
+        Replica(root)
+    (root / "results" / "frame000001.jpg").unlink()
+    with pytest.raises(InputError, match="7 colour images, 8 depth images and 8 poses"):
+        Replica(root)
+
+
+def test_depth_range_is_ten_metres(tmp_path: Path) -> None:
+    class Far(SyntheticScene):
+        def get_frame(self, index: int) -> RGBDFrame:
+            f = super().get_frame(index)
+            f.depth[0, :4] = 10.5  # beyond 65535 / 6553.5 = 10 m
+            f.depth[1, :4] = 0.0
+            return f
+
+    far = Far("test", 0, num_frames=2, width=160, height=120, root=tmp_path / "s")
+    with pytest.warns(UserWarning, match="8 depth values in 2 frame.*max 10 m"):
+        root = export_scene(far, tmp_path / "far", "replica")
+    got = Replica(root).get_frame(0)
+    assert (got.depth[:2, :4] == 0).all() and got.valid_depth[2:].any()
+
+
+def test_root_errors(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="needs a scene folder"):
+        Replica(None)
+    with pytest.raises(InputError, match="is not a folder"):
+        Replica(tmp_path / "missing")
+    with pytest.raises(InputError, match="neither a Replica scene folder"):
+        Replica(tmp_path)
+
+
+@pytest.mark.slow
+def test_fuse_replica_export_end_to_end(tmp_path: Path) -> None:
+    from uniffield.geometry.mesh import write_ply
+
+    scene = SyntheticScene("test", 0, num_frames=30, width=320, height=240, root=tmp_path / "s")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the synthetic depth fits Replica's 10 m
+        root = export_scene(scene, tmp_path / "room0", "replica")
+    gt = write_ply(scene.gt_mesh(), tmp_path / "gt.ply")
+    out = tmp_path / "run"
+    r = run(
+        [
+            "fuse",
+            "dataset=replica",
+            f"dataset.root={root}",
+            f"dataset.gt_mesh={gt}",
+            "grid.voxel_size=0.04",
+            "progress=false",
+            f"out={out}",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["fuse/frames"] == 30 and m["fuse/skipped_frames"] == 0
+    assert m["mesh/reference"] == "gt"
+    assert m["mesh/fscore"] >= 0.9, m

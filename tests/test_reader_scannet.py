@@ -1,0 +1,180 @@
+"""The ScanNet reader on exports of synthetic scenes (exact poses): round trips, lost poses."""
+
+from __future__ import annotations
+
+import inspect
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from uniffield import plugins
+from uniffield.data.export import SCANNET_COLOR_SIZE, export_scene
+from uniffield.data.scannet import ScanNet
+from uniffield.data.synthetic import SyntheticScene
+from uniffield.errors import InputError
+from uniffield.pipeline import FrameStream
+
+from .conftest import REPO
+from .test_cli import run
+
+N = 8
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> SyntheticScene:
+    root = tmp_path_factory.mktemp("synthetic")
+    return SyntheticScene("test", 0, num_frames=N, width=160, height=120, root=root)
+
+
+@pytest.fixture(scope="module")
+def export(scene: SyntheticScene, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return export_scene(scene, tmp_path_factory.mktemp("scannet") / "scene", "scannet")
+
+
+@pytest.fixture
+def copy(export: Path, tmp_path: Path) -> Path:
+    """A private copy of the export, to break."""
+    return Path(shutil.copytree(export, tmp_path / "scene0000_00"))
+
+
+def test_roundtrip(scene: SyntheticScene, export: Path) -> None:
+    reader = ScanNet(export)
+    assert len(reader) == N and reader.invalid_pose_frames == []
+    assert reader.name == "scannet-scene"
+    assert reader.gt_mesh_path == export / "synthetic-test-0000_vh_clean_2.ply"
+    for i in range(N):
+        got, ref = reader.get_frame(i), scene.get_frame(i)
+        assert got.frame_id == str(i)
+        np.testing.assert_allclose(got.camera.pose, ref.camera.pose, atol=1e-5)
+        np.testing.assert_array_equal(got.camera.intrinsics, ref.camera.intrinsics)
+        np.testing.assert_array_equal(got.color_camera.intrinsics, ref.color_camera.intrinsics)
+        ok = ref.valid_depth
+        assert np.abs(got.depth[ok] - ref.depth[ok]).max() <= 1e-3
+        assert (got.depth[~ok] == 0).all()
+        assert got.rgb.shape == ref.rgb.shape
+        assert np.abs(got.rgb.astype(int) - ref.rgb).mean() < 4.0  # JPEG quality 95
+    gt = reader.gt_mesh()
+    assert gt is not None and len(gt.faces) == len(scene.gt_mesh().faces)
+
+
+def test_invalid_poses_are_kept_listed_and_raise(scene: SyntheticScene, tmp_path: Path) -> None:
+    out = export_scene(scene, tmp_path / "s", "scannet", invalid_pose_frames=[2, 5])
+    with pytest.warns(UserWarning, match="2 of 8 frames have invalid poses and will be skipped"):
+        reader = ScanNet(out)
+    assert len(reader) == N
+    assert reader.invalid_pose_frames == ["2", "5"]
+    with pytest.raises(InputError, match=r"pose[/\\]2\.txt: pose is -inf/NaN \(ScanNet marks"):
+        reader.get_frame(2)
+    stream = FrameStream(reader, list(range(N)))
+    with pytest.warns(UserWarning, match="skipping frame"):
+        ids = [f.frame_id for f in stream]
+    assert ids == ["0", "1", "3", "4", "6", "7"]
+    assert sorted(stream.skipped) == [2, 5]
+
+
+def test_all_poses_invalid_is_an_error(scene: SyntheticScene, tmp_path: Path) -> None:
+    out = export_scene(scene, tmp_path / "s", "scannet", stride=4, invalid_pose_frames=[0, 4])
+    with pytest.raises(InputError, match="all 2 frames have invalid"):
+        ScanNet(out)
+
+
+def test_colour_at_another_resolution(scene: SyntheticScene, tmp_path: Path) -> None:
+    out = export_scene(scene, tmp_path / "s", "scannet", stride=4, color_size=SCANNET_COLOR_SIZE)
+    reader = ScanNet(out)
+    assert len(reader) == 2
+    frame = reader.get_frame(1)
+    ref = scene.get_frame(4)
+    cw, ch = SCANNET_COLOR_SIZE
+    assert frame.rgb.shape == (ch, cw, 3) and frame.depth.shape == (120, 160)
+    expect = ref.camera.scaled(cw, ch).intrinsics
+    np.testing.assert_allclose(frame.color_camera.intrinsics, expect, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(frame.color_camera.pose, ref.camera.pose, atol=1e-5)
+    np.testing.assert_array_equal(frame.camera.intrinsics, ref.camera.intrinsics)
+
+
+def test_frames_sorted_numerically(scene: SyntheticScene, copy: Path) -> None:
+    for sub, ext in (("color", "jpg"), ("depth", "png"), ("pose", "txt")):
+        for i in reversed(range(N)):  # frame i becomes number 3 i: 0 3 6 9 12 15 18 21
+            (copy / sub / f"{i}.{ext}").rename(copy / sub / f"{3 * i}.{ext}")
+    reader = ScanNet(copy)
+    assert [r.frame_id for r in reader.records] == [str(3 * i) for i in range(N)]
+    for i in range(N):
+        np.testing.assert_allclose(
+            reader.get_frame(i).camera.pose, scene.get_frame(i).camera.pose, atol=1e-5
+        )
+    assert len(ScanNet(copy, stride=3, max_frames=2)) == 2
+
+
+def test_colour_depth_count_mismatch(copy: Path) -> None:
+    (copy / "depth" / "4.png").unlink()
+    with pytest.raises(InputError, match="8 colour images but 7 depth images"):
+        ScanNet(copy)
+
+
+def test_missing_intrinsics_named(copy: Path) -> None:
+    (copy / "intrinsic" / "intrinsic_color.txt").unlink()
+    with pytest.raises(InputError, match=r"intrinsic_color\.txt: intrinsics file not found"):
+        ScanNet(copy)
+
+
+def test_bad_root(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="dataset.root"):
+        ScanNet(None)  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="is not a folder"):
+        ScanNet(tmp_path / "nowhere")
+    with pytest.raises(InputError, match="neither a ScanNet scene export"):
+        ScanNet(tmp_path)
+
+
+def test_scans_folder_scene_and_split(export: Path, tmp_path: Path) -> None:
+    scans = tmp_path / "scans"
+    for name in ("scene0001_00", "scene0000_00"):
+        shutil.copytree(export, scans / name)
+    assert ScanNet(scans).root.name == "scene0000_00"
+    assert ScanNet(scans, scene=1).root.name == "scene0001_00"
+    assert ScanNet(scans, scene="scene0001_00").name == "scannet-scene0001_00"
+    (tmp_path / "scannetv2_val.txt").write_text("scene0001_00\nscene0707_00\n")
+    assert ScanNet(scans, split="val", scene=0).root.name == "scene0001_00"
+    with pytest.raises(InputError, match="out of range"):
+        ScanNet(scans, split="val", scene=1)
+    with pytest.raises(InputError, match="scannetv2_train.txt not found"):
+        ScanNet(scans, split="train")
+    with pytest.raises(InputError, match="no 'scene0999_00'"):
+        ScanNet(scans, scene="scene0999_00")
+    with pytest.raises(InputError, match="do not apply"):
+        ScanNet(scans / "scene0000_00", scene=1)
+
+
+def test_yaml_keys_are_the_constructor_keywords(export: Path) -> None:
+    cfg = OmegaConf.load(REPO / "uniffield" / "conf" / "dataset" / "scannet.yaml")
+    keys = set(cfg) - {"name"}
+    assert keys == set(inspect.signature(ScanNet).parameters)
+    cfg.root = str(export)
+    reader = plugins.registries().build("dataset", cfg)
+    assert isinstance(reader, ScanNet) and len(reader) == N
+
+
+@pytest.mark.slow
+def test_fuse_scannet_export_end_to_end(tmp_path: Path) -> None:
+    scene = SyntheticScene("test", 0, num_frames=30, width=320, height=240)
+    root = export_scene(scene, tmp_path / "scene", "scannet")
+    out = tmp_path / "run"
+    r = run(
+        [
+            "fuse",
+            "dataset=scannet",
+            f"dataset.root={root}",
+            "grid.voxel_size=0.04",
+            "progress=false",
+            f"out={out}",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["mesh/reference"] == "gt"
+    assert metrics["fuse/frames"] == 30
+    assert metrics["mesh/fscore"] >= 0.9, metrics

@@ -1,0 +1,426 @@
+"""Reader for UniFField's generic folder layout: the simplest layout to write from your own logs.
+
+Layout (documented for users in ``docs/data.md``)::
+
+    my_scan/
+      rgb/<name>.png|.jpg     colour, 8 bit
+      depth/<name>.png        uint16, depth_scale units per metre (default 1000: millimetres)
+        or depth/<name>.npy   float32 metres (0 or NaN = no measurement)
+      poses.txt               per frame "<name> tx ty tz qx qy qz qw" (or 12 / 16 numbers)
+      intrinsics.txt          "fx fy cx cy width height" of the depth images
+      config.yaml             optional: depth_scale, pose_convention, pose_type
+
+Frames are the lines of ``poses.txt``, in that order; their images are found by ``<name>``. The
+module also holds the small helpers that the Redwood and Replica readers share (root and
+``scene`` checks, natural sort, image-size check).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uniffield.data.export import quaternion_to_rotation
+from uniffield.data.files import FileScene, FrameRecord, select
+from uniffield.data.io import image_size, read_rgb
+from uniffield.errors import InputError
+from uniffield.types import Camera, RGBDFrame, validate_pose
+
+#: Defaults of the keys ``config.yaml`` (and the dataset config) may set.
+FOLDER_DEFAULTS: dict[str, Any] = {
+    "depth_scale": 1000.0,
+    "pose_convention": "opencv",
+    "pose_type": "camera_to_world",
+}
+POSE_CONVENTIONS = ("opencv", "opengl")
+POSE_TYPES = ("camera_to_world", "world_to_camera")
+#: OpenGL camera axes (x right, y up, z backward) to OpenCV's (x right, y down, z forward).
+OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+COLOR_EXTS = (".png", ".jpg", ".jpeg")
+DEPTH_EXTS = (".png", ".npy")
+_POSE_COUNTS = {7: "tx ty tz qx qy qz qw", 12: "3x4 row-major", 16: "4x4 row-major"}
+_NAME_EXTS = (*COLOR_EXTS, ".npy")
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers shared by the Redwood, Replica and folder readers
+# --------------------------------------------------------------------------------------------
+
+
+def require_root(root: str | Path | None, reader: str, what: str) -> Path:
+    """``root`` as a folder path, or an :class:`InputError` saying what the reader needs.
+
+    Args:
+        root: the ``dataset.root`` value.
+        reader: the reader's name for messages ("Redwood").
+        what: what the folder should hold, for messages.
+    """
+    if root is None or str(root).strip() == "":
+        raise InputError(f"dataset.root: the {reader} reader needs {what}; set dataset.root=PATH")
+    p = Path(root).expanduser()
+    if not p.is_dir():
+        raise InputError(f"dataset.root: {p} is not a folder (the {reader} reader needs {what})")
+    return p
+
+
+def refuse_scene(scene: Any, reader: str, root: Path) -> None:
+    """Layouts that hold one sequence accept only ``scene: null``."""
+    if scene is not None:
+        raise InputError(
+            f"dataset.scene={scene!r}: a {reader} folder ({root}) holds one sequence, so "
+            "dataset.scene does not apply; leave it null and point dataset.root at the sequence"
+        )
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key comparing runs of digits as numbers (``"img2" < "img10"``)."""
+    return tuple(
+        (0, int(part), "") if part.isdigit() else (1, 0, part)
+        for part in re.split(r"(\d+)", name)
+        if part
+    )
+
+
+def resolve_in_root(path: str | Path, root: Path) -> Path:
+    """A user-given path: absolute, relative to the working folder, or else relative to ``root``."""
+    p = Path(path).expanduser()
+    if p.is_absolute() or p.exists():
+        return p
+    return root / p
+
+
+def check_image_size(paths: Sequence[Path], expected: tuple[int, int], hint: str) -> None:
+    """The first readable image among ``paths`` must be ``expected`` ``(width, height)``.
+
+    Raises:
+        InputError: naming the file, both sizes and ``hint`` (where the calibration came from).
+    """
+    for p in paths[:20]:
+        try:
+            size = image_size(p) if p.suffix.lower() != ".npy" else _npy_size(p)
+        except InputError:
+            continue
+        if size != tuple(expected):
+            raise InputError(
+                f"{p}: depth image is {size[0]}x{size[1]} but the calibration is "
+                f"{expected[0]}x{expected[1]} ({hint})"
+            )
+        return
+
+
+def _npy_size(path: Path) -> tuple[int, int]:
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read depth array ({e})") from None
+    if arr.ndim != 2:
+        raise InputError(f"{path}: depth array must be HxW, got shape {arr.shape}")
+    return int(arr.shape[1]), int(arr.shape[0])
+
+
+def read_depth_npy(path: Path, scale: float) -> np.ndarray:
+    """Read a ``.npy`` depth map: float arrays are metres, integer arrays raw units / ``scale``.
+
+    Non-finite and non-positive values become 0 (no measurement).
+    """
+    if not path.is_file():
+        raise InputError(f"{path}: depth array not found")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read depth array ({e})") from None
+    if arr.ndim != 2:
+        raise InputError(f"{path}: depth array must be HxW, got shape {arr.shape}")
+    if np.issubdtype(arr.dtype, np.floating):
+        depth = arr.astype(np.float32)
+    elif np.issubdtype(arr.dtype, np.integer):
+        depth = arr.astype(np.float32) / np.float32(scale)
+    else:
+        raise InputError(f"{path}: depth array must hold numbers, got {arr.dtype}")
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing the folder layout
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PoseLine:
+    """One line of ``poses.txt``: the frame name, its camera-to-world OpenCV pose, the line."""
+
+    name: str
+    pose: np.ndarray
+    line: int
+
+
+def _frame_name(token: str) -> str:
+    """The frame name of a ``poses.txt`` token (a file extension, if written, is dropped)."""
+    for ext in _NAME_EXTS:
+        if token.lower().endswith(ext) and len(token) > len(ext):
+            return token[: -len(ext)]
+    return token
+
+
+def pose_matrix(values: Sequence[float], where: str) -> np.ndarray:
+    """7 (translation + quaternion), 12 (3x4) or 16 (4x4) numbers as a 4x4 matrix."""
+    v = np.asarray(values, dtype=np.float64)
+    m = np.eye(4)
+    if v.size == 7:
+        try:
+            m[:3, :3] = quaternion_to_rotation(v[3:])
+        except InputError as e:
+            raise InputError(f"{where}: {e}") from None
+        m[:3, 3] = v[:3]
+    elif v.size == 12:
+        m[:3] = v.reshape(3, 4)
+    else:
+        m = v.reshape(4, 4).copy()
+    return m
+
+
+def to_camera_to_world(m: np.ndarray, convention: str, pose_type: str, where: str) -> np.ndarray:
+    """A pose in the layout's convention and type as camera-to-world with OpenCV camera axes."""
+    if pose_type == "world_to_camera":
+        try:
+            m = np.linalg.inv(m)
+        except np.linalg.LinAlgError:
+            raise InputError(f"{where}: world-to-camera matrix is singular") from None
+    if convention == "opengl":
+        m = m @ OPENGL_TO_OPENCV
+    return m
+
+
+def parse_poses(path: Path, convention: str, pose_type: str) -> list[PoseLine]:
+    """Read ``poses.txt``: ``<name>`` then 7, 12 or 16 numbers per line; ``#`` starts a comment.
+
+    Raises:
+        InputError: naming the file and line for a wrong number of values, a non-number, a
+            zero quaternion, a singular world-to-camera matrix or a repeated name.
+    """
+    if not path.is_file():
+        raise InputError(
+            f"{path}: poses.txt not found; the folder layout needs one line "
+            "'<name> tx ty tz qx qy qz qw' per frame (docs/data.md)"
+        )
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e})") from None
+    out: list[PoseLine] = []
+    seen: dict[str, int] = {}
+    for lineno, raw in enumerate(text.splitlines(), 1):
+        parts = raw.strip().split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        where = f"{path}:{lineno}"
+        name, vals = _frame_name(parts[0]), parts[1:]
+        if len(vals) not in _POSE_COUNTS:
+            forms = ", ".join(f"{n} ({d})" for n, d in _POSE_COUNTS.items())
+            raise InputError(f"{where}: expected '<name>' then {forms} numbers, got {len(vals)}")
+        try:
+            numbers = [float(x) for x in vals]
+        except ValueError as e:
+            raise InputError(f"{where}: not a number ({e})") from None
+        if name in seen:
+            raise InputError(f"{where}: frame {name!r} is already listed on line {seen[name]}")
+        seen[name] = lineno
+        m = to_camera_to_world(pose_matrix(numbers, where), convention, pose_type, where)
+        out.append(PoseLine(name, m, lineno))
+    if not out:
+        raise InputError(f"{path}: no poses (one line '<name> tx ty tz qx qy qz qw' per frame)")
+    return out
+
+
+def parse_intrinsics(path: Path) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """Read ``intrinsics.txt``: ``fx fy cx cy [width height]`` or a 3x3 matrix (9 numbers).
+
+    Returns:
+        The 3x3 matrix and ``(width, height)`` when the file gives it, else ``None``.
+    """
+    if not path.is_file():
+        raise InputError(
+            f"{path}: intrinsics.txt not found; write one line 'fx fy cx cy width height' "
+            "(pixels, of the depth images)"
+        )
+    try:
+        lines = [ln.split("#", 1)[0] for ln in path.read_text().splitlines()]
+        values = [float(v) for v in " ".join(lines).split()]
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"{path}: cannot read intrinsics ({e})") from None
+    if len(values) == 9:
+        return np.asarray(values).reshape(3, 3), None
+    if len(values) not in (4, 6):
+        raise InputError(
+            f"{path}: expected 'fx fy cx cy width height' (6 numbers), 'fx fy cx cy' (4) or a "
+            f"3x3 matrix (9), got {len(values)} numbers"
+        )
+    fx, fy, cx, cy = values[:4]
+    k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    if len(values) == 4:
+        return k, None
+    w, h = values[4:]
+    if w != int(w) or h != int(h) or w < 1 or h < 1:
+        raise InputError(f"{path}: width and height must be positive integers, got {w} {h}")
+    return k, (int(w), int(h))
+
+
+def read_config(path: Path) -> dict[str, Any]:
+    """The keys of an optional ``config.yaml`` (unknown keys are an error: typos)."""
+    if not path.is_file():
+        return {}
+    import yaml
+
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise InputError(f"{path}: cannot read YAML ({e})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: expected 'key: value' lines, got {type(data).__name__}")
+    unknown = sorted(set(map(str, data)) - set(FOLDER_DEFAULTS))
+    if unknown:
+        raise InputError(f"{path}: unknown key(s) {unknown}; allowed: {sorted(FOLDER_DEFAULTS)}")
+    return data
+
+
+def _setting(key: str, given: Any, config: dict[str, Any], config_path: Path) -> Any:
+    """A dataset key: its given value, else ``config.yaml``'s, else the default; checked."""
+    value = given if given is not None else config.get(key, FOLDER_DEFAULTS[key])
+    src = f"dataset.{key}" if given is not None else f"{config_path}: {key}"
+    if key == "depth_scale":
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise InputError(f"{src} must be a positive number, got {value!r}") from None
+        if not (np.isfinite(v) and v > 0):
+            raise InputError(f"{src} must be a positive number, got {value!r}")
+        return v
+    allowed = POSE_CONVENTIONS if key == "pose_convention" else POSE_TYPES
+    v = str(value).strip().lower()
+    if v not in allowed:
+        raise InputError(f"{src} must be one of {list(allowed)}, got {value!r}")
+    return v
+
+
+def _find(folder: Path, name: str, exts: tuple[str, ...]) -> Path:
+    """``folder/name.<ext>`` for the first existing extension, else the first candidate."""
+    for ext in exts:
+        p = folder / f"{name}{ext}"
+        if p.is_file():
+            return p
+    return folder / f"{name}{exts[0]}"
+
+
+# --------------------------------------------------------------------------------------------
+# The reader
+# --------------------------------------------------------------------------------------------
+
+
+class Folder(FileScene):
+    """A scan in UniFField's generic folder layout (see ``docs/data.md``).
+
+    Args:
+        root: the folder holding ``rgb/``, ``depth/``, ``poses.txt``, ``intrinsics.txt`` and
+            optionally ``config.yaml``.
+        scene: must be ``None`` (the folder holds one sequence).
+        stride: use every ``stride``-th frame (of the ``poses.txt`` lines).
+        max_frames: stop after this many frames (``None``: all).
+        depth_scale: raw units per metre of the uint16 depth PNGs (and integer ``.npy``);
+            ``None``: ``config.yaml``'s, else 1000 (millimetres).
+        pose_convention: camera axes of ``poses.txt``: ``opencv`` (x right, y down, z forward)
+            or ``opengl`` (x right, y up, z backward: ARKit, Blender, NeRF); ``None``:
+            ``config.yaml``'s, else ``opencv``.
+        pose_type: ``camera_to_world`` or ``world_to_camera``; ``None``: ``config.yaml``'s, else
+            ``camera_to_world``.
+        gt_mesh: optional ground-truth mesh file.
+    """
+
+    def __init__(
+        self,
+        root: str | Path | None,
+        scene: Any = None,
+        stride: int = 1,
+        max_frames: int | None = None,
+        depth_scale: float | None = None,
+        pose_convention: str | None = None,
+        pose_type: str | None = None,
+        gt_mesh: str | None = None,
+    ) -> None:
+        self.root = require_root(root, "folder", "a folder with rgb/, depth/ and poses.txt")
+        refuse_scene(scene, "folder-layout", self.root)
+        cfg_path = self.root / "config.yaml"
+        cfg = read_config(cfg_path)
+        scale = _setting("depth_scale", depth_scale, cfg, cfg_path)
+        self.pose_convention = _setting("pose_convention", pose_convention, cfg, cfg_path)
+        self.pose_type = _setting("pose_type", pose_type, cfg, cfg_path)
+        self.poses_path = self.root / "poses.txt"
+        lines = parse_poses(self.poses_path, self.pose_convention, self.pose_type)
+        chosen = select(lines, stride, max_frames)
+        self.lines = {p.name: p.line for p in chosen}
+        records = [self._record(p) for p in chosen]
+        k, size = parse_intrinsics(self.root / "intrinsics.txt")
+        depths = [r.depth for r in records]
+        if size is None:
+            size = self._first_size(depths)
+        else:
+            check_image_size(depths, size, f"{self.root / 'intrinsics.txt'}")
+        super().__init__(records, k, size, scale, name=self.root.name, gt_mesh=gt_mesh)
+
+    def _record(self, p: PoseLine) -> FrameRecord:
+        color = _find(self.root / "rgb", p.name, COLOR_EXTS)
+        depth = _find(self.root / "depth", p.name, DEPTH_EXTS)
+        return FrameRecord(p.name, color, depth, p.pose)
+
+    @staticmethod
+    def _first_size(paths: list[Path]) -> tuple[int, int]:
+        for p in paths[:20]:
+            try:
+                return image_size(p) if p.suffix.lower() != ".npy" else _npy_size(p)
+            except InputError:
+                continue
+        raise InputError(
+            f"no readable depth image among the first frames ({paths[0]}, ...); intrinsics.txt "
+            "has no width and height to fall back on"
+        )
+
+    def get_frame(self, index: int) -> RGBDFrame:
+        rec = self.records[index]
+        where = f"{self.poses_path}:{self.lines[rec.frame_id]} (frame {rec.frame_id!r})"
+        if not rec.depth.is_file():
+            raise InputError(
+                f"{rec.depth.with_suffix('')}.png|.npy: depth not found for frame "
+                f"{rec.frame_id!r} listed in {where}"
+            )
+        if not rec.color.is_file():
+            raise InputError(
+                f"{rec.color.with_suffix('')}.png|.jpg: colour image not found for frame "
+                f"{rec.frame_id!r} listed in {where}"
+            )
+        validate_pose(rec.pose, where)
+        if rec.depth.suffix.lower() != ".npy":
+            return super().get_frame(index)
+        return self._npy_frame(rec)
+
+    def _npy_frame(self, rec: FrameRecord) -> RGBDFrame:
+        """:meth:`FileScene.get_frame` for a float ``.npy`` depth map (same checks)."""
+        depth = read_depth_npy(rec.depth, self.depth_scale)
+        h, w = depth.shape
+        if (w, h) != self.depth_size:
+            raise InputError(
+                f"{rec.depth}: depth array is {w}x{h}, expected {self.depth_size[0]}x"
+                f"{self.depth_size[1]} like the calibration"
+            )
+        valid = depth > 0
+        if not valid.any():
+            raise InputError(f"{rec.depth}: no valid depth pixel (all zero)")
+        self._check_unit(rec.depth, float(np.median(depth[valid])))
+        camera = Camera(self.intrinsics, w, h, np.asarray(rec.pose, dtype=np.float64))
+        return RGBDFrame(rgb=read_rgb(rec.color), depth=depth, camera=camera, frame_id=rec.frame_id)

@@ -1,0 +1,250 @@
+"""Reader for the layout of Open3D's reconstruction system (Redwood data sets, recordings).
+
+Layout::
+
+    scan/
+      image/000000.jpg        colour (``image/``, ``rgb/`` or ``color/``; .jpg or .png)
+      depth/000000.png        uint16 millimetres, 0 = no measurement
+      trajectory.log          Redwood/Open3D .log: per frame "i j k" and a 4x4 camera-to-world
+      camera_intrinsic.json   optional Open3D PinholeCameraIntrinsic JSON
+
+Images are sorted numerically by the digits in their names and paired with the ``.log`` blocks by
+position, as Open3D's reconstruction system does.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uniffield.data.files import FileScene, FrameRecord, select
+from uniffield.data.folder import (
+    check_image_size,
+    natural_key,
+    refuse_scene,
+    require_root,
+    resolve_in_root,
+)
+from uniffield.errors import InputError
+
+#: Open3D's ``PinholeCameraIntrinsicParameters.PrimeSenseDefault``: 640x480, 525/525/319.5/239.5.
+PRIMESENSE_DEFAULT = np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]])
+PRIMESENSE_SIZE = (640, 480)
+#: Colour folder names, in the order Open3D's reconstruction system looks for them.
+COLOR_FOLDERS = ("image", "rgb", "color")
+COLOR_EXTS = (".jpg", ".jpeg", ".png")
+INTRINSIC_FILE = "camera_intrinsic.json"
+
+
+def read_log(path: Path) -> list[np.ndarray]:
+    """Read a Redwood/Open3D ``.log`` trajectory: blocks of ``i j k`` then four matrix rows.
+
+    Each matrix is the camera-to-world pose (Open3D stores ``extrinsic^-1``), OpenCV camera axes.
+    The metadata line's numbers are checked to be integers but not used: blocks pair with frames
+    by position.
+
+    Raises:
+        InputError: naming the file and line of a malformed block.
+    """
+    if not path.is_file():
+        raise InputError(f"{path}: trajectory file not found")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e})") from None
+    lines = [(n, ln.split()) for n, ln in enumerate(text.splitlines(), 1) if ln.strip()]
+    if len(lines) % 5:
+        n = lines[-1][0] if lines else 0
+        raise InputError(
+            f"{path}: {len(lines)} non-empty lines, not a multiple of 5 (each block is a line "
+            f"'i j k' and four matrix rows); the last block, ending on line {n}, is incomplete"
+        )
+    poses = []
+    for b in range(0, len(lines), 5):
+        meta_line, meta = lines[b]
+        if len(meta) != 3 or not all(_is_int(v) for v in meta):
+            raise InputError(
+                f"{path}:{meta_line}: expected a block's metadata line of 3 integers 'i j k', "
+                f"got {' '.join(meta)!r}"
+            )
+        rows = []
+        for lineno, vals in lines[b + 1 : b + 5]:
+            try:
+                row = [float(v) for v in vals]
+            except ValueError:
+                row = []
+            if len(row) != 4:
+                raise InputError(
+                    f"{path}:{lineno}: expected a matrix row of 4 numbers, got {' '.join(vals)!r}"
+                )
+            rows.append(row)
+        poses.append(np.asarray(rows, dtype=np.float64))
+    if not poses:
+        raise InputError(f"{path}: empty trajectory")
+    return poses
+
+
+def _is_int(s: str) -> bool:
+    try:
+        int(s)
+    except ValueError:
+        return False
+    return True
+
+
+def read_intrinsic_json(path: Path) -> tuple[np.ndarray, tuple[int, int]]:
+    """Read an Open3D ``PinholeCameraIntrinsic`` JSON file.
+
+    The format is ``{"width": W, "height": H, "intrinsic_matrix": [9 numbers]}`` with the matrix
+    column-major (as Open3D writes it: ``fx 0 0 0 fy 0 cx cy 1``). A row-major matrix is
+    recognised (its last row would be ``cx cy 1``) and accepted with a warning.
+
+    Returns:
+        The 3x3 matrix and ``(width, height)``.
+    """
+    if not path.is_file():
+        raise InputError(f"dataset.intrinsics: {path} not found")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: cannot read intrinsic JSON ({e})") from None
+    if not isinstance(data, dict) or not {"width", "height", "intrinsic_matrix"} <= set(data):
+        raise InputError(
+            f"{path}: expected Open3D's intrinsic JSON with keys width, height and "
+            "intrinsic_matrix (9 numbers, column-major)"
+        )
+    try:
+        w, h = int(data["width"]), int(data["height"])
+        values = np.asarray(data["intrinsic_matrix"], dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise InputError(
+            f"{path}: width, height or intrinsic_matrix is not numeric ({e})"
+        ) from None
+    if values.size != 9:
+        raise InputError(f"{path}: intrinsic_matrix must have 9 numbers, got {values.size}")
+    k = values.reshape(3, 3, order="F")
+    if not np.allclose(k[2], [0.0, 0.0, 1.0]) and np.allclose(k[:, 2], [0.0, 0.0, 1.0]):
+        warnings.warn(
+            f"{path}: intrinsic_matrix looks row-major; Open3D writes it column-major "
+            "(fx 0 0 0 fy 0 cx cy 1). Reading it as row-major.",
+            stacklevel=3,
+        )
+        k = k.T
+    return k, (w, h)
+
+
+def _color_folder(root: Path) -> Path:
+    for name in COLOR_FOLDERS:
+        if (root / name).is_dir():
+            return root / name
+    raise InputError(
+        f"{root}: no colour folder; the Redwood/Open3D layout has image/ (or rgb/, color/) "
+        "next to depth/"
+    )
+
+
+def _images(folder: Path, exts: tuple[str, ...]) -> list[Path]:
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in exts]
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def _trajectory_file(root: Path, trajectory: str | Path | None) -> Path:
+    if trajectory is not None:
+        p = resolve_in_root(trajectory, root)
+        if not p.is_file():
+            raise InputError(f"dataset.trajectory: {p} not found")
+        return p
+    logs = sorted(root.glob("*.log"))
+    if len(logs) != 1:
+        found = f"found {[p.name for p in logs]}" if logs else "found none"
+        raise InputError(
+            f"{root}: expected exactly one .log trajectory in the folder, {found}; set "
+            "dataset.trajectory=PATH"
+        )
+    return logs[0]
+
+
+class Redwood(FileScene):
+    """A scan in the layout of Open3D's reconstruction system (Redwood data sets).
+
+    Args:
+        root: folder holding ``image/`` (or ``rgb/``, ``color/``) with ``.jpg`` / ``.png`` colour,
+            ``depth/`` with uint16 PNGs, and a ``.log`` trajectory.
+        scene: must be ``None`` (the folder holds one sequence).
+        stride: use every ``stride``-th frame.
+        max_frames: stop after this many frames (``None``: all).
+        depth_scale: raw depth units per metre (1000: millimetres).
+        intrinsics: Open3D intrinsic JSON file (absolute, or relative to the working folder or to
+            ``root``); ``None``: ``camera_intrinsic.json`` in ``root`` if present, else Open3D's
+            PrimeSense default (640x480, fx = fy = 525, cx = 319.5, cy = 239.5) with a warning.
+        trajectory: the ``.log`` file (same path rules); ``None``: the single ``*.log`` in
+            ``root``.
+        gt_mesh: optional ground-truth mesh file.
+    """
+
+    def __init__(
+        self,
+        root: str | Path | None,
+        scene: Any = None,
+        stride: int = 1,
+        max_frames: int | None = None,
+        depth_scale: float = 1000.0,
+        intrinsics: str | Path | None = None,
+        trajectory: str | Path | None = None,
+        gt_mesh: str | None = None,
+    ) -> None:
+        self.root = require_root(root, "Redwood", "a folder with image/, depth/ and a .log file")
+        refuse_scene(scene, "Redwood", self.root)
+        colors = _images(_color_folder(self.root), COLOR_EXTS)
+        depth_dir = self.root / "depth"
+        if not depth_dir.is_dir():
+            raise InputError(f"{self.root}: no depth/ folder")
+        depths = _images(depth_dir, (".png",))
+        self.trajectory_path = _trajectory_file(self.root, trajectory)
+        poses = read_log(self.trajectory_path)
+        if not len(colors) == len(depths) == len(poses):
+            raise InputError(
+                f"{self.root}: {len(colors)} colour images, {len(depths)} depth images and "
+                f"{len(poses)} poses in {self.trajectory_path.name}; the Redwood layout pairs "
+                "them by position, so the three counts must be equal"
+            )
+        records = [
+            FrameRecord(c.stem, c, d, p)
+            for c, d, p in select(list(zip(colors, depths, poses, strict=True)), stride, max_frames)
+        ]
+        k, size, source = self._calibration(intrinsics)
+        check_image_size([r.depth for r in records], size, source)
+        stem = self.root.name
+        super().__init__(
+            records,
+            k,
+            size,
+            depth_scale,
+            name=stem if stem.lower().startswith("redwood") else f"redwood-{stem}",
+            gt_mesh=gt_mesh,
+        )
+
+    def _calibration(
+        self, intrinsics: str | Path | None
+    ) -> tuple[np.ndarray, tuple[int, int], str]:
+        if intrinsics is not None:
+            path = resolve_in_root(intrinsics, self.root)
+        elif (self.root / INTRINSIC_FILE).is_file():
+            path = self.root / INTRINSIC_FILE
+        else:
+            warnings.warn(
+                f"{self.root}: no {INTRINSIC_FILE} and no dataset.intrinsics; using Open3D's "
+                "PrimeSense default (640x480, fx=fy=525, cx=319.5, cy=239.5)",
+                stacklevel=3,
+            )
+            return (
+                PRIMESENSE_DEFAULT.copy(),
+                PRIMESENSE_SIZE,
+                "Open3D's PrimeSense default; give dataset.intrinsics=camera_intrinsic.json",
+            )
+        k, size = read_intrinsic_json(path)
+        return k, size, str(path)

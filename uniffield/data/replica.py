@@ -1,0 +1,238 @@
+"""Reader for the Replica renders distributed with NICE-SLAM (``Datasets/Replica/<scene>/``).
+
+Layout::
+
+    Replica/                     the data set folder (dataset.scene picks a scene), or
+      cam_params.json            optional: {"camera": {"w","h","fx","fy","cx","cy","scale"}}
+      room0/                     a scene folder (dataset.root may point here directly)
+        results/frame000000.jpg  colour
+        results/depth000000.png  uint16, 6553.5 units per metre (0 = no measurement)
+        traj.txt                 per frame one line: 4x4 camera-to-world, 16 numbers row-major
+
+Frames are sorted by number and paired with the lines of ``traj.txt`` by position (as NICE-SLAM
+does).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uniffield.data.files import FileScene, FrameRecord, select
+from uniffield.data.folder import check_image_size, require_root
+from uniffield.errors import InputError
+
+#: Raw Replica depth units per metre (65535 = 10 m).
+REPLICA_DEPTH_SCALE = 6553.5
+#: NICE-SLAM's Replica camera (``configs/Replica/replica.yaml``).
+NICE_SLAM_CAMERA: dict[str, float] = {
+    "width": 1200,
+    "height": 680,
+    "fx": 600.0,
+    "fy": 600.0,
+    "cx": 599.5,
+    "cy": 339.5,
+}
+CAM_PARAMS = "cam_params.json"
+#: ``cam_params.json`` key -> reader key.
+_CAM_KEYS = {"w": "width", "h": "height", "fx": "fx", "fy": "fy", "cx": "cx", "cy": "cy"}
+
+
+def _is_scene_folder(p: Path) -> bool:
+    return (p / "traj.txt").is_file() or (p / "results").is_dir()
+
+
+def scene_folder(root: Path, scene: int | str | None) -> Path:
+    """Resolve ``root`` (a scene folder or the Replica folder) and ``scene`` to a scene folder."""
+    if _is_scene_folder(root):
+        if scene is not None and str(scene) != root.name:
+            raise InputError(
+                f"dataset.scene={scene!r}: {root} is a scene folder (it has traj.txt / "
+                "results/), so dataset.scene does not apply; leave it null"
+            )
+        return root
+    scenes = sorted(p.name for p in root.iterdir() if p.is_dir() and _is_scene_folder(p))
+    if not scenes:
+        raise InputError(
+            f"{root}: neither a Replica scene folder (results/, traj.txt) nor a folder of them"
+        )
+    if scene is None:
+        raise InputError(
+            f"dataset.scene: {root} holds the scenes {scenes}; pick one by name or index"
+        )
+    if isinstance(scene, str) and not scene.isdigit():
+        if scene not in scenes:
+            raise InputError(f"dataset.scene: no scene {scene!r} in {root}; have {scenes}")
+        return root / scene
+    i = int(scene)
+    if not 0 <= i < len(scenes):
+        raise InputError(f"dataset.scene={i} out of range: {root} has scenes {scenes}")
+    return root / scenes[i]
+
+
+def read_traj(path: Path) -> list[np.ndarray]:
+    """Read ``traj.txt``: one 4x4 camera-to-world matrix per line, 16 numbers row-major.
+
+    Blank lines and lines starting with ``#`` are skipped.
+
+    Raises:
+        InputError: naming the file and line of a line without exactly 16 numbers.
+    """
+    if not path.is_file():
+        raise InputError(f"{path}: trajectory not found (traj.txt: one 4x4 pose per line)")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e})") from None
+    poses = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        try:
+            values = [float(v) for v in parts]
+        except ValueError as e:
+            raise InputError(f"{path}:{lineno}: not a number ({e})") from None
+        if len(values) != 16:
+            raise InputError(
+                f"{path}:{lineno}: expected 16 numbers (a 4x4 camera-to-world matrix, row-major), "
+                f"got {len(values)}"
+            )
+        poses.append(np.asarray(values, dtype=np.float64).reshape(4, 4))
+    return poses
+
+
+def read_cam_params(path: Path) -> dict[str, float]:
+    """The camera of a Replica ``cam_params.json``, as reader keys (``width``, ..., ``scale``)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e})") from None
+    cam = data.get("camera") if isinstance(data, dict) else None
+    if not isinstance(cam, dict):
+        raise InputError(f"{path}: expected {{'camera': {{'w', 'h', 'fx', 'fy', 'cx', 'cy'}}}}")
+    out: dict[str, float] = {}
+    for key, name in (*_CAM_KEYS.items(), ("scale", "depth_scale")):
+        if key in cam:
+            try:
+                out[name] = float(cam[key])
+            except (TypeError, ValueError):
+                raise InputError(f"{path}: camera.{key} is not a number: {cam[key]!r}") from None
+    return out
+
+
+def _frames(results: Path) -> tuple[dict[int, Path], dict[int, Path]]:
+    """Colour and depth files of ``results/`` keyed by frame number."""
+    colors: dict[int, Path] = {}
+    depths: dict[int, Path] = {}
+    for p in results.iterdir():
+        stem, ext = p.stem, p.suffix.lower()
+        if stem.startswith("frame") and stem[5:].isdigit() and ext in (".jpg", ".jpeg", ".png"):
+            colors.setdefault(int(stem[5:]), p)
+        elif stem.startswith("depth") and stem[5:].isdigit() and ext == ".png":
+            depths[int(stem[5:])] = p
+    return colors, depths
+
+
+class Replica(FileScene):
+    """A NICE-SLAM Replica scene.
+
+    Calibration: an explicit key wins; otherwise ``cam_params.json`` (in the scene folder, else in
+    its parent, the Replica folder) gives it; otherwise NICE-SLAM's camera (1200x680,
+    fx = fy = 600, cx = 599.5, cy = 339.5) and depth scale 6553.5.
+
+    Args:
+        root: a scene folder (``results/``, ``traj.txt``) or the Replica folder holding them.
+        scene: with the Replica folder: a scene name (``room0``) or an index into the sorted
+            scene folders; ``None`` when ``root`` is a scene folder.
+        stride: use every ``stride``-th frame.
+        max_frames: stop after this many frames (``None``: all).
+        depth_scale: raw depth units per metre (``None``: ``cam_params.json``'s ``scale``, else
+            6553.5).
+        fx: focal length in pixels (``None``: ``cam_params.json`` or 600).
+        fy: vertical focal length (``None``: ``cam_params.json`` or 600).
+        cx: principal point x (``None``: ``cam_params.json`` or 599.5).
+        cy: principal point y (``None``: ``cam_params.json`` or 339.5).
+        width: depth image width (``None``: ``cam_params.json`` or 1200).
+        height: depth image height (``None``: ``cam_params.json`` or 680).
+        gt_mesh: optional ground-truth mesh file (NICE-SLAM ships ``Replica/<scene>_mesh.ply``).
+    """
+
+    def __init__(
+        self,
+        root: str | Path | None,
+        scene: int | str | None = None,
+        stride: int = 1,
+        max_frames: int | None = None,
+        depth_scale: float | None = None,
+        fx: float | None = None,
+        fy: float | None = None,
+        cx: float | None = None,
+        cy: float | None = None,
+        width: int | None = None,
+        height: int | None = None,
+        gt_mesh: str | None = None,
+    ) -> None:
+        base = require_root(root, "Replica", "a scene folder (results/, traj.txt)")
+        self.root = scene_folder(base, scene)
+        given = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "width": width, "height": height}
+        calib, source = self._calibration({**given, "depth_scale": depth_scale})
+        records = select(self._records(), stride, max_frames)
+        k = np.array(
+            [[calib["fx"], 0.0, calib["cx"]], [0.0, calib["fy"], calib["cy"]], [0.0, 0.0, 1.0]]
+        )
+        size = (int(calib["width"]), int(calib["height"]))
+        check_image_size([r.depth for r in records], size, source)
+        super().__init__(
+            records,
+            k,
+            size,
+            float(calib["depth_scale"]),
+            name=f"replica-{self.root.name}",
+            gt_mesh=gt_mesh,
+        )
+
+    def _calibration(self, given: dict[str, Any]) -> tuple[dict[str, float], str]:
+        """Merge explicit keys, ``cam_params.json`` and NICE-SLAM's defaults; name the source."""
+        calib: dict[str, float] = {**NICE_SLAM_CAMERA, "depth_scale": REPLICA_DEPTH_SCALE}
+        source = "NICE-SLAM's Replica camera; set dataset.width/height/fx/fy/cx/cy"
+        for folder in (self.root, self.root.parent):
+            if (folder / CAM_PARAMS).is_file():
+                calib.update(read_cam_params(folder / CAM_PARAMS))
+                source = str(folder / CAM_PARAMS)
+                break
+        explicit = {k: v for k, v in given.items() if v is not None}
+        if explicit:
+            source += f", with dataset keys {sorted(explicit)}"
+        calib.update(explicit)
+        for key in ("width", "height"):
+            if float(calib[key]) != int(calib[key]):
+                raise InputError(f"Replica camera {key} must be an integer, got {calib[key]}")
+        return calib, source
+
+    def _records(self) -> list[FrameRecord]:
+        results = self.root / "results"
+        if not results.is_dir():
+            raise InputError(f"{self.root}: no results/ folder (frameNNNNNN.jpg, depthNNNNNN.png)")
+        colors, depths = _frames(results)
+        traj_path = self.root / "traj.txt"
+        poses = read_traj(traj_path)
+        if not len(colors) == len(depths) == len(poses):
+            raise InputError(
+                f"{self.root}: {len(colors)} colour images, {len(depths)} depth images and "
+                f"{len(poses)} poses in traj.txt; frames pair with traj.txt lines by position, "
+                "so the three counts must be equal"
+            )
+        if sorted(colors) != sorted(depths):
+            odd = sorted(set(colors) ^ set(depths))[:5]
+            raise InputError(
+                f"{results}: colour and depth frame numbers differ (e.g. {odd}); every "
+                "frameNNNNNN.jpg needs its depthNNNNNN.png"
+            )
+        return [
+            FrameRecord(f"frame{n:06d}", colors[n], depths[n], pose)
+            for n, pose in zip(sorted(colors), poses, strict=True)
+        ]

@@ -1,0 +1,283 @@
+"""Reader for the ScanNet export layout (what ScanNet's ``SensReader`` writes from a ``.sens``).
+
+Layout of one scene folder (``N`` is the frame number, not zero-padded)::
+
+    scene0000_00/
+      color/N.jpg                      colour (1296x968 in ScanNet)
+      depth/N.png                      uint16 millimetres (640x480 in ScanNet), 0 = none
+      pose/N.txt                       4x4 camera-to-world; all "-inf" where tracking was lost
+      intrinsic/intrinsic_color.txt    4x4, the colour camera's 3x3 pinhole in the top-left
+      intrinsic/intrinsic_depth.txt    4x4, the depth camera's 3x3 pinhole in the top-left
+      scene0000_00_vh_clean_2.ply      optional: the reconstructed mesh (ground truth)
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from uniffield.data.files import FileScene, FrameRecord, check_counts, select
+from uniffield.data.io import first_readable_size, read_matrix
+from uniffield.errors import InputError
+from uniffield.types import RGBDFrame
+
+#: Sub-folders that make a folder a ScanNet scene export.
+SCENE_SUBFOLDERS = ("color", "depth", "pose")
+#: ScanNet's scene folder names (``scene0000_00``).
+SCENE_NAME_RE = re.compile(r"^scene\d{4}_\d{2}$")
+#: Splits and their list files (ScanNet's ``Tasks/Benchmark/scannetv2_<split>.txt``).
+SPLITS = ("train", "val", "test")
+_COLOR_EXT = (".jpg", ".jpeg", ".png")
+_LOST_POSE = "pose is -inf/NaN (ScanNet marks frames the tracker lost this way)"
+
+
+def pick_folder(
+    root: Path, names: Sequence[str], scene: int | str | None, what: str, where: str = ""
+) -> Path:
+    """Choose one of the sub-folders ``names`` of ``root`` by index or by name.
+
+    Args:
+        root: the folder holding them.
+        names: candidate folder names, sorted.
+        scene: an index into ``names`` (int or digit string), a folder name, or ``None`` (0).
+        what: what the folders are, for messages ("scenes", "sequences").
+        where: appended to range errors (e.g. " in split val").
+
+    Raises:
+        InputError: when the name is not among ``names`` or the index is out of range.
+    """
+    if not names:
+        raise InputError(f"dataset.root: {root} holds no {what}{where}")
+    if scene is None:
+        scene = 0
+    if isinstance(scene, str) and not scene.strip().isdigit():
+        if scene not in names:
+            shown = list(names[:10]) + (["..."] if len(names) > 10 else [])
+            raise InputError(f"dataset.scene: no {scene!r} in {root}{where}; have {shown}")
+        return root / scene
+    i = int(scene)
+    if not 0 <= i < len(names):
+        raise InputError(
+            f"dataset.scene={i} out of range: {root} has {len(names)} {what}{where} "
+            f"(indices 0..{len(names) - 1})"
+        )
+    return root / names[i]
+
+
+def is_scene_folder(path: Path) -> bool:
+    """Whether ``path`` holds a ScanNet export (any of ``color/``, ``depth/``, ``pose/``)."""
+    return any((path / sub).is_dir() for sub in SCENE_SUBFOLDERS)
+
+
+def _split_scenes(root: Path, split: str) -> set[str]:
+    """Scene names listed in ``scannetv2_<split>.txt`` (in ``root`` or its parent)."""
+    if split not in SPLITS:
+        raise InputError(f"dataset.split must be one of {', '.join(SPLITS)} or null, got {split!r}")
+    fname = f"scannetv2_{split}.txt"
+    for folder in (root, root.parent):
+        listing = folder / fname
+        if listing.is_file():
+            return {ln.strip() for ln in listing.read_text(errors="replace").split() if ln.strip()}
+    raise InputError(
+        f"dataset.split={split}: {fname} not found in {root} or {root.parent} (copy it from "
+        "ScanNet's Tasks/Benchmark/ folder, or leave dataset.split null)"
+    )
+
+
+def scene_folder(root: Path, scene: int | str | None, split: str | None) -> Path:
+    """Resolve ``root`` (a scene folder or a ``scans/`` folder of scenes) to one scene folder.
+
+    Raises:
+        InputError: ``root`` is missing or not a folder, ``scene``/``split`` given for a scene
+            folder, or the scene cannot be found.
+    """
+    if not root.is_dir():
+        raise InputError(f"dataset.root: {root} is not a folder")
+    if is_scene_folder(root):
+        if scene not in (None, 0, "0") or split is not None:
+            raise InputError(
+                f"dataset.root: {root} is a scene folder (it holds color/, depth/, pose/), so "
+                "dataset.scene and dataset.split do not apply; leave them null"
+            )
+        return root
+    names = sorted(
+        p.name
+        for p in root.iterdir()
+        if p.is_dir() and (is_scene_folder(p) or SCENE_NAME_RE.match(p.name))
+    )
+    where = ""
+    if split is not None:
+        wanted = _split_scenes(root, split)
+        names = [n for n in names if n in wanted]
+        where = f" in split {split}"
+    if not names and not where:
+        raise InputError(
+            f"dataset.root: {root} is neither a ScanNet scene export (color/, depth/, pose/, "
+            "intrinsic/) nor a folder of them (scene0000_00/, ...)"
+        )
+    return pick_folder(root, names, scene, "scenes", where)
+
+
+def numbered_files(folder: Path, suffixes: Sequence[str]) -> dict[int, Path]:
+    """``{N: path}`` of the files ``N<suffix>`` in ``folder`` (other files are ignored).
+
+    Raises:
+        InputError: when ``folder`` does not exist.
+    """
+    if not folder.is_dir():
+        raise InputError(f"{folder}: folder not found; is this a ScanNet export?")
+    out: dict[int, Path] = {}
+    for p in folder.iterdir():
+        if p.stem.isdigit() and p.suffix.lower() in suffixes and p.is_file():
+            out.setdefault(int(p.stem), p)
+    return out
+
+
+def read_intrinsics(path: Path) -> np.ndarray:
+    """A 3x3 pinhole matrix from ScanNet's 4x4 intrinsics file (a plain 3x3 file is accepted).
+
+    Raises:
+        InputError: naming the file when it is missing or holds neither 16 nor 9 numbers.
+    """
+    if not path.is_file():
+        raise InputError(
+            f"{path}: intrinsics file not found; a ScanNet export has intrinsic/"
+            "intrinsic_color.txt and intrinsic/intrinsic_depth.txt (SensReader "
+            "--export_intrinsics)"
+        )
+    n = len(path.read_text(errors="replace").split())
+    if n == 9:
+        return read_matrix(path, (3, 3))
+    return read_matrix(path, (4, 4))[:3, :3].copy()
+
+
+def pose_is_lost(path: Path) -> bool:
+    """Whether the pose file holds a matrix with ``-inf`` / NaN entries (unreadable: ``False``).
+
+    Unreadable or malformed files are left to :meth:`FileScene.get_frame`, which names them.
+    """
+    try:
+        pose = read_matrix(path, (4, 4))
+    except InputError:
+        return False
+    return not bool(np.all(np.isfinite(pose)))
+
+
+def default_gt_mesh(folder: Path) -> Path | None:
+    """``<scene>_vh_clean_2.ply`` in ``folder`` (or the only ``*_vh_clean_2.ply``), if any."""
+    own = folder / f"{folder.name}_vh_clean_2.ply"
+    if own.is_file():
+        return own
+    found = sorted(folder.glob("*_vh_clean_2.ply"))
+    return found[0] if len(found) == 1 else None
+
+
+class ScanNet(FileScene):
+    """A scene of the ScanNet export layout (``color/``, ``depth/``, ``pose/``, ``intrinsic/``).
+
+    Colour and depth keep their own resolutions and calibrations (``intrinsic_color.txt`` goes to
+    ``RGBDFrame.color_intrinsics``); they share the pose. Frames are sorted by number (``10``
+    after ``9``). Frames whose pose is ``-inf`` / NaN (ScanNet's mark of lost tracking) stay in
+    the scene: :meth:`get_frame` raises :class:`InputError` for them, so that streaming skips and
+    counts them, and :attr:`invalid_pose_frames` lists them from the start.
+
+    Args:
+        root: a scene folder (holding ``color/``, ``depth/``, ``pose/``, ``intrinsic/``), or a
+            folder of scene folders (ScanNet's ``scans/``), from which ``scene`` picks one.
+        scene: in a folder of scenes: an index into the sorted (split's) scene names, or a name
+            (``scene0000_00``); ``None`` (or 0) when ``root`` is a scene folder.
+        split: ``train``, ``val`` or ``test``: only the scenes ``scannetv2_<split>.txt`` (in
+            ``root`` or its parent) lists; ``None``: all.
+        stride: use every ``stride``-th frame.
+        max_frames: stop after this many frames (``None``: all).
+        depth_scale: raw depth units per metre (ScanNet: millimetres).
+        gt_mesh: ground-truth mesh file; ``None``: ``<scene>_vh_clean_2.ply`` in the scene
+            folder when it exists.
+
+    Attributes:
+        invalid_pose_frames: ids (frame numbers as text) of the selected frames whose pose is
+            ``-inf`` / NaN.
+
+    Raises:
+        InputError: ``root`` missing or not a folder, colour and depth counts that differ,
+            missing intrinsics files, no frames, or every frame with an invalid pose.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        scene: int | str | None = None,
+        split: str | None = None,
+        stride: int = 1,
+        max_frames: int | None = None,
+        depth_scale: float = 1000.0,
+        gt_mesh: str | Path | None = None,
+    ) -> None:
+        if root is None:
+            raise InputError("dataset.root: the ScanNet reader needs the scene (or scans/) folder")
+        self.root = scene_folder(Path(root).expanduser(), scene, split)
+        records = select(self._find_records(), stride, max_frames)
+        k_depth = read_intrinsics(self.root / "intrinsic" / "intrinsic_depth.txt")
+        k_color = read_intrinsics(self.root / "intrinsic" / "intrinsic_color.txt")
+        self.invalid_pose_frames: list[str] = self._invalid_poses(records)
+        stem = self.root.name
+        super().__init__(
+            records,
+            k_depth,
+            first_readable_size([r.depth for r in records], "depth"),
+            depth_scale,
+            name=stem if stem.lower().startswith("scannet") else f"scannet-{stem}",
+            color_intrinsics=k_color,
+            color_size=first_readable_size([r.color for r in records], "colour"),
+            gt_mesh=gt_mesh if gt_mesh else default_gt_mesh(self.root),
+        )
+        self._lost = set(self.invalid_pose_frames)
+
+    def _find_records(self) -> list[FrameRecord]:
+        """One record per colour image, in numeric order; counts of colour and depth checked."""
+        colors = numbered_files(self.root / "color", _COLOR_EXT)
+        depths = numbered_files(self.root / "depth", (".png",))
+        check_counts(self.root, len(colors), len(depths))
+        if not colors:
+            raise InputError(f"{self.root}: no frames (color/ has no N.jpg files)")
+        pose_dir = self.root / "pose"
+        if not pose_dir.is_dir():
+            raise InputError(f"{pose_dir}: folder not found; is this a ScanNet export?")
+        return [
+            FrameRecord(
+                str(n),
+                colors[n],
+                depths.get(n, self.root / "depth" / f"{n}.png"),
+                pose_dir / f"{n}.txt",
+            )
+            for n in sorted(colors)
+        ]
+
+    def _invalid_poses(self, records: list[FrameRecord]) -> list[str]:
+        """Ids of ``records`` whose pose is lost; warns once with the count; all lost: error."""
+        lost = [r.frame_id for r in records if isinstance(r.pose, Path) and pose_is_lost(r.pose)]
+        if lost and len(lost) == len(records):
+            raise InputError(
+                f"{self.root}: all {len(records)} frames have invalid (-inf/NaN) poses; nothing "
+                "can be fused"
+            )
+        if lost:
+            shown = ", ".join(lost[:10]) + (", ..." if len(lost) > 10 else "")
+            warnings.warn(
+                f"{self.root}: {len(lost)} of {len(records)} frames have invalid poses and will "
+                f"be skipped (pose is -inf/NaN: ScanNet's mark of lost tracking): frames {shown}",
+                UserWarning,
+                stacklevel=3,
+            )
+        return lost
+
+    def get_frame(self, index: int) -> RGBDFrame:
+        """Frame ``index``; :class:`InputError` naming the pose file when its pose is lost."""
+        rec = self.records[index]
+        if rec.frame_id in self._lost:
+            raise InputError(f"{rec.pose}: {_LOST_POSE}")
+        return super().get_frame(index)
