@@ -119,7 +119,7 @@ def test_colour_and_depth_counts_differ(tmp_path: Path) -> None:
 
 
 def test_no_frames_at_all(tmp_path: Path) -> None:
-    with pytest.raises(InputError, match="no frame-NNNNNN.pose.txt files"):
+    with pytest.raises(InputError, match="neither a 7-Scenes sequence"):
         SevenScenes(tmp_path)
     with pytest.raises(InputError, match="is not a folder"):
         SevenScenes(tmp_path / "nope")

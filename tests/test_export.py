@@ -23,12 +23,11 @@ from uniffield.data.export import (
     export_scene,
     export_sevenscenes,
     export_tum,
-    quaternion_to_rotation,
-    rotation_to_quaternion,
     tum_timestamps,
 )
 from uniffield.data.sevenscenes import SevenScenes
 from uniffield.errors import InputError
+from uniffield.geometry.transforms import quaternion_to_rotation, rotation_to_quaternion
 from uniffield.types import Camera, Mesh, RGBDFrame
 
 W, H = 64, 48
@@ -483,5 +482,5 @@ def test_sevenscenes_scene_folder_with_splits(tmp_path: Path) -> None:
     assert SevenScenes(top, split="test").root.name == "seq-02"
     with pytest.raises(InputError, match=r"dataset.scene=1 out of range"):
         SevenScenes(top, scene=1, split="test")
-    with pytest.raises(InputError, match="sequence folder .* leave them null"):
+    with pytest.raises(InputError, match="one sequence folder.*leave them null"):
         SevenScenes(top / "seq-01", split="train")

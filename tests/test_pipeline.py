@@ -55,6 +55,54 @@ def test_acceptance_fuse_synthetic_defaults(tmp_path: Path) -> None:
     assert m["mesh/accuracy"] < 0.02 and m["mesh/completeness"] < 0.03
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("layout", "options"),
+    [
+        ("scannet", ""),
+        ("tum", ""),
+        ("sevenscenes", ""),
+        ("redwood", ""),
+        ("replica", ""),
+        ("folder", "options={pose_convention:opengl,pose_format:matrix}"),
+    ],
+)
+def test_every_reader_fuses_its_synthetic_export(tmp_path: Path, layout: str, options: str) -> None:
+    """Real-data issue, acceptance 1: export a synthetic scene in each layout, fuse it with that
+    layout's reader (automatic bounds), and score against the scene's ground truth."""
+    export = tmp_path / "export"
+    scene = ["dataset.width=320", "dataset.height=240", "dataset.num_frames=30"]
+    r = run(
+        [
+            "export",
+            f"layout={layout}",
+            *scene,
+            *([options] if options else []),
+            "progress=false",
+            f"out={export}",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = tmp_path / "fuse"
+    r = run(
+        [
+            "fuse",
+            f"dataset={layout}",
+            f"dataset.root={export / layout}",
+            f"dataset.gt_mesh={export / 'gt_mesh.ply'}",
+            "grid.voxel_size=0.04",
+            "progress=false",
+            f"out={out}",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = metrics_of(out)
+    assert m["fuse/frames"] == 30 and m["fuse/skipped_frames"] == 0
+    assert m["mesh/reference"] == "gt"
+    assert m["bounds/coverage"] >= 0.99
+    assert m["mesh/fscore"] >= 0.90, m
+
+
 @needs_7scenes
 def test_fuse_sevenscenes_against_open3d(tmp_path: Path) -> None:
     """Issue acceptance 4 on a subset: automatic bounds, scored against Open3D's VoxelBlockGrid."""

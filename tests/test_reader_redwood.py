@@ -9,12 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uniffield.data.export import export_redwood, export_scene
+from uniffield.data.export import export_redwood
 from uniffield.data.redwood import PRIMESENSE_DEFAULT, Redwood, read_log
 from uniffield.data.synthetic import SyntheticScene
 from uniffield.errors import InputError
-
-from .test_cli import run
 
 
 @pytest.fixture(scope="module")
@@ -162,29 +160,3 @@ def test_root_and_scene_errors(export: Path, tmp_path: Path) -> None:
         Redwood(export, scene=1)
     with pytest.raises(InputError, match="no colour folder"):
         Redwood(tmp_path)
-
-
-@pytest.mark.slow
-def test_fuse_redwood_export_end_to_end(tmp_path: Path) -> None:
-    from uniffield.geometry.mesh import write_ply
-
-    scene = SyntheticScene("test", 0, num_frames=30, width=320, height=240, root=tmp_path / "s")
-    root = export_scene(scene, tmp_path / "scan", "redwood")
-    gt = write_ply(scene.gt_mesh(), tmp_path / "gt.ply")
-    out = tmp_path / "run"
-    r = run(
-        [
-            "fuse",
-            "dataset=redwood",
-            f"dataset.root={root}",
-            f"dataset.gt_mesh={gt}",
-            "grid.voxel_size=0.04",
-            "progress=false",
-            f"out={out}",
-        ]
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["fuse/frames"] == 30 and m["fuse/skipped_frames"] == 0
-    assert m["mesh/reference"] == "gt"
-    assert m["mesh/fscore"] >= 0.9, m

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +14,6 @@ from uniffield.data.replica import REPLICA_DEPTH_SCALE, Replica
 from uniffield.data.synthetic import SyntheticScene
 from uniffield.errors import InputError
 from uniffield.types import RGBDFrame
-
-from .test_cli import run
 
 #: Depth quantisation of the layout: half a raw unit, metres.
 HALF_UNIT = 0.5 / REPLICA_DEPTH_SCALE + 1e-6
@@ -78,13 +75,12 @@ def test_replica_folder_with_scenes(scene: SyntheticScene, export: Path, tmp_pat
     reader = Replica(replica, scene=0)  # sorted: office0, room0
     assert reader.name == "replica-office0"
     np.testing.assert_array_equal(reader.intrinsics, scene.get_frame(0).camera.intrinsics)
-    with pytest.raises(InputError, match=r"holds the scenes \['office0', 'room0'\]"):
-        Replica(replica)
-    with pytest.raises(InputError, match="no scene 'kitchen'"):
+    assert Replica(replica).name == "replica-office0"  # scene: null picks the first
+    with pytest.raises(InputError, match="no .kitchen. in"):
         Replica(replica, scene="kitchen")
     with pytest.raises(InputError, match="out of range"):
         Replica(replica, scene=2)
-    with pytest.raises(InputError, match="dataset.scene does not apply"):
+    with pytest.raises(InputError, match="do not apply"):
         Replica(replica / "room0", scene="office0")
 
 
@@ -160,31 +156,3 @@ def test_root_errors(tmp_path: Path) -> None:
         Replica(tmp_path / "missing")
     with pytest.raises(InputError, match="neither a Replica scene folder"):
         Replica(tmp_path)
-
-
-@pytest.mark.slow
-def test_fuse_replica_export_end_to_end(tmp_path: Path) -> None:
-    from uniffield.geometry.mesh import write_ply
-
-    scene = SyntheticScene("test", 0, num_frames=30, width=320, height=240, root=tmp_path / "s")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # the synthetic depth fits Replica's 10 m
-        root = export_scene(scene, tmp_path / "room0", "replica")
-    gt = write_ply(scene.gt_mesh(), tmp_path / "gt.ply")
-    out = tmp_path / "run"
-    r = run(
-        [
-            "fuse",
-            "dataset=replica",
-            f"dataset.root={root}",
-            f"dataset.gt_mesh={gt}",
-            "grid.voxel_size=0.04",
-            "progress=false",
-            f"out={out}",
-        ]
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["fuse/frames"] == 30 and m["fuse/skipped_frames"] == 0
-    assert m["mesh/reference"] == "gt"
-    assert m["mesh/fscore"] >= 0.9, m

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import inspect
-import json
 import shutil
 from pathlib import Path
 
@@ -19,7 +18,6 @@ from uniffield.errors import InputError
 from uniffield.pipeline import FrameStream
 
 from .conftest import REPO
-from .test_cli import run
 
 N = 8
 
@@ -156,25 +154,3 @@ def test_yaml_keys_are_the_constructor_keywords(export: Path) -> None:
     cfg.root = str(export)
     reader = plugins.registries().build("dataset", cfg)
     assert isinstance(reader, ScanNet) and len(reader) == N
-
-
-@pytest.mark.slow
-def test_fuse_scannet_export_end_to_end(tmp_path: Path) -> None:
-    scene = SyntheticScene("test", 0, num_frames=30, width=320, height=240)
-    root = export_scene(scene, tmp_path / "scene", "scannet")
-    out = tmp_path / "run"
-    r = run(
-        [
-            "fuse",
-            "dataset=scannet",
-            f"dataset.root={root}",
-            "grid.voxel_size=0.04",
-            "progress=false",
-            f"out={out}",
-        ]
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["mesh/reference"] == "gt"
-    assert metrics["fuse/frames"] == 30
-    assert metrics["mesh/fscore"] >= 0.9, metrics

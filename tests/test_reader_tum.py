@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import inspect
-import json
 import math
 import shutil
 import warnings
@@ -19,10 +18,8 @@ from uniffield.data.export import TUM_DEPTH_SCALE, export_scene, tum_timestamps
 from uniffield.data.synthetic import SyntheticScene
 from uniffield.data.tum import CAMERAS, TUM, associate
 from uniffield.errors import InputError
-from uniffield.geometry.mesh import write_ply
 
 from .conftest import REPO
-from .test_cli import run
 
 N = 8
 
@@ -214,14 +211,14 @@ def test_bad_root_and_folder_of_sequences(export: Path, tmp_path: Path) -> None:
         TUM(None)  # type: ignore[arg-type]
     with pytest.raises(InputError, match="is not a folder"):
         TUM(tmp_path / "nowhere")
-    with pytest.raises(InputError, match="not a TUM RGB-D sequence"):
+    with pytest.raises(InputError, match="neither a TUM RGB-D sequence"):
         TUM(tmp_path)
     for name in ("b_seq", "a_seq"):
         shutil.copytree(export, tmp_path / "all" / name)
     assert TUM(tmp_path / "all").root.name == "a_seq"
     assert TUM(tmp_path / "all", scene=1).root.name == "b_seq"
     assert TUM(tmp_path / "all", scene="b_seq").name == "tum-b_seq"
-    with pytest.raises(InputError, match="does not apply"):
+    with pytest.raises(InputError, match="do not apply"):
         TUM(export, scene=1)
 
 
@@ -231,27 +228,3 @@ def test_yaml_keys_are_the_constructor_keywords(export: Path) -> None:
     cfg.root = str(export)
     reader = plugins.registries().build("dataset", cfg)
     assert isinstance(reader, TUM) and len(reader) == N
-
-
-@pytest.mark.slow
-def test_fuse_tum_export_end_to_end(tmp_path: Path) -> None:
-    scene = SyntheticScene("test", 0, num_frames=30, width=320, height=240)
-    root = export_scene(scene, tmp_path / "seq", "tum")
-    mesh = write_ply(scene.gt_mesh(), tmp_path / "gt.ply")
-    out = tmp_path / "run"
-    r = run(
-        [
-            "fuse",
-            "dataset=tum",
-            f"dataset.root={root}",
-            f"dataset.gt_mesh={mesh}",
-            "grid.voxel_size=0.04",
-            "progress=false",
-            f"out={out}",
-        ]
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["mesh/reference"] == "gt"
-    assert metrics["fuse/frames"] == 30
-    assert metrics["mesh/fscore"] >= 0.9, metrics

@@ -366,7 +366,7 @@ def run_export(cfg: DictConfig) -> dict[str, Any]:
 
     out = run_dir(cfg)
     scene = plugins.registries().build("dataset", cfg.dataset)
-    options = OmegaConf.to_container(cfg.options, resolve=True) or {}
+    options = OmegaConf.to_container(cfg.options, resolve=True) if cfg.options else {}
     if not isinstance(options, dict):
         raise ConfigError(f"options must be a mapping of layout keywords, got {options!r}")
     target = export_scene(

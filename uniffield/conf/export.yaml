@@ -11,7 +11,7 @@ stride: 1             # export every stride-th frame
 max_frames: null      # unused by export; kept so that debug configs compose
 gt_mesh: true         # also write the scene's ground-truth mesh as out/gt_mesh.ply (when it has one)
 progress: true
-options: {}           # layout-specific keywords (docs/data.md), e.g. {color_format: jpg}
+options: null         # layout-specific keywords (docs/data.md), e.g. options={color_format:jpg}
 
 hydra:
   run:

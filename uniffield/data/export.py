@@ -45,6 +45,10 @@ import numpy as np
 
 from uniffield.data.base import Scene
 from uniffield.errors import InputError
+from uniffield.geometry.transforms import (
+    rotation_to_quaternion,
+    slerp,
+)
 from uniffield.types import Camera, RGBDFrame
 
 __all__ = [
@@ -61,8 +65,6 @@ __all__ = [
     "export_scene",
     "export_sevenscenes",
     "export_tum",
-    "quaternion_to_rotation",
-    "rotation_to_quaternion",
     "tum_timestamps",
 ]
 
@@ -94,88 +96,6 @@ class ExportExistsError(InputError, FileExistsError):
 # --------------------------------------------------------------------------------------------
 # Conversions
 # --------------------------------------------------------------------------------------------
-
-
-def rotation_to_quaternion(rotation: Any) -> np.ndarray:
-    """Convert a 3x3 rotation matrix to a unit Hamilton quaternion ``(x, y, z, w)``, ``w >= 0``.
-
-    Uses Shepperd's method (the largest of ``w, x, y, z`` is computed from the diagonal, the others
-    from off-diagonal sums), which is accurate for every rotation including those near 180 degrees.
-    A slightly non-orthonormal input is first projected onto the nearest rotation (SVD).
-
-    Args:
-        rotation: ``(3, 3)`` rotation matrix (active, ``v' = R v``).
-
-    Returns:
-        ``(4,)`` float64 quaternion ``(x, y, z, w)`` of unit norm with ``w >= 0`` (TUM's order).
-
-    Raises:
-        InputError: when the input is not a finite 3x3 matrix with positive determinant.
-    """
-    m = np.asarray(rotation, dtype=np.float64)
-    if m.shape != (3, 3) or not np.all(np.isfinite(m)):
-        raise InputError(f"rotation: expected a finite 3x3 matrix, got shape {m.shape}")
-    u, _, vt = np.linalg.svd(m)
-    if np.linalg.det(u @ vt) < 0:
-        raise InputError("rotation: determinant is negative (a reflection, not a rotation)")
-    m = u @ vt
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    k = int(np.argmax([tr, m[0, 0], m[1, 1], m[2, 2]]))
-    if k == 0:
-        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-    elif k == 1:
-        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0))
-        q = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif k == 2:
-        s = 2.0 * math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 0.0))
-        q = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 0.0))
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
-    quat = np.asarray(q, dtype=np.float64)
-    quat /= np.linalg.norm(quat)
-    return -quat if quat[3] < 0 else quat
-
-
-def quaternion_to_rotation(quaternion: Any) -> np.ndarray:
-    """Convert a Hamilton quaternion ``(x, y, z, w)`` (any non-zero norm) to a 3x3 rotation.
-
-    Args:
-        quaternion: ``(4,)`` quaternion in TUM's order ``qx qy qz qw``; it is normalised first.
-
-    Returns:
-        ``(3, 3)`` float64 rotation matrix.
-
-    Raises:
-        InputError: when the quaternion is not 4 finite numbers with a non-zero norm.
-    """
-    q = np.asarray(quaternion, dtype=np.float64).reshape(-1)
-    n = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
-    if q.shape != (4,) or not np.all(np.isfinite(q)) or n < 1e-12:
-        raise InputError(f"quaternion: expected 4 finite numbers with non-zero norm, got {q}")
-    x, y, z, w = q / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
-    """Spherical linear interpolation between unit quaternions along the shorter arc."""
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + t * (q1 - q0)
-    else:
-        theta = math.acos(min(d, 1.0))
-        q = (math.sin((1 - t) * theta) * q0 + math.sin(t * theta) * q1) / math.sin(theta)
-    q = q / np.linalg.norm(q)
-    return -q if q[3] < 0 else q
 
 
 def depth_to_uint16(
@@ -640,7 +560,7 @@ def export_tum(
                         a = k / gt_per_frame
                         gt_lines.append(
                             _gt_line(
-                                t0 + a * (t_gt - t0), (1 - a) * tr0 + a * trans, _slerp(q0, quat, a)
+                                t0 + a * (t_gt - t0), (1 - a) * tr0 + a * trans, slerp(q0, quat, a)
                             )
                         )
                 gt_lines.append(_gt_line(t_gt, trans, quat))

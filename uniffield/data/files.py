@@ -8,15 +8,17 @@ raises :class:`~uniffield.errors.InputError` naming the file and the reason, so 
 
 from __future__ import annotations
 
+import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from uniffield.data.base import Scene
-from uniffield.data.io import read_depth_png, read_matrix, read_rgb
+from uniffield.data.io import image_size, read_depth, read_matrix, read_rgb
 from uniffield.errors import InputError
 from uniffield.types import Camera, Mesh, RGBDFrame, validate_intrinsics
 
@@ -39,6 +41,165 @@ class FrameRecord:
     color: Path
     depth: Path
     pose: np.ndarray | Path
+
+
+# --------------------------------------------------------------------------------------------
+# Finding the data: roots, sequences inside them, file names
+# --------------------------------------------------------------------------------------------
+
+
+def require_root(root: str | Path | None, reader: str, what: str) -> Path:
+    """``root`` as a folder path, or an :class:`InputError` saying what the reader needs.
+
+    Args:
+        root: the ``dataset.root`` value.
+        reader: the reader's name for messages ("Redwood").
+        what: what the folder should hold, for messages.
+    """
+    if root is None or str(root).strip() == "":
+        raise InputError(f"dataset.root: the {reader} reader needs {what}; set dataset.root=PATH")
+    p = Path(root).expanduser()
+    if not p.is_dir():
+        raise InputError(f"dataset.root: {p} is not a folder (the {reader} reader needs {what})")
+    return p
+
+
+def refuse_scene(scene: Any, reader: str, root: Path) -> None:
+    """Layouts that hold one sequence accept only ``scene: null``."""
+    if scene is not None:
+        raise InputError(
+            f"dataset.scene={scene!r}: a {reader} folder ({root}) holds one sequence, so "
+            "dataset.scene does not apply; leave it null and point dataset.root at the sequence"
+        )
+
+
+def pick_folder(
+    root: Path, names: Sequence[str], scene: int | str | None, what: str, where: str = ""
+) -> Path:
+    """Choose one of the sub-folders ``names`` of ``root`` by index or by name.
+
+    Args:
+        root: the folder holding them.
+        names: candidate folder names, sorted.
+        scene: an index into ``names`` (int or digit string), a folder name, or ``None`` (0).
+        what: what the folders are, for messages ("scenes", "sequences").
+        where: appended to messages (e.g. " in split val").
+
+    Raises:
+        InputError: when the name is not among ``names`` or the index is out of range.
+    """
+    if not names:
+        raise InputError(f"dataset.root: {root} holds no {what}{where}")
+    if scene is None:
+        scene = 0
+    if isinstance(scene, str) and not scene.strip().isdigit():
+        if scene not in names:
+            shown = list(names[:10]) + (["..."] if len(names) > 10 else [])
+            raise InputError(f"dataset.scene: no {scene!r} in {root}{where}; have {shown}")
+        return root / scene
+    i = int(scene)
+    if not 0 <= i < len(names):
+        raise InputError(
+            f"dataset.scene={i} out of range: {root} has {len(names)} {what}{where} "
+            f"(indices 0..{len(names) - 1}: {list(names[:10])})"
+        )
+    return root / names[i]
+
+
+def choose_sequence(
+    root: Path,
+    scene: int | str | None,
+    split: str | None,
+    is_sequence: Callable[[Path], bool],
+    what: str,
+    in_split: Callable[[Path, str], set[str]] | None = None,
+    neither: str = "",
+) -> Path:
+    """Resolve ``root`` (one sequence, or a folder of them) with ``scene`` / ``split``.
+
+    Args:
+        root: ``dataset.root``, an existing folder.
+        scene: index into the (split's) sorted sequences, a folder name, or ``None`` (the first).
+        split: a split name, or ``None`` for all sequences.
+        is_sequence: whether a folder is one sequence of the layout.
+        what: what a sequence is called, for messages ("7-Scenes sequences").
+        in_split: the folder names a split lists (``None``: the layout has no splits).
+        neither: the message when ``root`` is neither a sequence nor holds any.
+
+    Raises:
+        InputError: ``scene`` / ``split`` given for a sequence folder, an unknown split, or a
+            sequence that cannot be found.
+    """
+    if is_sequence(root):
+        if scene not in (None, 0, "0") or split is not None:
+            raise InputError(
+                f"dataset.root: {root} is one sequence folder, so dataset.scene and "
+                "dataset.split do not apply; leave them null"
+            )
+        return root
+    names = sorted(p.name for p in root.iterdir() if p.is_dir() and is_sequence(p))
+    if not names and neither:
+        raise InputError(f"dataset.root: {root} is neither {neither}")
+    where = ""
+    if split is not None:
+        if in_split is None:
+            raise InputError(f"dataset.split={split!r}: this layout has no splits; leave it null")
+        wanted = in_split(root, split)
+        names = [n for n in names if n in wanted]
+        where = f" in split {split}"
+    return pick_folder(root, names, scene, what, where)
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key comparing runs of digits as numbers (``"img2" < "img10"``)."""
+    return tuple(
+        (0, int(part), "") if part.isdigit() else (1, 0, part)
+        for part in re.split(r"(\d+)", name)
+        if part
+    )
+
+
+def resolve_in_root(path: str | Path, root: Path) -> Path:
+    """A user-given path: absolute, relative to the working folder, or else relative to ``root``."""
+    p = Path(path).expanduser()
+    if p.is_absolute() or p.exists():
+        return p
+    return root / p
+
+
+def first_readable_size(paths: Sequence[Path], what: str) -> tuple[int, int]:
+    """``(width, height)`` of the first readable image among ``paths`` (broken ones skipped)."""
+    errors = []
+    for p in list(paths)[:20]:
+        try:
+            return image_size(p)
+        except InputError as e:
+            errors.append(str(e))
+    raise InputError(f"no readable {what} image among the first frames: {'; '.join(errors[:3])}")
+
+
+def check_image_size(paths: Sequence[Path], expected: tuple[int, int], hint: str) -> None:
+    """The first readable depth image among ``paths`` must be ``expected`` ``(width, height)``.
+
+    Raises:
+        InputError: naming the file, both sizes and ``hint`` (where the calibration came from).
+    """
+    for p in list(paths)[:20]:
+        try:
+            size = image_size(p)
+        except InputError:
+            continue
+        if size != tuple(expected):
+            raise InputError(
+                f"{p}: depth image is {size[0]}x{size[1]} but the calibration is "
+                f"{expected[0]}x{expected[1]} ({hint})"
+            )
+        return
+
+
+# --------------------------------------------------------------------------------------------
+# Reading frames
+# --------------------------------------------------------------------------------------------
 
 
 def select(records: Sequence[FrameRecord], stride: int, max_frames: int | None) -> list:
@@ -123,7 +284,7 @@ class FileScene(Scene):
         else:
             pose = np.asarray(rec.pose, dtype=np.float64)
             pose_src = f"{rec.frame_id} pose"
-        depth = read_depth_png(rec.depth, self.depth_scale, self.invalid_depth)
+        depth = read_depth(rec.depth, self.depth_scale, self.invalid_depth)
         h, w = depth.shape
         if (w, h) != self.depth_size:
             raise InputError(

@@ -17,7 +17,6 @@ module also holds the small helpers that the Redwood and Replica readers share (
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,11 +24,18 @@ from typing import Any
 
 import numpy as np
 
-from uniffield.data.export import quaternion_to_rotation
-from uniffield.data.files import FileScene, FrameRecord, select
-from uniffield.data.io import image_size, read_rgb
+from uniffield.data.files import (
+    FileScene,
+    FrameRecord,
+    check_image_size,
+    first_readable_size,
+    refuse_scene,
+    require_root,
+    select,
+)
 from uniffield.errors import InputError
-from uniffield.types import Camera, RGBDFrame, validate_pose
+from uniffield.geometry.transforms import quaternion_to_rotation
+from uniffield.types import RGBDFrame, validate_pose
 
 #: Defaults of the keys ``config.yaml`` (and the dataset config) may set.
 FOLDER_DEFAULTS: dict[str, Any] = {
@@ -50,100 +56,6 @@ _NAME_EXTS = (*COLOR_EXTS, ".npy")
 # --------------------------------------------------------------------------------------------
 # Helpers shared by the Redwood, Replica and folder readers
 # --------------------------------------------------------------------------------------------
-
-
-def require_root(root: str | Path | None, reader: str, what: str) -> Path:
-    """``root`` as a folder path, or an :class:`InputError` saying what the reader needs.
-
-    Args:
-        root: the ``dataset.root`` value.
-        reader: the reader's name for messages ("Redwood").
-        what: what the folder should hold, for messages.
-    """
-    if root is None or str(root).strip() == "":
-        raise InputError(f"dataset.root: the {reader} reader needs {what}; set dataset.root=PATH")
-    p = Path(root).expanduser()
-    if not p.is_dir():
-        raise InputError(f"dataset.root: {p} is not a folder (the {reader} reader needs {what})")
-    return p
-
-
-def refuse_scene(scene: Any, reader: str, root: Path) -> None:
-    """Layouts that hold one sequence accept only ``scene: null``."""
-    if scene is not None:
-        raise InputError(
-            f"dataset.scene={scene!r}: a {reader} folder ({root}) holds one sequence, so "
-            "dataset.scene does not apply; leave it null and point dataset.root at the sequence"
-        )
-
-
-def natural_key(name: str) -> tuple:
-    """Sort key comparing runs of digits as numbers (``"img2" < "img10"``)."""
-    return tuple(
-        (0, int(part), "") if part.isdigit() else (1, 0, part)
-        for part in re.split(r"(\d+)", name)
-        if part
-    )
-
-
-def resolve_in_root(path: str | Path, root: Path) -> Path:
-    """A user-given path: absolute, relative to the working folder, or else relative to ``root``."""
-    p = Path(path).expanduser()
-    if p.is_absolute() or p.exists():
-        return p
-    return root / p
-
-
-def check_image_size(paths: Sequence[Path], expected: tuple[int, int], hint: str) -> None:
-    """The first readable image among ``paths`` must be ``expected`` ``(width, height)``.
-
-    Raises:
-        InputError: naming the file, both sizes and ``hint`` (where the calibration came from).
-    """
-    for p in paths[:20]:
-        try:
-            size = image_size(p) if p.suffix.lower() != ".npy" else _npy_size(p)
-        except InputError:
-            continue
-        if size != tuple(expected):
-            raise InputError(
-                f"{p}: depth image is {size[0]}x{size[1]} but the calibration is "
-                f"{expected[0]}x{expected[1]} ({hint})"
-            )
-        return
-
-
-def _npy_size(path: Path) -> tuple[int, int]:
-    try:
-        arr = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read depth array ({e})") from None
-    if arr.ndim != 2:
-        raise InputError(f"{path}: depth array must be HxW, got shape {arr.shape}")
-    return int(arr.shape[1]), int(arr.shape[0])
-
-
-def read_depth_npy(path: Path, scale: float) -> np.ndarray:
-    """Read a ``.npy`` depth map: float arrays are metres, integer arrays raw units / ``scale``.
-
-    Non-finite and non-positive values become 0 (no measurement).
-    """
-    if not path.is_file():
-        raise InputError(f"{path}: depth array not found")
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read depth array ({e})") from None
-    if arr.ndim != 2:
-        raise InputError(f"{path}: depth array must be HxW, got shape {arr.shape}")
-    if np.issubdtype(arr.dtype, np.floating):
-        depth = arr.astype(np.float32)
-    elif np.issubdtype(arr.dtype, np.integer):
-        depth = arr.astype(np.float32) / np.float32(scale)
-    else:
-        raise InputError(f"{path}: depth array must hold numbers, got {arr.dtype}")
-    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-    return depth
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,7 +281,7 @@ class Folder(FileScene):
         k, size = parse_intrinsics(self.root / "intrinsics.txt")
         depths = [r.depth for r in records]
         if size is None:
-            size = self._first_size(depths)
+            size = first_readable_size(depths, "depth")
         else:
             check_image_size(depths, size, f"{self.root / 'intrinsics.txt'}")
         super().__init__(records, k, size, scale, name=self.root.name, gt_mesh=gt_mesh)
@@ -378,18 +290,6 @@ class Folder(FileScene):
         color = _find(self.root / "rgb", p.name, COLOR_EXTS)
         depth = _find(self.root / "depth", p.name, DEPTH_EXTS)
         return FrameRecord(p.name, color, depth, p.pose)
-
-    @staticmethod
-    def _first_size(paths: list[Path]) -> tuple[int, int]:
-        for p in paths[:20]:
-            try:
-                return image_size(p) if p.suffix.lower() != ".npy" else _npy_size(p)
-            except InputError:
-                continue
-        raise InputError(
-            f"no readable depth image among the first frames ({paths[0]}, ...); intrinsics.txt "
-            "has no width and height to fall back on"
-        )
 
     def get_frame(self, index: int) -> RGBDFrame:
         rec = self.records[index]
@@ -405,22 +305,4 @@ class Folder(FileScene):
                 f"{rec.frame_id!r} listed in {where}"
             )
         validate_pose(rec.pose, where)
-        if rec.depth.suffix.lower() != ".npy":
-            return super().get_frame(index)
-        return self._npy_frame(rec)
-
-    def _npy_frame(self, rec: FrameRecord) -> RGBDFrame:
-        """:meth:`FileScene.get_frame` for a float ``.npy`` depth map (same checks)."""
-        depth = read_depth_npy(rec.depth, self.depth_scale)
-        h, w = depth.shape
-        if (w, h) != self.depth_size:
-            raise InputError(
-                f"{rec.depth}: depth array is {w}x{h}, expected {self.depth_size[0]}x"
-                f"{self.depth_size[1]} like the calibration"
-            )
-        valid = depth > 0
-        if not valid.any():
-            raise InputError(f"{rec.depth}: no valid depth pixel (all zero)")
-        self._check_unit(rec.depth, float(np.median(depth[valid])))
-        camera = Camera(self.intrinsics, w, h, np.asarray(rec.pose, dtype=np.float64))
-        return RGBDFrame(rgb=read_rgb(rec.color), depth=depth, camera=camera, frame_id=rec.frame_id)
+        return super().get_frame(index)

@@ -74,11 +74,52 @@ def read_matrix(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
     return values.reshape(shape)
 
 
+def read_depth_npy(path: str | Path, scale: float) -> np.ndarray:
+    """Read a ``.npy`` depth map: float arrays are metres, integer arrays raw units / ``scale``.
+
+    Non-finite and negative values become 0 (no measurement). Never unpickles.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: depth array not found")
+    try:
+        arr = np.load(p, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise InputError(f"{p}: cannot read depth array ({e})") from None
+    if arr.ndim != 2:
+        raise InputError(f"{p}: depth array must be HxW, got shape {arr.shape}")
+    if np.issubdtype(arr.dtype, np.floating):
+        depth = arr.astype(np.float32)
+    elif np.issubdtype(arr.dtype, np.integer):
+        depth = arr.astype(np.float32) / np.float32(scale)
+    else:
+        raise InputError(f"{p}: depth array must hold numbers, got {arr.dtype}")
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
+
+
+def read_depth(path: str | Path, scale: float, invalid: tuple[int, ...] = (0,)) -> np.ndarray:
+    """Depth in metres from a 16-bit PNG (:func:`read_depth_png`) or a ``.npy`` array."""
+    if Path(path).suffix.lower() == ".npy":
+        return read_depth_npy(path, scale)
+    return read_depth_png(path, scale, invalid)
+
+
 def image_size(path: str | Path) -> tuple[int, int]:
-    """``(width, height)`` of an image file, read from its header only."""
+    """``(width, height)`` of an image file (or ``.npy`` array), read from its header only."""
     from PIL import Image, UnidentifiedImageError
 
     p = Path(path)
+    if p.suffix.lower() == ".npy":
+        try:
+            arr = np.load(p, mmap_mode="r", allow_pickle=False)
+        except FileNotFoundError:
+            raise InputError(f"{p}: depth array not found") from None
+        except (OSError, ValueError) as e:
+            raise InputError(f"{p}: cannot read depth array ({e})") from None
+        if arr.ndim != 2:
+            raise InputError(f"{p}: depth array must be HxW, got shape {arr.shape}")
+        return int(arr.shape[1]), int(arr.shape[0])
     try:
         with Image.open(p) as im:
             return int(im.width), int(im.height)
@@ -86,14 +127,3 @@ def image_size(path: str | Path) -> tuple[int, int]:
         raise InputError(f"{p}: image not found") from None
     except (UnidentifiedImageError, OSError, ValueError) as e:
         raise InputError(f"{p}: cannot read image ({e})") from None
-
-
-def first_readable_size(paths: list[Path], what: str) -> tuple[int, int]:
-    """The size of the first readable image among ``paths`` (a broken first frame is skipped)."""
-    errors = []
-    for p in paths[:20]:
-        try:
-            return image_size(p)
-        except InputError as e:
-            errors.append(str(e))
-    raise InputError(f"no readable {what} image among the first frames: {'; '.join(errors[:3])}")

@@ -21,13 +21,15 @@ from typing import Any
 
 import numpy as np
 
-from uniffield.data.files import FileScene, FrameRecord, select
-from uniffield.data.folder import (
+from uniffield.data.files import (
+    FileScene,
+    FrameRecord,
     check_image_size,
     natural_key,
     refuse_scene,
     require_root,
     resolve_in_root,
+    select,
 )
 from uniffield.errors import InputError
 

@@ -21,8 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from uniffield.data.files import FileScene, FrameRecord, select
-from uniffield.data.folder import check_image_size, require_root
+from uniffield.data.files import (
+    FileScene,
+    FrameRecord,
+    check_image_size,
+    choose_sequence,
+    require_root,
+    select,
+)
 from uniffield.errors import InputError
 
 #: Raw Replica depth units per metre (65535 = 10 m).
@@ -43,34 +49,6 @@ _CAM_KEYS = {"w": "width", "h": "height", "fx": "fx", "fy": "fy", "cx": "cx", "c
 
 def _is_scene_folder(p: Path) -> bool:
     return (p / "traj.txt").is_file() or (p / "results").is_dir()
-
-
-def scene_folder(root: Path, scene: int | str | None) -> Path:
-    """Resolve ``root`` (a scene folder or the Replica folder) and ``scene`` to a scene folder."""
-    if _is_scene_folder(root):
-        if scene is not None and str(scene) != root.name:
-            raise InputError(
-                f"dataset.scene={scene!r}: {root} is a scene folder (it has traj.txt / "
-                "results/), so dataset.scene does not apply; leave it null"
-            )
-        return root
-    scenes = sorted(p.name for p in root.iterdir() if p.is_dir() and _is_scene_folder(p))
-    if not scenes:
-        raise InputError(
-            f"{root}: neither a Replica scene folder (results/, traj.txt) nor a folder of them"
-        )
-    if scene is None:
-        raise InputError(
-            f"dataset.scene: {root} holds the scenes {scenes}; pick one by name or index"
-        )
-    if isinstance(scene, str) and not scene.isdigit():
-        if scene not in scenes:
-            raise InputError(f"dataset.scene: no scene {scene!r} in {root}; have {scenes}")
-        return root / scene
-    i = int(scene)
-    if not 0 <= i < len(scenes):
-        raise InputError(f"dataset.scene={i} out of range: {root} has scenes {scenes}")
-    return root / scenes[i]
 
 
 def read_traj(path: Path) -> list[np.ndarray]:
@@ -177,7 +155,14 @@ class Replica(FileScene):
         gt_mesh: str | None = None,
     ) -> None:
         base = require_root(root, "Replica", "a scene folder (results/, traj.txt)")
-        self.root = scene_folder(base, scene)
+        self.root = choose_sequence(
+            base,
+            scene,
+            None,
+            _is_scene_folder,
+            "Replica scenes",
+            neither="a Replica scene folder (results/, traj.txt) nor a folder of them",
+        )
         given = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "width": width, "height": height}
         calib, source = self._calibration({**given, "depth_scale": depth_scale})
         records = select(self._records(), stride, max_frames)

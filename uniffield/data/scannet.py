@@ -20,8 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from uniffield.data.files import FileScene, FrameRecord, check_counts, select
-from uniffield.data.io import first_readable_size, read_matrix
+from uniffield.data.files import (
+    FileScene,
+    FrameRecord,
+    check_counts,
+    choose_sequence,
+    first_readable_size,
+    select,
+)
+from uniffield.data.io import read_matrix
 from uniffield.errors import InputError
 from uniffield.types import RGBDFrame
 
@@ -33,39 +40,6 @@ SCENE_NAME_RE = re.compile(r"^scene\d{4}_\d{2}$")
 SPLITS = ("train", "val", "test")
 _COLOR_EXT = (".jpg", ".jpeg", ".png")
 _LOST_POSE = "pose is -inf/NaN (ScanNet marks frames the tracker lost this way)"
-
-
-def pick_folder(
-    root: Path, names: Sequence[str], scene: int | str | None, what: str, where: str = ""
-) -> Path:
-    """Choose one of the sub-folders ``names`` of ``root`` by index or by name.
-
-    Args:
-        root: the folder holding them.
-        names: candidate folder names, sorted.
-        scene: an index into ``names`` (int or digit string), a folder name, or ``None`` (0).
-        what: what the folders are, for messages ("scenes", "sequences").
-        where: appended to range errors (e.g. " in split val").
-
-    Raises:
-        InputError: when the name is not among ``names`` or the index is out of range.
-    """
-    if not names:
-        raise InputError(f"dataset.root: {root} holds no {what}{where}")
-    if scene is None:
-        scene = 0
-    if isinstance(scene, str) and not scene.strip().isdigit():
-        if scene not in names:
-            shown = list(names[:10]) + (["..."] if len(names) > 10 else [])
-            raise InputError(f"dataset.scene: no {scene!r} in {root}{where}; have {shown}")
-        return root / scene
-    i = int(scene)
-    if not 0 <= i < len(names):
-        raise InputError(
-            f"dataset.scene={i} out of range: {root} has {len(names)} {what}{where} "
-            f"(indices 0..{len(names) - 1})"
-        )
-    return root / names[i]
 
 
 def is_scene_folder(path: Path) -> bool:
@@ -89,37 +63,19 @@ def _split_scenes(root: Path, split: str) -> set[str]:
 
 
 def scene_folder(root: Path, scene: int | str | None, split: str | None) -> Path:
-    """Resolve ``root`` (a scene folder or a ``scans/`` folder of scenes) to one scene folder.
-
-    Raises:
-        InputError: ``root`` is missing or not a folder, ``scene``/``split`` given for a scene
-            folder, or the scene cannot be found.
-    """
+    """Resolve ``root`` (a scene folder or a ``scans/`` folder of scenes) to one scene folder."""
     if not root.is_dir():
         raise InputError(f"dataset.root: {root} is not a folder")
-    if is_scene_folder(root):
-        if scene not in (None, 0, "0") or split is not None:
-            raise InputError(
-                f"dataset.root: {root} is a scene folder (it holds color/, depth/, pose/), so "
-                "dataset.scene and dataset.split do not apply; leave them null"
-            )
-        return root
-    names = sorted(
-        p.name
-        for p in root.iterdir()
-        if p.is_dir() and (is_scene_folder(p) or SCENE_NAME_RE.match(p.name))
+    return choose_sequence(
+        root,
+        scene,
+        split,
+        is_scene_folder,
+        "scenes",
+        in_split=_split_scenes,
+        neither="a ScanNet scene export (color/, depth/, pose/, intrinsic/) nor a folder of "
+        "them (scene0000_00/, ...)",
     )
-    where = ""
-    if split is not None:
-        wanted = _split_scenes(root, split)
-        names = [n for n in names if n in wanted]
-        where = f" in split {split}"
-    if not names and not where:
-        raise InputError(
-            f"dataset.root: {root} is neither a ScanNet scene export (color/, depth/, pose/, "
-            "intrinsic/) nor a folder of them (scene0000_00/, ...)"
-        )
-    return pick_folder(root, names, scene, "scenes", where)
 
 
 def numbered_files(folder: Path, suffixes: Sequence[str]) -> dict[int, Path]:

@@ -7,8 +7,15 @@ from pathlib import Path
 
 import numpy as np
 
-from uniffield.data.files import FileScene, FrameRecord, select
-from uniffield.data.io import first_readable_size, read_matrix
+from uniffield.data.files import (
+    FileScene,
+    FrameRecord,
+    choose_sequence,
+    first_readable_size,
+    require_root,
+    select,
+)
+from uniffield.data.io import read_matrix
 from uniffield.errors import InputError
 
 #: The Kinect depth camera of 7-Scenes (the data set's documented calibration).
@@ -16,42 +23,19 @@ DEFAULT_INTRINSICS = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0
 _FRAME_RE = re.compile(r"^frame-(\d+)\.pose\.txt$")
 
 
-def _sequence_folder(root: Path, scene: int | str | None, split: str | None) -> Path:
-    """Resolve ``root`` (a sequence or a scene folder) with ``scene`` / ``split`` to a sequence."""
-    if not root.is_dir():
-        raise InputError(f"dataset.root: {root} is not a folder")
-    seqs = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("seq-"))
-    if not seqs:
-        if scene not in (None, 0, "0") or split is not None:
-            raise InputError(
-                f"dataset.root: {root} is a sequence folder (no seq-NN folders inside), so "
-                "dataset.scene and dataset.split do not apply; leave them null"
-            )
-        return root
-    if split is not None:
-        if split not in ("train", "test"):
-            raise InputError(f"dataset.split must be train, test or null, got {split!r}")
-        listing = root / f"{split.capitalize()}Split.txt"
-        if not listing.is_file():
-            raise InputError(f"dataset.split={split}: {listing} not found")
-        wanted = {
-            f"seq-{int(m.group(1)):02d}"
-            for m in re.finditer(r"sequence(\d+)", listing.read_text(errors="replace"))
-        }
-        seqs = [s for s in seqs if s in wanted]
-    if scene is None:
-        scene = 0
-    if isinstance(scene, str) and not scene.isdigit():
-        if scene not in seqs:
-            raise InputError(f"dataset.scene: no sequence {scene!r} in {root}; have {seqs}")
-        return root / scene
-    i = int(scene)
-    if not 0 <= i < len(seqs):
-        raise InputError(
-            f"dataset.scene={i} out of range: {root} has {len(seqs)} sequences "
-            f"{seqs}" + (f" in split {split}" if split else "")
-        )
-    return root / seqs[i]
+def _is_sequence(folder: Path) -> bool:
+    return any(folder.glob("frame-*.pose.txt"))
+
+
+def _split_sequences(root: Path, split: str) -> set[str]:
+    """The ``seq-NN`` folders ``TrainSplit.txt`` / ``TestSplit.txt`` list (``sequence1``)."""
+    if split not in ("train", "test"):
+        raise InputError(f"dataset.split must be train, test or null, got {split!r}")
+    listing = root / f"{split.capitalize()}Split.txt"
+    if not listing.is_file():
+        raise InputError(f"dataset.split={split}: {listing} not found")
+    text = listing.read_text(errors="replace")
+    return {f"seq-{int(m.group(1)):02d}" for m in re.finditer(r"sequence(\d+)", text)}
 
 
 class SevenScenes(FileScene):
@@ -85,9 +69,17 @@ class SevenScenes(FileScene):
         depth_scale: float = 1000.0,
         gt_mesh: str | None = None,
     ) -> None:
-        if root is None:
-            raise InputError("dataset.root: the 7-Scenes reader needs the sequence folder")
-        self.root = _sequence_folder(Path(root).expanduser(), scene, split)
+        base = require_root(root, "7-Scenes", "a sequence folder (frame-NNNNNN.pose.txt, ...)")
+        self.root = choose_sequence(
+            base,
+            scene,
+            split,
+            _is_sequence,
+            "7-Scenes sequences",
+            in_split=_split_sequences,
+            neither="a 7-Scenes sequence (frame-NNNNNN.pose.txt files) nor a folder of them "
+            "(seq-01/, ...)",
+        )
         ids = sorted(
             m.group(1) for f in self.root.iterdir() if (m := _FRAME_RE.match(f.name)) is not None
         )

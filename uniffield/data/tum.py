@@ -23,10 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from uniffield.data.files import FileScene, FrameRecord, select
-from uniffield.data.io import first_readable_size
-from uniffield.data.scannet import pick_folder
+from uniffield.data.files import (
+    FileScene,
+    FrameRecord,
+    choose_sequence,
+    first_readable_size,
+    select,
+)
 from uniffield.errors import InputError
+from uniffield.geometry.transforms import pose_matrix, slerp
 
 #: The documented calibrations of TUM's Kinects (``fx fy cx cy`` for 640x480), and ROS' default.
 CAMERAS: dict[str, tuple[float, float, float, float]] = {
@@ -189,38 +194,6 @@ def associate(first: np.ndarray, second: np.ndarray, max_diff: float) -> list[tu
     return sorted(pairs)
 
 
-def quaternion_matrix(q: np.ndarray) -> np.ndarray:
-    """3x3 rotation of a unit Hamilton quaternion ``(x, y, z, w)``."""
-    x, y, z, w = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
-    """Spherical linear interpolation of unit quaternions along the shorter arc (unit result)."""
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + t * (q1 - q0)
-    else:
-        theta = math.acos(min(d, 1.0))
-        q = (math.sin((1 - t) * theta) * q0 + math.sin(t * theta) * q1) / math.sin(theta)
-    return q / np.linalg.norm(q)
-
-
-def _pose(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = quaternion_matrix(quaternion)
-    out[:3, 3] = translation
-    return out
-
-
 def pose_at(traj: Trajectory, t: float, max_diff: float, mode: str) -> np.ndarray | None:
     """The camera-to-world pose at time ``t``, or ``None`` when no sample is close enough.
 
@@ -241,12 +214,12 @@ def pose_at(traj: Trajectory, t: float, max_diff: float, mode: str) -> np.ndarra
             a = (t - t0) / (t1 - t0)
             trans = (1 - a) * traj.translations[before] + a * traj.translations[after]
             quat = slerp(traj.quaternions[before], traj.quaternions[after], a)
-            return _pose(trans, quat)
+            return pose_matrix(trans, quat)
     near = [k for k in (before, after) if 0 <= k < len(times)]
     k = min(near, key=lambda k: abs(float(times[k]) - t))
     if abs(float(times[k]) - t) >= max_diff:
         return None
-    return _pose(traj.translations[k], traj.quaternions[k])
+    return pose_matrix(traj.translations[k], traj.quaternions[k])
 
 
 # --------------------------------------------------------------------------------------------
@@ -255,28 +228,18 @@ def pose_at(traj: Trajectory, t: float, max_diff: float, mode: str) -> np.ndarra
 
 
 def sequence_folder(root: Path, scene: int | str | None) -> Path:
-    """Resolve ``root`` (a sequence, or a folder of sequences) with ``scene`` to a sequence.
-
-    Raises:
-        InputError: ``root`` is not a folder, ``scene`` is given for a sequence folder, or the
-            sequence cannot be found.
-    """
+    """Resolve ``root`` (a sequence, or a folder of sequences) with ``scene`` to a sequence."""
     if not root.is_dir():
         raise InputError(f"dataset.root: {root} is not a folder")
-    if (root / "rgb.txt").is_file():
-        if scene not in (None, 0, "0"):
-            raise InputError(
-                f"dataset.root: {root} is a sequence folder (it holds rgb.txt), so "
-                "dataset.scene does not apply; leave it null"
-            )
-        return root
-    names = sorted(p.name for p in root.iterdir() if (p / "rgb.txt").is_file())
-    if not names:
-        raise InputError(
-            f"dataset.root: {root} is not a TUM RGB-D sequence (no rgb.txt) nor a folder of "
-            "sequences (rgbd_dataset_freiburg1_xyz/, ...)"
-        )
-    return pick_folder(root, names, scene, "sequences")
+    return choose_sequence(
+        root,
+        scene,
+        None,
+        lambda p: (p / "rgb.txt").is_file(),
+        "sequences",
+        neither="a TUM RGB-D sequence (no rgb.txt) nor a folder of sequences "
+        "(rgbd_dataset_freiburg1_xyz/, ...)",
+    )
 
 
 def _named_camera(camera: str, root: Path) -> str | None:
