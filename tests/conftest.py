@@ -58,3 +58,13 @@ def compose(tmp_path: Path) -> Iterator:
 
         yield _compose
     GlobalHydra.instance().clear()
+
+
+@pytest.fixture(scope="session")
+def scene(tmp_path_factory: pytest.TempPathFactory):
+    """A small synthetic test scene (8 frames of 160x120) with exact poses and geometry, rendered
+    once per test session; readers' round-trip tests export it to their layouts."""
+    from uniffield.data.synthetic import SyntheticScene
+
+    root = tmp_path_factory.mktemp("synthetic")
+    return SyntheticScene("test", 0, num_frames=8, width=160, height=120, root=root)

@@ -17,13 +17,6 @@ FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory: pytest.TempPathFactory) -> SyntheticScene:
-    return SyntheticScene(
-        "test", 0, num_frames=8, width=160, height=120, root=tmp_path_factory.mktemp("syn")
-    )
-
-
-@pytest.fixture(scope="module")
 def export(scene: SyntheticScene, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return export_folder(scene, tmp_path_factory.mktemp("folder") / "my_scan")
 

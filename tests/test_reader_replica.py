@@ -20,13 +20,6 @@ HALF_UNIT = 0.5 / REPLICA_DEPTH_SCALE + 1e-6
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory: pytest.TempPathFactory) -> SyntheticScene:
-    return SyntheticScene(
-        "test", 0, num_frames=8, width=160, height=120, root=tmp_path_factory.mktemp("syn")
-    )
-
-
-@pytest.fixture(scope="module")
 def export(scene: SyntheticScene, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return export_replica(scene, tmp_path_factory.mktemp("replica") / "room0")
 

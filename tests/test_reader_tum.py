@@ -25,12 +25,6 @@ N = 8
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory: pytest.TempPathFactory) -> SyntheticScene:
-    root = tmp_path_factory.mktemp("synthetic")
-    return SyntheticScene("test", 0, num_frames=N, width=160, height=120, root=root)
-
-
-@pytest.fixture(scope="module")
 def export(scene: SyntheticScene, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return export_scene(scene, tmp_path_factory.mktemp("tum") / "seq", "tum")
 
