@@ -15,14 +15,15 @@ from uniffield.types import Camera, Mesh
 
 
 def camera_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """World-space ray origins and unit directions for every pixel centre.
+    """World-space ray origins and unit directions for every pixel centre (pixel ``(u, v)`` is
+    at integer coordinates, the convention of the synthetic renderer and of fusion).
 
     Returns:
         ``(H, W, 3)`` origins and ``(H, W, 3)`` unit directions (float32).
     """
-    u, v = np.meshgrid(
-        np.arange(camera.width, dtype=np.float64) + 0.5,
-        np.arange(camera.height, dtype=np.float64) + 0.5,
+    u, v = np.meshgrid(  # integer pixel coordinates are pixel centres (as everywhere here)
+        np.arange(camera.width, dtype=np.float64),
+        np.arange(camera.height, dtype=np.float64),
     )
     d_cam = np.stack(
         [(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], axis=-1
