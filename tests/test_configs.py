@@ -13,6 +13,14 @@ from uniffield.types import VoxelGrid
 GROUPS = [*KINDS, "experiment", "trainer", "debug"]
 
 
+#: Arguments some kinds receive at run time rather than from their config.
+RUNTIME_ARGS = {
+    "backend": {"grid": VoxelGrid((0, 0, 0), 0.1, (8, 8, 8)), "device": "cpu"},
+    "refiner": {"in_channels": 8},
+    "head": {"in_dim": 16, "feature_dim": 8},
+}
+
+
 def _export(layout: str, tmp_path) -> str:
     """A tiny synthetic scene written in ``layout``, for readers that need a folder."""
     from uniffield.data.export import LAYOUTS, export_scene
@@ -47,9 +55,7 @@ def test_every_component_option_instantiates(compose, kind: str, tmp_path) -> No
             if kind in ("dataset", "backend", "renderer")
             else compose("fuse", [f"+{kind}={option}"])
         )
-        extra = {}
-        if kind == "backend":
-            extra = {"grid": VoxelGrid((0, 0, 0), 0.1, (8, 8, 8)), "device": "cpu"}
+        extra = RUNTIME_ARGS.get(kind, {})
         obj = regs.build(kind, cfg[kind], **extra)
         assert cfg[kind].name in regs[kind]
         if cfg[kind].name != "none":

@@ -101,6 +101,27 @@ def _cnn_small(**kw: Any) -> Any:
     return CNNSmall(**kw)
 
 
+def _resnet_fpn(**kw: Any) -> Any:
+    """A small ResNet + FPN image encoder, as in Atlas (trainable; random until trained)."""
+    from uniffield.encoders.fpn import ResNetFPN
+
+    return ResNetFPN(**kw)
+
+
+def _unet3d(in_channels: int, **kw: Any) -> Any:
+    """A 3D U-Net refining [V_c, V_d, V_u] into the unified feature volume V_psi."""
+    from uniffield.networks.unet3d import UNet3D
+
+    return UNet3D(in_channels=in_channels, **kw)
+
+
+def _mlp_heads(in_dim: int, feature_dim: int = 0, **kw: Any) -> Any:
+    """Three MLP decoders (rgb, semantic feature, TSDF), each with a log-variance head."""
+    from uniffield.networks.heads import FieldHeads
+
+    return FieldHeads(in_dim=in_dim, feature_dim=feature_dim, **kw)
+
+
 def _hashing(**kw: Any) -> Any:
     """Deterministic hashed character n-gram text embeddings (tests, offline fallback)."""
     from uniffield.text.hashing import HashingTextEncoder
@@ -123,6 +144,9 @@ def uniffield_register(registry: Registries) -> None:
         registry.dataset.register(name, _reader(module, cls, doc))
     registry.backend.register("dense", _dense)
     registry.encoder.register("cnn_small", _cnn_small)
+    registry.encoder.register("resnet_fpn", _resnet_fpn)
+    registry.refiner.register("unet3d", _unet3d)
+    registry.head.register("mlp", _mlp_heads)
     registry.text_encoder.register("hashing", _hashing)
     registry.renderer.register("mesh", _mesh_renderer)
     for kind in KINDS:

@@ -61,11 +61,14 @@ class Refiner(Protocol):
 
 @runtime_checkable
 class Head(Protocol):
-    """A decoder: unified features ``(N, C)`` to a mean ``(N, D)`` and a log-variance ``(N, 1)``."""
+    """The field's decoders: unified features ``(..., C)`` to a dict of outputs, each mean with
+    its log-variance: ``rgb`` (..., 3) and ``rgb_logvar`` (..., 1), ``feature`` (..., D) and
+    ``feature_logvar`` (both ``None`` without a feature head), ``tsdf`` (..., 1) and
+    ``tsdf_logvar``. ``out_dim`` is the total of the mean channels."""
 
     out_dim: int
 
-    def __call__(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
+    def __call__(self, features: torch.Tensor) -> dict[str, torch.Tensor | None]: ...
 
 
 @runtime_checkable
