@@ -122,6 +122,20 @@ def _mlp_heads(in_dim: int, feature_dim: int = 0, **kw: Any) -> Any:
     return FieldHeads(in_dim=in_dim, feature_dim=feature_dim, **kw)
 
 
+def _volsdf(**kw: Any) -> Any:
+    """VolSDF volume rendering of the learned field (Laplace-CDF density, learnable beta)."""
+    from uniffield.rendering.volsdf import VolSDFRenderer
+
+    return VolSDFRenderer(**kw)
+
+
+def _heteroscedastic(**kw: Any) -> Any:
+    """Heteroscedastic loss 0.5*exp(-u)*L + 0.5*u, Bernoulli(p)-blended with the plain loss."""
+    from uniffield.uncertainty.heteroscedastic import Heteroscedastic
+
+    return Heteroscedastic(**kw)
+
+
 def _hashing(**kw: Any) -> Any:
     """Deterministic hashed character n-gram text embeddings (tests, offline fallback)."""
     from uniffield.text.hashing import HashingTextEncoder
@@ -149,6 +163,8 @@ def uniffield_register(registry: Registries) -> None:
     registry.head.register("mlp", _mlp_heads)
     registry.text_encoder.register("hashing", _hashing)
     registry.renderer.register("mesh", _mesh_renderer)
+    registry.renderer.register("volsdf", _volsdf)
+    registry.uncertainty.register("heteroscedastic", _heteroscedastic)
     for kind in KINDS:
         if kind not in ("dataset", "backend"):
             registry[kind].register(NONE, none_factory, description="switched off")
