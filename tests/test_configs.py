@@ -71,10 +71,21 @@ def test_every_component_option_instantiates(compose, kind: str, tmp_path) -> No
             assert out.shape == (1, obj.out_channels, 32 // obj.stride, 48 // obj.stride)
 
 
+#: Experiments of ``uniffield train``; the others are experiments of ``uniffield fuse``.
+TRAIN_EXPERIMENTS = {"synthetic_small", "scannet_paper"}
+
+
 def test_experiments_and_debug_compose(compose) -> None:
     for exp in _options(compose, "experiment"):
-        cfg = compose("fuse", [f"experiment={exp}"])
-        assert cfg.dataset.name and cfg.backend.name
+        primary = "train" if exp in TRAIN_EXPERIMENTS else "fuse"
+        cfg = compose(primary, [f"experiment={exp}"])
+        assert cfg.dataset.name
+    paper = compose("train", ["experiment=scannet_paper"])
+    assert paper.data.voxel_size == 0.04 and list(paper.data.crop) == [240, 240, 96]
+    assert paper.teacher.name == "maskclip_onnx" and paper.teacher.dim == 512
+    assert paper.trainer.strategy == "ddp" and paper.dataset.name == "scannet"
+    small = compose("train", ["experiment=synthetic_small"])
+    assert small.refiner.dropout > 0 and small.data.scene_overrides.noise is True
     cfg = compose("fuse", ["debug=fast"])
     assert cfg.max_frames == 8 and cfg.grid.voxel_size == 0.08
     noisy = compose("fuse", ["experiment=synthetic_noisy"])

@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, str] = {
     "export": "write a scene (default: synthetic) in a real-data layout (scannet, tum, ...)",
     "fuse": "fuse a scene's RGB-D frames into a volume, extract and score the mesh",
     "plugins": "list registered components by kind, their distributions, and plugin errors",
+    "train": "train the learned field (Lightning); experiment=synthetic_small on a CPU",
 }
 
 USAGE = """\

@@ -384,3 +384,72 @@ def run_export(cfg: DictConfig) -> dict[str, Any]:
     if mesh is not None:
         print(f"uniffield export: ground-truth mesh in {(out / 'gt_mesh.ply').resolve()}")
     return {"export/frames": len(range(0, len(scene), int(cfg.stride)))}
+
+
+def run_train(cfg: DictConfig) -> dict[str, Any]:
+    """``uniffield train``: fit the model with Lightning; checkpoints, CSV and TensorBoard logs.
+
+    Writes ``checkpoints/last.ckpt`` (resumable with ``resume=<path>``) and the best by
+    ``val/loss``, ``logs/``, and ``metrics.json`` with the last validation metrics.
+    """
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+    from omegaconf import OmegaConf
+
+    from uniffield import plugins
+    from uniffield.training.datamodule import SceneDataModule
+    from uniffield.training.module import UniFFieldModule
+
+    out = run_dir(cfg)
+    L.seed_everything(int(cfg.seed), workers=True)
+    config = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(config, dict)
+    config.pop("hydra", None)
+    teacher = plugins.registries().build("teacher", cfg.teacher)
+    feature_dim = int(teacher.dim) if teacher is not None else 0
+    module = UniFFieldModule(config, feature_dim)
+    multiple = int(getattr(module.model.refiner, "multiple_of", 1))
+    data = SceneDataModule(
+        config["dataset"],
+        config["data"],
+        teacher,
+        float(cfg.model.truncation),
+        multiple,
+        int(cfg.seed),
+    )
+    ckpt = ModelCheckpoint(
+        dirpath=out / "checkpoints",
+        save_last=True,
+        monitor="val/loss",
+        mode="min",
+        save_top_k=1,
+        filename="best",
+    )
+    trainer_kw = OmegaConf.to_container(cfg.trainer, resolve=True)
+    assert isinstance(trainer_kw, dict)
+    callbacks: list[Any] = [ckpt]
+    if cfg.get("debug_weight_digest"):
+        from uniffield.training.callbacks import WeightDigest
+
+        callbacks.append(WeightDigest(out))
+    trainer = L.Trainer(
+        **trainer_kw,
+        default_root_dir=str(out),
+        callbacks=callbacks,
+        logger=[CSVLogger(str(out), name="csv"), TensorBoardLogger(str(out), name="tensorboard")],
+        enable_progress_bar=bool(cfg.progress),
+    )
+    trainer.fit(module, datamodule=data, ckpt_path=cfg.resume)
+    metrics: dict[str, Any] = {
+        k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")
+    }
+    metrics.update({"train/steps": int(trainer.global_step), "train/feature_dim": feature_dim})
+    from uniffield.io_utils import write_metrics
+
+    write_metrics(out / "metrics.json", metrics)
+    print(
+        f"uniffield train: {trainer.global_step} steps; checkpoints in "
+        f"{(out / 'checkpoints').resolve()}"
+    )
+    return metrics

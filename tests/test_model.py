@@ -1,0 +1,122 @@
+"""The learned field's model and training: back-projection, depth guidance, a training run,
+checkpoints, and DDP on two CPU processes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from uniffield.backends.dense import DenseBackend
+from uniffield.fusion.features import FeatureFusion
+from uniffield.model import backproject
+from uniffield.types import Camera, VoxelGrid
+
+from .test_cli import run
+
+
+def _cameras(n: int, w: int = 32, h: int = 24) -> list[Camera]:
+    from scipy.spatial.transform import Rotation
+
+    cams = []
+    for i in range(n):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_euler("xyz", [0.1 * i, -0.2 * i, 0.05]).as_matrix()
+        pose[:3, 3] = [0.1 * i, -0.05 * i, -1.5]
+        cams.append(Camera(Camera.from_fov(w, h, 30.0), w, h, pose))
+    return cams
+
+
+def test_batch_backprojection_equals_incremental_fusion() -> None:
+    """The differentiable batch path (training) and the incremental one (inference) agree."""
+    grid = VoxelGrid((-0.6, -0.5, -0.4), 0.1, (12, 10, 8))
+    cams = _cameras(3)
+    feats = torch.randn(3, 5, 6, 8, generator=torch.Generator().manual_seed(0))
+    mean, var, count = backproject(feats, cams, grid)
+    fusion = FeatureFusion(DenseBackend(grid), 5)
+    for f, cam in zip(feats, cams):
+        fusion.integrate(f, cam)
+    torch.testing.assert_close(count, fusion.count().reshape(count.shape), atol=0, rtol=0)
+    seen = count > 0
+    assert seen.float().mean() > 0.3 and not seen.all()  # some voxels are out of view
+    torch.testing.assert_close(mean[:, seen], fusion.mean()[:, seen], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(var[:, seen], fusion.variance()[:, seen], atol=1e-5, rtol=1e-4)
+    assert torch.all(mean[:, ~seen] == 0) and torch.all(var[:, ~seen] == 0)
+
+
+def test_backprojection_is_differentiable() -> None:
+    grid = VoxelGrid((-0.6, -0.5, -0.4), 0.1, (6, 5, 4))
+    feats = torch.randn(2, 3, 6, 8, requires_grad=True)
+    mean, var, _ = backproject(feats, _cameras(2), grid)
+    (mean.sum() + var.sum()).backward()
+    assert feats.grad is not None and feats.grad.abs().sum() > 0
+
+
+def _train(tmp_path: Path, *extra: str) -> tuple[dict, Path]:
+    out = tmp_path / "train"
+    teacher = [] if "teacher=none" in extra else ["teacher.text_encoder=hashing"]
+    r = run(
+        [
+            "train",
+            "experiment=synthetic_small",
+            "debug=fast",
+            *teacher,
+            f"out={out}",
+            "progress=false",
+            *extra,
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    return json.loads((out / "metrics.json").read_text()), out
+
+
+def test_train_debug_fast_writes_a_loadable_checkpoint(tmp_path: Path) -> None:
+    """Learned-field issue, acceptance 1 (with the hashing text encoder to keep it quick)."""
+    from uniffield.training.checkpoint import load_module, read_checkpoint
+
+    metrics, out = _train(tmp_path)
+    assert metrics["train/steps"] == 2
+    assert np.isfinite(metrics["val/loss"]) and "val/psnr" in metrics
+    ckpt = out / "checkpoints" / "last.ckpt"
+    module = load_module(ckpt)
+    assert module.model.depth_guidance and module.model.feature_dim == 64
+    config = read_checkpoint(ckpt)["hyper_parameters"]["config"]
+    config["model"]["depth_guidance"] = False
+    with pytest.raises(Exception, match=r"differing: model.depth_guidance: True != False"):
+        load_module(ckpt, config)
+    # resumable: one more step from the last checkpoint
+    metrics2, _ = _train(tmp_path / "again", f"resume={ckpt}", "trainer.max_steps=3")
+    assert metrics2["train/steps"] == 3
+
+
+def test_depth_guidance_is_one_override(tmp_path: Path) -> None:
+    _, out = _train(tmp_path, "model.depth_guidance=false", "teacher=none")
+    from uniffield.training.checkpoint import load_module
+
+    module = load_module(out / "checkpoints" / "last.ckpt")
+    assert not module.model.depth_guidance and module.model.feature_dim == 0
+    assert module.model.in_channels == module.model.encoder.out_channels + 2
+
+
+def test_corrupt_checkpoint_refused(tmp_path: Path) -> None:
+    from uniffield.errors import InputError
+    from uniffield.training.checkpoint import read_checkpoint
+
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(InputError, match="not a loadable UniFField checkpoint"):
+        read_checkpoint(bad)
+    with pytest.raises(InputError, match="not found"):
+        read_checkpoint(tmp_path / "none.ckpt")
+
+
+@pytest.mark.slow
+def test_ddp_cpu_ranks_end_with_identical_weights(tmp_path: Path) -> None:
+    """Learned-field issue, acceptance 5: two CPU processes, gradients all-reduced."""
+    _, out = _train(tmp_path, "trainer=ddp_cpu", "debug_weight_digest=true")
+    digests = {p.name: p.read_text() for p in out.glob("weights_rank*.sha256")}
+    assert sorted(digests) == ["weights_rank0.sha256", "weights_rank1.sha256"]
+    assert len(set(digests.values())) == 1, digests

@@ -1,0 +1,66 @@
+# uniffield train: fit the UniFField model on many scenes (Lightning).
+defaults:
+  - dataset: synthetic
+  - encoder: cnn_small
+  - refiner: unet3d
+  - head: mlp
+  - teacher: label_embedding
+  - renderer: volsdf
+  - uncertainty: heteroscedastic
+  - trainer: cpu
+  - _self_
+  - experiment: null
+  - debug: null
+
+out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}  # run directory (checkpoints/, logs/, metrics.json)
+seed: 0
+resume: null          # a checkpoint to resume from (last.ckpt of an earlier run)
+progress: true
+debug_weight_digest: false  # every rank writes weights_rank<r>.sha256 at the end (DDP checks)
+max_frames: null      # unused by training; kept so that debug configs compose
+
+model:
+  depth_guidance: true   # fuse the input depth into V_d (false: the ablation without it)
+  truncation: 3.0        # voxels
+  depth_min: 0.1         # metres
+  depth_max: 5.0         # metres
+  indicator_groups: 1    # variance channel groups in V_u
+
+data:
+  train_scenes: 8        # synthetic train scenes 0..N-1
+  val_scenes: 2          # synthetic val scenes 0..N-1
+  samples_per_scene: 4   # samples (frame subsets, crops) per scene per epoch
+  m_ref: 10              # reference frames building the volumes
+  m_tgt: 2               # target frames rendered per step
+  n_rays: 256            # rays per target frame
+  voxel_size: 0.08       # metres
+  crop: [40, 40, 32]     # training crop of the scene grid in voxels (null: the full grid)
+  num_workers: 0
+  scene_overrides:       # merged into the dataset config of training / validation scenes
+    num_frames: 30
+    width: 160
+    height: 120
+
+loss:
+  rgb: 1.0
+  feature: 0.5
+  tsdf: 1.0
+
+optim:
+  lr: 1.0e-3
+  weight_decay: 0.0
+
+grid:                  # kept so that debug configs compose; training uses data.voxel_size
+  voxel_size: 0.08
+render:
+  views: 0
+
+hydra:
+  run:
+    dir: ${out}
+  sweep:
+    dir: ${out}
+    subdir: ${hydra.job.num}
+  job:
+    name: train
+    chdir: false

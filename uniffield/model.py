@@ -1,0 +1,209 @@
+"""The UniFField model: image features and depth to a unified feature volume, decoded anywhere.
+
+``rgb`` images go through the encoder; each voxel centre is projected into every reference
+frame's feature map and sampled (Atlas); the samples' mean, variance and count make ``V_c`` and
+``V_u``; the input depth fused into a TSDF makes ``V_d`` (FineRecon's depth guidance). The refiner
+maps ``[V_c, V_d, V_u]`` to ``V_psi``; trilinear interpolation of ``V_psi`` makes it a field; the
+heads decode colour, semantic feature and TSDF, each with a log-variance; the renderer
+volume-renders them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from uniffield.types import Camera, RGBDFrame, VoxelGrid
+
+FieldFn = Callable[[Tensor], dict[str, Tensor]]
+
+
+def frame_cameras(k: Tensor, pose: Tensor, size: tuple[int, int]) -> list[Camera]:
+    """``(M, 3, 3)`` intrinsics and ``(M, 4, 4)`` poses as cameras of ``size = (W, H)``."""
+    kk = k.detach().cpu().double().numpy()
+    pp = pose.detach().cpu().double().numpy()
+    return [Camera(kk[i], size[0], size[1], pp[i]) for i in range(len(kk))]
+
+
+def backproject(
+    features: Tensor,
+    cameras: list[Camera],
+    grid: VoxelGrid,
+    depth_min: float = 0.1,
+    depth_max: float | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Differentiable back-projection of ``M`` feature maps into every voxel in view (Atlas).
+
+    Args:
+        features: ``(M, C, h, w)`` feature maps; map ``m`` covers ``cameras[m]``'s image.
+        cameras: the ``M`` cameras.
+        grid: the voxel grid.
+        depth_min: voxels nearer than this to a camera are not seen by it, metres.
+        depth_max: voxels farther are not seen; ``None``: no limit.
+
+    Returns:
+        ``mean`` and ``variance`` ``(C, X, Y, Z)`` over the observations (population variance),
+        and ``count`` ``(X, Y, Z)``; 0 where no frame sees the voxel. Gradients flow to
+        ``features``.
+    """
+    from uniffield.fusion.features import batch_moments, project_voxels, sample_features
+
+    m, c, h, w = features.shape
+    values, valid = [], []
+    for i in range(m):
+        proj = project_voxels(grid, cameras[i], (h, w), None, depth_min, depth_max, features.device)
+        values.append(sample_features(features[i], proj.uv))
+        valid.append(proj.valid)
+    mom = batch_moments(torch.stack(values), torch.stack(valid))
+    count = mom.count.float()
+    var = (mom.m2 / mom.count.clamp(min=1)[:, None]).float()
+    dims = grid.dims
+    to_volume = lambda x: x.T.reshape(c, *dims)  # noqa: E731  [K, C] -> [C, X, Y, Z]
+    return to_volume(mom.mean.float()), to_volume(var), count.reshape(dims)
+
+
+def fuse_depth(
+    rgb: Tensor,
+    depth: Tensor,
+    cameras: list[Camera],
+    grid: VoxelGrid,
+    truncation: float,
+    depth_max: float,
+) -> Tensor:
+    """The input depth fused into a TSDF ``(1, X, Y, Z)`` (every voxel in view; unobserved: 1)."""
+    from uniffield.backends.dense import DenseBackend
+
+    backend = DenseBackend(
+        grid, truncation=truncation, depth_max=depth_max, device=depth.device, culling=False
+    )
+    rgb8 = (rgb.detach().clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu()
+    for i, cam in enumerate(cameras):
+        d = depth[i].detach().cpu().numpy().astype(np.float32)
+        cam_d = (
+            cam
+            if (cam.width, cam.height) == (d.shape[1], d.shape[0])
+            else cam.scaled(d.shape[1], d.shape[0])
+        )
+        backend.integrate(RGBDFrame(rgb8[i].numpy(), d, cam_d, f"ref{i}"))
+    return backend.tsdf().float()[None]
+
+
+class UniFFieldModel(nn.Module):
+    """Encoder, back-projection, depth guidance, refiner and heads (and the renderer).
+
+    Args:
+        encoder: a 2D encoder (``out_channels``, ``stride``).
+        refiner_factory: ``in_channels -> refiner`` (``out_channels`` attribute).
+        heads_factory: ``(in_dim, feature_dim) -> heads`` returning the six outputs.
+        renderer: the volume renderer (``render_rays``).
+        feature_dim: semantic feature channels (the teacher's), 0 for none.
+        depth_guidance: fuse the input depth into ``V_d`` (the paper's ablation switches it off).
+        truncation: TSDF truncation, voxels.
+        depth_min: metres.
+        depth_max: metres.
+        indicator_groups: variance channel groups in ``V_u`` (1: the mean over channels).
+    """
+
+    def __init__(
+        self,
+        encoder: nn.Module,
+        refiner_factory: Callable[[int], nn.Module],
+        heads_factory: Callable[[int, int], nn.Module],
+        renderer: nn.Module,
+        feature_dim: int = 0,
+        depth_guidance: bool = True,
+        truncation: float = 3.0,
+        depth_min: float = 0.1,
+        depth_max: float = 5.0,
+        indicator_groups: int = 1,
+    ) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.depth_guidance = bool(depth_guidance)
+        self.truncation = float(truncation)
+        self.depth_min = float(depth_min)
+        self.depth_max = float(depth_max)
+        self.indicator_groups = int(indicator_groups)
+        self.feature_dim = int(feature_dim)
+        c = int(encoder.out_channels)  # type: ignore[arg-type]
+        self.in_channels = c + int(self.depth_guidance) + 1 + self.indicator_groups
+        self.refiner = refiner_factory(self.in_channels)
+        self.heads = heads_factory(int(self.refiner.out_channels), self.feature_dim)  # type: ignore[arg-type]
+        self.renderer = renderer
+
+    def input_volumes(
+        self, rgb: Tensor, depth: Tensor, k: Tensor, pose: Tensor, grid: VoxelGrid
+    ) -> Tensor:
+        """``[V_c, V_d, V_u]`` as ``(1, in_channels, X, Y, Z)`` from ``M`` reference frames.
+
+        Args:
+            rgb: ``(M, 3, H, W)`` float images in ``[0, 1]``.
+            depth: ``(M, H, W)`` depth in metres (0 = none).
+            k: ``(M, 3, 3)`` intrinsics of the ``W x H`` images.
+            pose: ``(M, 4, 4)`` camera-to-world.
+            grid: the voxel grid.
+        """
+        from uniffield.fusion.features import uncertainty_indicators
+
+        size = (rgb.shape[-1], rgb.shape[-2])
+        cams = frame_cameras(k, pose, size)
+        feats = self.encoder(rgb)
+        mean, var, count = backproject(feats, cams, grid, self.depth_min, self.depth_max)
+        parts = [mean, uncertainty_indicators(count, var, self.indicator_groups)]
+        if self.depth_guidance:
+            trunc = self.truncation
+            parts.insert(1, fuse_depth(rgb, depth, cams, grid, trunc, self.depth_max))
+        return torch.cat(parts, dim=0)[None]
+
+    def field(self, v_psi: Tensor, grid: VoxelGrid) -> FieldFn:
+        """The continuous field of ``V_psi`` ``(1, C, X, Y, Z)``: world points ``(P, 3)`` to the
+        heads' outputs; outside the grid the TSDF is +1 (free, no density)."""
+        from uniffield.networks.sampling import sample_volume
+
+        lower = torch.as_tensor(grid.lower, dtype=v_psi.dtype, device=v_psi.device)
+
+        def fn(points: Tensor) -> dict[str, Tensor]:
+            idx = (points.to(v_psi.dtype) - lower) / grid.voxel_size - 0.5
+            s = sample_volume(v_psi, idx[None])
+            out = {k: v for k, v in self.heads(s.values[0]).items() if v is not None}
+            inside = s.valid[0][:, None]
+            out["tsdf"] = torch.where(inside, out["tsdf"], torch.ones_like(out["tsdf"]))
+            return out
+
+        return fn
+
+    def forward(
+        self, rgb: Tensor, depth: Tensor, k: Tensor, pose: Tensor, grid: VoxelGrid
+    ) -> Tensor:
+        """``V_psi`` ``(1, C, X, Y, Z)`` from reference frames (see :meth:`input_volumes`)."""
+        return self.refiner(self.input_volumes(rgb, depth, k, pose, grid))
+
+
+def build_model(cfg: Any, feature_dim: int) -> UniFFieldModel:
+    """The model a training config describes (``encoder``, ``refiner``, ``head``, ``renderer``
+    groups and the ``model`` keys)."""
+    from uniffield import plugins
+    from uniffield.errors import ConfigError
+
+    regs = plugins.registries()
+    encoder = regs.build("encoder", cfg["encoder"])
+    renderer = regs.build("renderer", cfg["renderer"])
+    if encoder is None or renderer is None:
+        raise ConfigError("the learned field needs an encoder and a renderer (not 'none')")
+    m = cfg["model"]
+    return UniFFieldModel(
+        encoder,
+        lambda c: regs.build("refiner", cfg["refiner"], in_channels=c),
+        lambda c, d: regs.build("head", cfg["head"], in_dim=c, feature_dim=d),
+        renderer,
+        feature_dim=feature_dim,
+        depth_guidance=bool(m["depth_guidance"]),
+        truncation=float(m["truncation"]),
+        depth_min=float(m["depth_min"]),
+        depth_max=float(m["depth_max"]),
+        indicator_groups=int(m["indicator_groups"]),
+    )

@@ -1,0 +1,68 @@
+"""Loading trained models: ``torch.load(weights_only=True)`` only, with clear config errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from uniffield.errors import InputError
+
+#: Config sections that decide the shapes of the weights (a mismatch cannot load).
+ARCHITECTURE_KEYS = ("encoder", "refiner", "head", "renderer", "model")
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The checkpoint's contents, loaded without executing code (``weights_only=True``)."""
+    import torch
+
+    p = Path(path).expanduser()
+    if not p.is_file():
+        raise InputError(f"model.checkpoint: {p} not found")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated files, pickles with code, other formats
+        raise InputError(
+            f"{p}: not a loadable UniFField checkpoint ({type(e).__name__}: {e})"
+        ) from None
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "hyper_parameters" not in ckpt:
+        raise InputError(
+            f"{p}: not a UniFField training checkpoint (no state_dict/hyper_parameters)"
+        )
+    return ckpt
+
+
+def load_module(path: str | Path, expect: dict[str, Any] | None = None) -> Any:
+    """Rebuild the :class:`~uniffield.training.module.UniFFieldModule` of a checkpoint.
+
+    Args:
+        path: a ``.ckpt`` written by ``uniffield train``.
+        expect: an optional config the caller intends to use; when its architecture sections
+            (:data:`ARCHITECTURE_KEYS`) differ from the checkpoint's, the error lists every
+            differing setting.
+
+    Raises:
+        InputError: unreadable file, differing settings, or weights that do not fit.
+    """
+    from uniffield.training.module import UniFFieldModule, checkpoint_config_diff
+
+    ckpt = read_checkpoint(path)
+    hp = ckpt["hyper_parameters"]
+    config, feature_dim = hp["config"], int(hp.get("feature_dim", 0))
+    if expect is not None:
+        diff = checkpoint_config_diff(
+            {k: config.get(k) for k in ARCHITECTURE_KEYS},
+            {k: expect.get(k) for k in ARCHITECTURE_KEYS},
+        )
+        if diff:
+            raise InputError(
+                f"{path}: the checkpoint was trained with other settings; differing: "
+                + "; ".join(diff)
+            )
+    module = UniFFieldModule(config, feature_dim)
+    missing, unexpected = module.load_state_dict(ckpt["state_dict"], strict=False)
+    if missing or unexpected:
+        raise InputError(
+            f"{path}: weights do not fit the model (missing {sorted(missing)[:5]}, unexpected "
+            f"{sorted(unexpected)[:5]})"
+        )
+    return module.eval()
