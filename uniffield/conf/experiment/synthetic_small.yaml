@@ -39,7 +39,7 @@ data:
     height: 120
     noise: true
 trainer:
-  max_steps: 1800
-  val_check_interval: 300
+  max_steps: 1000
+  val_check_interval: 250
   check_val_every_n_epoch: null
   limit_val_batches: 2
