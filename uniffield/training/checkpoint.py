@@ -66,3 +66,20 @@ def load_module(path: str | Path, expect: dict[str, Any] | None = None) -> Any:
             f"{sorted(unexpected)[:5]})"
         )
     return module.eval()
+
+
+def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
+    """Write the model part of a training checkpoint (weights, config; no optimiser or loop
+    state) atomically to ``dst``: what ships, and what :func:`load_module` reads."""
+    import torch
+
+    from uniffield.io_utils import atomic_write
+
+    ckpt = read_checkpoint(src)
+    slim = {
+        "state_dict": ckpt["state_dict"],
+        "hyper_parameters": ckpt["hyper_parameters"],
+        "global_step": int(ckpt.get("global_step", 0)),
+        "format": "uniffield-model-1",
+    }
+    return atomic_write(dst, lambda t: torch.save(slim, t))
