@@ -1,0 +1,45 @@
+"""The shipped checkpoint (checkpoints/synthetic_small/): it loads safely and builds a field."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from .conftest import REPO
+
+CKPT = REPO / "checkpoints" / "synthetic_small" / "model.ckpt"
+pytestmark = pytest.mark.skipif(not CKPT.exists(), reason=f"no shipped checkpoint at {CKPT}")
+
+
+def test_shipped_checkpoint_is_small_and_documented() -> None:
+    assert CKPT.stat().st_size < 20e6
+    folder = CKPT.parent
+    for name in ("config.yaml", "metrics.json", "training_log.csv", "README.md"):
+        assert (folder / name).exists(), name
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert metrics["val/feature_cos_dist"] <= 0.325  # the paper's MaskCLIP figure on ScanNet
+
+
+def test_shipped_checkpoint_builds_a_field(scene) -> None:
+    from uniffield.networks.unet3d import UNet3D
+    from uniffield.training.checkpoint import load_module
+    from uniffield.training.data import _frames_tensors, scene_grid
+
+    module = load_module(CKPT)
+    model = module.model
+    assert model.feature_dim == 384 and model.depth_guidance
+    assert isinstance(model.refiner, UNet3D)
+    assert any(isinstance(m, torch.nn.Dropout3d) and m.p > 0 for m in model.refiner.modules())
+    frames = [scene.get_frame(i) for i in range(0, len(scene), 2)]
+    t = _frames_tensors(frames)
+    grid = scene_grid(scene, 0.08, model.refiner.multiple_of)
+    with torch.no_grad():
+        v_psi = model(t["rgb"], t["depth"], t["K"], t["pose"], grid)
+        centres = torch.from_numpy(grid.voxel_centers().reshape(-1, 3)).float()
+        out = model.field(v_psi, grid)(centres)
+    tsdf = out["tsdf"].numpy()
+    assert np.isfinite(tsdf).all() and (tsdf < 0).mean() > 0.05 and (tsdf > 0).mean() > 0.05
+    assert torch.isfinite(out["feature"]).all() and torch.isfinite(out["rgb_logvar"]).all()
