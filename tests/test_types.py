@@ -72,7 +72,15 @@ def test_color_camera_scales_with_resolution() -> None:
     cam = Camera(K, 64, 48)
     f = RGBDFrame(np.zeros((96, 128, 3), np.uint8), np.ones((48, 64), np.float32), cam)
     assert f.color_camera.fx == pytest.approx(2 * cam.fx)
-    assert f.color_camera.cx == pytest.approx(2 * cam.cx)
+    # pixel centres: the low-res pixel u covers high-res pixels 2u and 2u + 1
+    assert f.color_camera.cx == pytest.approx(2 * cam.cx + 0.5)
+    point = np.array([0.3, -0.2, 2.0])  # camera frame
+    lo = cam.intrinsics @ point
+    hi = f.color_camera.intrinsics @ point
+    np.testing.assert_allclose(hi[:2] / hi[2], (lo[:2] / lo[2] + 0.5) * 2 - 0.5, atol=1e-9)
+    # the image box maps onto the image box
+    small = cam.scaled(16, 12)
+    np.testing.assert_allclose(small.scaled(64, 48).intrinsics, cam.intrinsics, atol=1e-12)
 
 
 @settings(max_examples=200)

@@ -133,13 +133,18 @@ class Camera:
         return out
 
     def scaled(self, width: int, height: int) -> Camera:
-        """The same camera at another image resolution (intrinsics scaled per axis)."""
+        """The same camera at another image resolution (intrinsics scaled per axis).
+
+        Integer pixel coordinates are pixel centres, so an image of ``W`` pixels spans
+        ``[-0.5, W - 0.5]``: ``fx' = fx * s`` and ``cx' = (cx + 0.5) * s - 0.5`` with
+        ``s = width / self.width`` (likewise for ``y``).
+        """
         sx, sy = width / self.width, height / self.height
         k = self.intrinsics.copy()
         k[0, 0] *= sx
-        k[0, 2] *= sx
+        k[0, 2] = (k[0, 2] + 0.5) * sx - 0.5
         k[1, 1] *= sy
-        k[1, 2] *= sy
+        k[1, 2] = (k[1, 2] + 0.5) * sy - 0.5
         return Camera(k, width, height, self.pose)
 
     def with_pose(self, pose: np.ndarray) -> Camera:
