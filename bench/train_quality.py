@@ -24,12 +24,6 @@ import numpy as np
 import torch
 
 
-def _camera_tensors(frames: list) -> dict[str, torch.Tensor]:
-    from uniffield.training.data import _frames_tensors
-
-    return _frames_tensors(frames)
-
-
 class FieldSource:
     """What :meth:`VolSDFRenderer.render` needs: a field function and the truncation."""
 
@@ -44,7 +38,7 @@ def evaluate_scene(module, scene, m_ref: int, n_tgt: int, teacher) -> dict[str, 
     from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
     from uniffield.geometry.mesh import extract_mesh
     from uniffield.rendering.mesh_raycast import MeshRaycaster
-    from uniffield.training.data import scene_grid
+    from uniffield.training.data import frames_tensors, scene_grid
 
     model = module.model
     n = len(scene)
@@ -58,7 +52,7 @@ def evaluate_scene(module, scene, m_ref: int, n_tgt: int, teacher) -> dict[str, 
         float(module.config["data"]["voxel_size"]),
         int(getattr(model.refiner, "multiple_of", 1)),
     )
-    t = _camera_tensors(refs)
+    t = frames_tensors(refs)
     with torch.no_grad():
         v_psi = model(t["rgb"], t["depth"], t["K"], t["pose"], grid)
         field = model.field(v_psi, grid)

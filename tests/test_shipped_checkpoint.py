@@ -26,7 +26,7 @@ def test_shipped_checkpoint_is_small_and_documented() -> None:
 def test_shipped_checkpoint_builds_a_field(scene) -> None:
     from uniffield.networks.unet3d import UNet3D
     from uniffield.training.checkpoint import load_module
-    from uniffield.training.data import _frames_tensors, scene_grid
+    from uniffield.training.data import frames_tensors, scene_grid
 
     module = load_module(CKPT)
     model = module.model
@@ -34,7 +34,7 @@ def test_shipped_checkpoint_builds_a_field(scene) -> None:
     assert isinstance(model.refiner, UNet3D)
     assert any(isinstance(m, torch.nn.Dropout3d) and m.p > 0 for m in model.refiner.modules())
     frames = [scene.get_frame(i) for i in range(0, len(scene), 2)]
-    t = _frames_tensors(frames)
+    t = frames_tensors(frames)
     grid = scene_grid(scene, 0.08, model.refiner.multiple_of)
     with torch.no_grad():
         v_psi = model(t["rgb"], t["depth"], t["K"], t["pose"], grid)

@@ -14,6 +14,12 @@ from pathlib import Path
 from typing import Any
 
 
+def cache_root() -> Path:
+    """Where generated data is cached: ``$UNIFFIELD_CACHE`` or ``~/.cache/uniffield``."""
+    env = os.environ.get("UNIFFIELD_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "uniffield"
+
+
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
     """Call ``write(tmp_path)``, then move the temporary file onto ``path``.
 

@@ -78,6 +78,27 @@ def validate_intrinsics(k: Any, width: int, height: int, name: str = "intrinsics
     return m
 
 
+def scale_intrinsics(intrinsics: Any, size: tuple[int, int], new_size: tuple[int, int]) -> Any:
+    """Intrinsics of the same camera at another resolution, pixel centres at integers.
+
+    Args:
+        intrinsics: ``(3, 3)`` pinhole matrix (numpy array or torch tensor) for ``size``.
+        size: ``(W, H)`` of the image the intrinsics are for.
+        new_size: ``(w, h)`` of the image (or feature map) covering the same field of view.
+
+    Returns:
+        A new matrix of the same type: ``f' = f * w / W`` and ``c' = (c + 0.5) * w / W - 0.5``
+        per axis (an image of ``W`` pixels spans ``[-0.5, W - 0.5]``).
+    """
+    sx, sy = new_size[0] / size[0], new_size[1] / size[1]
+    k = intrinsics.clone() if hasattr(intrinsics, "clone") else np.array(intrinsics, dtype=float)
+    k[0, 0] = intrinsics[0, 0] * sx
+    k[1, 1] = intrinsics[1, 1] * sy
+    k[0, 2] = (intrinsics[0, 2] + 0.5) * sx - 0.5
+    k[1, 2] = (intrinsics[1, 2] + 0.5) * sy - 0.5
+    return k
+
+
 @dataclass(frozen=True)
 class Camera:
     """A pinhole camera with a pose.
@@ -139,12 +160,7 @@ class Camera:
         ``[-0.5, W - 0.5]``: ``fx' = fx * s`` and ``cx' = (cx + 0.5) * s - 0.5`` with
         ``s = width / self.width`` (likewise for ``y``).
         """
-        sx, sy = width / self.width, height / self.height
-        k = self.intrinsics.copy()
-        k[0, 0] *= sx
-        k[0, 2] = (k[0, 2] + 0.5) * sx - 0.5
-        k[1, 1] *= sy
-        k[1, 2] = (k[1, 2] + 0.5) * sy - 0.5
+        k = scale_intrinsics(self.intrinsics, (self.width, self.height), (width, height))
         return Camera(k, width, height, self.pose)
 
     def with_pose(self, pose: np.ndarray) -> Camera:

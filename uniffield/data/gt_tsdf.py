@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,10 +71,6 @@ def cache_path(
     return root / "gt_tsdf" / f"{safe}-{digest}.npz"
 
 
-def default_cache_root() -> Path:
-    return Path(os.environ.get("UNIFFIELD_CACHE", Path.home() / ".cache" / "uniffield"))
-
-
 def ground_truth_tsdf(
     scene: Scene,
     grid: VoxelGrid,
@@ -103,7 +98,7 @@ def ground_truth_tsdf(
     if callable(exact):
         tsdf = np.asarray(exact(grid, trunc_m), dtype=np.float32)
         return GroundTruthTSDF(tsdf, np.ones(tsdf.shape, bool), grid, trunc_m, "exact")
-    root = Path(cache_root) if cache_root is not None else default_cache_root()
+    root = Path(cache_root) if cache_root is not None else cache_root()
     path = cache_path(scene, grid, truncation_voxels, depth_max, root)
     if path.is_file():
         try:

@@ -58,7 +58,7 @@ from uniffield.backends.base import VolumeBackend
 from uniffield.errors import InputError
 from uniffield.fusion.tsdf import affine_points, index_to_camera, linear_index
 from uniffield.geometry.projection import as_tensor, nearest_pixel, project_points
-from uniffield.types import Camera, VoxelGrid
+from uniffield.types import Camera, VoxelGrid, scale_intrinsics
 
 #: Voxels processed at once by the fusion (bounds temporary memory: about
 #: ``chunk * channels * 4`` bytes per temporary).
@@ -99,29 +99,6 @@ class Moments:
 
 
 # ----------------------------------------------------------------------------- geometry
-def scale_intrinsics(
-    intrinsics: Tensor, size: tuple[int, int], new_size: tuple[int, int]
-) -> Tensor:
-    """Intrinsics of the same camera at another resolution, pixel centres at integers.
-
-    Args:
-        intrinsics: ``(3, 3)`` pinhole matrix for an image of ``size``, pixels.
-        size: ``(W, H)`` of the image the intrinsics are for.
-        new_size: ``(w, h)`` of the image (feature map) covering the same field of view.
-
-    Returns:
-        ``(3, 3)`` matrix with ``f' = f * w / W`` and ``c' = (c + 0.5) * w / W - 0.5`` per axis
-        (module docstring), dtype and device of ``intrinsics``.
-    """
-    sx, sy = new_size[0] / size[0], new_size[1] / size[1]
-    k = intrinsics.clone()
-    k[0, 0] = intrinsics[0, 0] * sx
-    k[1, 1] = intrinsics[1, 1] * sy
-    k[0, 2] = (intrinsics[0, 2] + 0.5) * sx - 0.5
-    k[1, 2] = (intrinsics[1, 2] + 0.5) * sy - 0.5
-    return k
-
-
 def feature_intrinsics(camera: Camera, feat_hw: tuple[int, int], device: torch.device) -> Tensor:
     """``(3, 3)`` float64 intrinsics of ``camera`` scaled to a ``(h, w)`` feature map."""
     k = torch.as_tensor(camera.intrinsics, dtype=torch.float64, device=device)

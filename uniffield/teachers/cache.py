@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -26,16 +25,10 @@ from typing import Any
 import numpy as np
 
 from uniffield.errors import ConfigError, InputError
-from uniffield.io_utils import atomic_write
+from uniffield.io_utils import atomic_write, cache_root
 from uniffield.types import RGBDFrame
 
 _SIMPLE = (bool, int, float, str, type(None))
-
-
-def default_cache_root() -> Path:
-    """``$UNIFFIELD_CACHE`` or ``~/.cache/uniffield``."""
-    env = os.environ.get("UNIFFIELD_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "uniffield"
 
 
 def describe(obj: Any) -> dict[str, Any]:
@@ -97,7 +90,7 @@ class TeacherCache:
                 f"TeacherCache: teacher_key must be a non-empty string, got {teacher_key!r}"
             )
         self.teacher_key = teacher_key
-        base = Path(root) if root is not None else default_cache_root()
+        base = Path(root) if root is not None else cache_root()
         self.folder = base / "teachers" / _safe(settings_key({"teacher": teacher_key})[:16])
         self.hits = 0
         self.misses = 0

@@ -124,7 +124,9 @@ def _surface_points(frames: list[RGBDFrame], stride: int = 8) -> np.ndarray | No
     return cloud if len(cloud) else None
 
 
-def _frames_tensors(frames: list[RGBDFrame]) -> dict[str, torch.Tensor]:
+def frames_tensors(frames: list[RGBDFrame]) -> dict[str, torch.Tensor]:
+    """Frames as stacked tensors: ``rgb`` (M, 3, H, W) in [0, 1], ``depth`` (M, H, W),
+    ``K`` (M, 3, 3) of the colour images, ``pose`` (M, 4, 4)."""
     rgb = np.stack([f.rgb for f in frames]).astype(np.float32) / 255.0
     return {
         "rgb": torch.from_numpy(rgb).permute(0, 3, 1, 2).contiguous(),
@@ -174,7 +176,7 @@ def make_sample(
         if names:
             teacher.set_class_names(names)
     refs = [scene.get_frame(int(i)) for i in ref_idx]
-    ref, tgt = _frames_tensors(refs), _frames_tensors(tgts) if tgts else None
+    ref, tgt = frames_tensors(refs), frames_tensors(tgts) if tgts else None
     if teacher is not None and tgts:
         feats = torch.from_numpy(np.stack([teacher.features(f) for f in tgts])).float()
     else:

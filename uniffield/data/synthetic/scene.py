@@ -17,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ from uniffield.data.synthetic.layout import CLASS_NAMES, Layout, ObjectInfo, gen
 from uniffield.data.synthetic.noise import apply_depth_noise
 from uniffield.data.synthetic.paths import camera_path
 from uniffield.errors import ConfigError, InputError
+from uniffield.io_utils import atomic_write, cache_root
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
 
 #: Bump when generated content changes; part of the cache key.
@@ -42,26 +42,6 @@ DEFAULT_WIDTH = 640
 #: Margin added around the room in :meth:`SyntheticScene.bounds`, metres.
 BOUNDS_MARGIN = 0.05
 _FRAME_KEYS = ("rgb", "depth", "labels", "instances", "pose", "K")
-
-
-def default_cache_root() -> Path:
-    """``$UNIFFIELD_CACHE`` or ``~/.cache/uniffield``."""
-    env = os.environ.get("UNIFFIELD_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "uniffield"
-
-
-def _atomic_write(path: Path, write: Any) -> None:
-    """Call ``write(file_object)`` on a temporary file next to ``path``, then move it there."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _check_int(key: str, value: Any, minimum: int) -> int:
@@ -88,7 +68,7 @@ class SyntheticScene(Scene):
     Args:
         split: ``"train"``, ``"val"`` or ``"test"``.
         scene: scene index within the split (``>= 0``, ``< 1_000_000``).
-        root: cache folder; ``None`` means :func:`default_cache_root`. Frames go to
+        root: cache folder; ``None`` means :func:`uniffield.io_utils.cache_root`. Frames go to
             ``<root>/synthetic/``.
         num_frames: number of frames along the camera path.
         width: image width, pixels.
@@ -156,12 +136,12 @@ class SyntheticScene(Scene):
         self._renderer: Any = None
         self.cache_dir: Path | None = None
         if self.cache:
-            base = Path(root) if root is not None else default_cache_root()
+            base = Path(root) if root is not None else cache_root()
             self.cache_dir = base / "synthetic" / f"{self.name}-{self.cache_key()[:12]}"
             spec = self.cache_dir / "spec.json"
             if not spec.exists():
                 text = json.dumps(self.spec(), indent=1).encode()
-                _atomic_write(spec, lambda f: f.write(text))
+                atomic_write(spec, lambda t: t.write_bytes(text))
 
     # -- parameters and cache ------------------------------------------------------------------
 
@@ -222,7 +202,7 @@ class SyntheticScene(Scene):
         if data is None:
             data = self.render_frame(index)
             if path is not None:
-                _atomic_write(path, lambda f: np.savez_compressed(f, **data))
+                atomic_write(path, lambda t: np.savez_compressed(t, **data))
         return self._to_frame(index, data)
 
     def render_all(self) -> int:
