@@ -66,6 +66,11 @@ def backproject(
     return to_volume(mom.mean.float()), to_volume(var), count.reshape(dims)
 
 
+#: Priors are clipped to this magnitude (TSDF) or distance from 0 and 1 (colour) before their
+#: ``atanh`` / logit, so that a head can move any voxel away from its prior.
+PRIOR_CLIP = 0.98
+
+
 def fuse_depth(
     rgb: Tensor,
     depth: Tensor,
@@ -73,8 +78,13 @@ def fuse_depth(
     grid: VoxelGrid,
     truncation: float,
     depth_max: float,
+    color: bool = False,
 ) -> Tensor:
-    """The input depth fused into a TSDF ``(1, X, Y, Z)`` (every voxel in view; unobserved: 1)."""
+    """The input depth fused into a TSDF ``(1, X, Y, Z)`` (every voxel in view; unobserved: 1).
+
+    With ``color=True`` the fused colour follows: ``(4, X, Y, Z)`` = ``[tsdf, r, g, b]``, colour
+    in ``[0, 1]`` and 0.5 where unobserved. These are the classical baseline's volumes.
+    """
     from uniffield.backends.dense import DenseBackend
 
     backend = DenseBackend(
@@ -89,7 +99,19 @@ def fuse_depth(
             else cam.scaled(d.shape[1], d.shape[0])
         )
         backend.integrate(RGBDFrame(rgb8[i].numpy(), d, cam_d, f"ref{i}"))
-    return backend.tsdf().float()[None]
+    tsdf = backend.tsdf().float()[None]
+    if not color:
+        return tsdf
+    seen = backend.weight() > 0
+    rgb_v = torch.where(seen[None], backend.color().float(), torch.full_like(tsdf, 0.5))
+    return torch.cat([tsdf, rgb_v], dim=0)
+
+
+def prior_logits(raw: Tensor) -> dict[str, Tensor]:
+    """``(P, 4)`` interpolated ``[tsdf, r, g, b]`` priors as the heads' pre-activation priors."""
+    c = PRIOR_CLIP
+    rgb = raw[:, 1:4].clamp(1 - c, c)
+    return {"tsdf": torch.atanh(raw[:, :1].clamp(-c, c)), "rgb": torch.log(rgb / (1 - rgb))}
 
 
 class UniFFieldModel(nn.Module):
@@ -98,10 +120,16 @@ class UniFFieldModel(nn.Module):
     Args:
         encoder: a 2D encoder (``out_channels``, ``stride``).
         refiner_factory: ``in_channels -> refiner`` (``out_channels`` attribute).
-        heads_factory: ``(in_dim, feature_dim) -> heads`` returning the six outputs.
+        heads_factory: ``(in_dim, feature_dim[, residual]) -> heads`` returning the six
+            outputs; ``residual=True`` is passed when the heads get priors (``guidance_prior``).
         renderer: the volume renderer (``render_rays``).
         feature_dim: semantic feature channels (the teacher's), 0 for none.
         depth_guidance: fuse the input depth into ``V_d`` (the paper's ablation switches it off).
+        guidance_prior: with depth guidance, ``V_d`` also holds the fused colour, and the rgb and
+            TSDF heads refine the fused colour and TSDF (residual, exact at initialisation)
+            instead of decoding from nothing: where the views are dense the field starts as good
+            as classical fusion, and the network learns what sparse views miss. The four fused
+            channels ride along as the last channels of ``V_psi``.
         truncation: TSDF truncation, voxels.
         depth_min: metres.
         depth_max: metres.
@@ -112,10 +140,11 @@ class UniFFieldModel(nn.Module):
         self,
         encoder: nn.Module,
         refiner_factory: Callable[[int], nn.Module],
-        heads_factory: Callable[[int, int], nn.Module],
+        heads_factory: Callable[..., nn.Module],
         renderer: nn.Module,
         feature_dim: int = 0,
         depth_guidance: bool = True,
+        guidance_prior: bool = False,
         truncation: float = 3.0,
         depth_min: float = 0.1,
         depth_max: float = 5.0,
@@ -124,15 +153,23 @@ class UniFFieldModel(nn.Module):
         super().__init__()
         self.encoder = encoder
         self.depth_guidance = bool(depth_guidance)
+        self.guidance_prior = bool(depth_guidance and guidance_prior)
         self.truncation = float(truncation)
         self.depth_min = float(depth_min)
         self.depth_max = float(depth_max)
         self.indicator_groups = int(indicator_groups)
         self.feature_dim = int(feature_dim)
         c = int(encoder.out_channels)  # type: ignore[arg-type]
-        self.in_channels = c + int(self.depth_guidance) + 1 + self.indicator_groups
+        self.guidance_channels = (4 if self.guidance_prior else 1) if self.depth_guidance else 0
+        self.in_channels = c + self.guidance_channels + 1 + self.indicator_groups
         self.refiner = refiner_factory(self.in_channels)
-        self.heads = heads_factory(int(self.refiner.out_channels), self.feature_dim)  # type: ignore[arg-type]
+        self.prior_channels = 4 if self.guidance_prior else 0
+        #: channels of ``V_psi``: the refiner's output, then the prior's (if any)
+        self.field_channels = int(self.refiner.out_channels) + self.prior_channels  # type: ignore[arg-type]
+        if self.guidance_prior:
+            self.heads = heads_factory(self.field_channels, self.feature_dim, True)
+        else:
+            self.heads = heads_factory(self.field_channels, self.feature_dim)
         self.renderer = renderer
 
     def input_volumes(
@@ -155,8 +192,9 @@ class UniFFieldModel(nn.Module):
         mean, var, count = backproject(feats, cams, grid, self.depth_min, self.depth_max)
         parts = [mean, uncertainty_indicators(count, var, self.indicator_groups)]
         if self.depth_guidance:
-            trunc = self.truncation
-            parts.insert(1, fuse_depth(rgb, depth, cams, grid, trunc, self.depth_max))
+            trunc, dmax = self.truncation, self.depth_max
+            guide = fuse_depth(rgb, depth, cams, grid, trunc, dmax, self.guidance_prior)
+            parts.insert(1, guide.to(mean.device))
         return torch.cat(parts, dim=0)[None]
 
     def field(self, v_psi: Tensor, grid: VoxelGrid) -> FieldFn:
@@ -165,11 +203,14 @@ class UniFFieldModel(nn.Module):
         from uniffield.networks.sampling import sample_volume
 
         lower = torch.as_tensor(grid.lower, dtype=v_psi.dtype, device=v_psi.device)
+        n_prior = self.prior_channels
 
         def fn(points: Tensor) -> dict[str, Tensor]:
             idx = (points.to(v_psi.dtype) - lower) / grid.voxel_size - 0.5
             s = sample_volume(v_psi, idx[None])
-            out = {k: v for k, v in self.heads(s.values[0]).items() if v is not None}
+            z = s.values[0]
+            prior = prior_logits(z[:, -n_prior:]) if n_prior else None
+            out = {k: v for k, v in self.heads(z, prior).items() if v is not None}
             inside = s.valid[0][:, None]
             out["tsdf"] = torch.where(inside, out["tsdf"], torch.ones_like(out["tsdf"]))
             return out
@@ -179,8 +220,17 @@ class UniFFieldModel(nn.Module):
     def forward(
         self, rgb: Tensor, depth: Tensor, k: Tensor, pose: Tensor, grid: VoxelGrid
     ) -> Tensor:
-        """``V_psi`` ``(1, C, X, Y, Z)`` from reference frames (see :meth:`input_volumes`)."""
-        return self.refiner(self.input_volumes(rgb, depth, k, pose, grid))
+        """``V_psi`` ``(1, C, X, Y, Z)`` from reference frames (see :meth:`input_volumes`);
+        ``C = field_channels`` (the refiner's output, then the fused prior channels if any)."""
+        return self.refine(self.input_volumes(rgb, depth, k, pose, grid))
+
+    def refine(self, inputs: Tensor) -> Tensor:
+        """``V_psi`` from the input volumes ``(1, in_channels, X, Y, Z)``."""
+        out = self.refiner(inputs)
+        if self.prior_channels:
+            c = int(self.encoder.out_channels)  # type: ignore[arg-type]
+            out = torch.cat([out, inputs[:, c : c + self.prior_channels]], dim=1)
+        return out
 
 
 def build_model(cfg: Any, feature_dim: int) -> UniFFieldModel:
@@ -198,10 +248,13 @@ def build_model(cfg: Any, feature_dim: int) -> UniFFieldModel:
     return UniFFieldModel(
         encoder,
         lambda c: regs.build("refiner", cfg["refiner"], in_channels=c),
-        lambda c, d: regs.build("head", cfg["head"], in_dim=c, feature_dim=d),
+        lambda c, d, residual=False: regs.build(
+            "head", cfg["head"], in_dim=c, feature_dim=d, **({"residual": True} if residual else {})
+        ),
         renderer,
         feature_dim=feature_dim,
         depth_guidance=bool(m["depth_guidance"]),
+        guidance_prior=bool(m.get("guidance_prior", False)),
         truncation=float(m["truncation"]),
         depth_min=float(m["depth_min"]),
         depth_max=float(m["depth_max"]),

@@ -21,6 +21,9 @@ max_frames: null      # unused by training; kept so that debug configs compose
 
 model:
   depth_guidance: true   # fuse the input depth into V_d (false: the ablation without it)
+  guidance_prior: true   # with depth guidance: V_d also holds the fused colour, and the rgb and
+                         # TSDF heads refine the fused colour and TSDF (residual) instead of
+                         # decoding from nothing
   truncation: 3.0        # voxels
   depth_min: 0.1         # metres
   depth_max: 5.0         # metres
@@ -44,7 +47,9 @@ data:
 loss:
   rgb: 1.0
   feature: 0.5
-  tsdf: 1.0
+  tsdf: 1.0              # TSDF at the ray samples
+  tsdf_voxels: 1.0       # TSDF at random points of observed voxels of the crop
+  tsdf_voxel_samples: 2048  # points per step for tsdf_voxels (half of them near the surface)
 
 optim:
   lr: 1.0e-3

@@ -56,6 +56,11 @@ class MLPHead(nn.Module):
 
     The log-variance branch starts at zero weights and bias, so ``u = 0`` at initialisation and
     the heteroscedastic loss starts as half the plain loss.
+
+    ``forward(features, prior)`` adds an optional prior, given as the pre-activation value
+    (logit for ``sigmoid``, ``atanh`` for ``tanh``), to the mean branch before its activation:
+    the head then learns a residual on the prior (e.g. the classically fused TSDF and colour).
+    ``zero_init_mean=True`` starts that residual at exactly zero.
     """
 
     def __init__(
@@ -67,6 +72,7 @@ class MLPHead(nn.Module):
         activation: str = "relu",
         output: str = "none",
         logvar_range: Sequence[float] = (-10.0, 10.0),
+        zero_init_mean: bool = False,
     ) -> None:
         super().__init__()
         if in_dim < 1 or out_dim < 1 or hidden < 1 or layers < 0:
@@ -101,12 +107,18 @@ class MLPHead(nn.Module):
         self.logvar = nn.Linear(c, 1)
         nn.init.zeros_(self.logvar.weight)
         nn.init.zeros_(self.logvar.bias)
+        if zero_init_mean:
+            nn.init.zeros_(self.mean.weight)
+            nn.init.zeros_(self.mean.bias)
 
-    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, features: torch.Tensor, prior: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Decode features.
 
         Args:
             features: ``(..., in_dim)``.
+            prior: optional ``(..., out_dim)`` pre-activation prior added to the mean branch.
 
         Returns:
             ``(mean (..., out_dim), log_variance (..., 1))``.
@@ -117,6 +129,8 @@ class MLPHead(nn.Module):
             )
         h = self.trunk(features)
         mean = self.mean(h)
+        if prior is not None:
+            mean = mean + prior.to(mean.dtype)
         if self.output == "sigmoid":
             mean = torch.sigmoid(mean)
         elif self.output == "tanh":
@@ -137,6 +151,8 @@ class FieldHeads(nn.Module):
         activation: trunk activation (see :class:`MLPHead`).
         feature_output: mean activation of the feature head, ``"none"`` or ``"normalize"``.
         logvar_range: soft clamp of every log-variance.
+        residual: ``rgb`` and ``tsdf`` start as exactly their priors (zero-initialised mean
+            branches); the model passes the fused colour and TSDF as priors when it has them.
         weights: optional path of a state dict saved with ``torch.save(model.state_dict())``.
 
     Attributes:
@@ -159,6 +175,7 @@ class FieldHeads(nn.Module):
         activation: str = "relu",
         feature_output: str = "none",
         logvar_range: Sequence[float] = (-10.0, 10.0),
+        residual: bool = False,
         weights: str | None = None,
     ) -> None:
         super().__init__()
@@ -169,24 +186,32 @@ class FieldHeads(nn.Module):
                 f"head.feature_output must be 'none' or 'normalize', got {feature_output!r}"
             )
 
-        def head(out_dim: int, output: str) -> MLPHead:
-            return MLPHead(in_dim, out_dim, hidden, layers, activation, output, logvar_range)
+        def head(out_dim: int, output: str, zero: bool = False) -> MLPHead:
+            return MLPHead(in_dim, out_dim, hidden, layers, activation, output, logvar_range, zero)
 
         self.in_dim = int(in_dim)
         self.feature_dim = int(feature_dim)
         self.out_dim = 3 + self.feature_dim + 1
-        self.rgb = head(3, "sigmoid")
+        self.residual = bool(residual)
+        self.rgb = head(3, "sigmoid", self.residual)
         self.feature = head(feature_dim, feature_output) if feature_dim else None
-        self.tsdf = head(1, "tanh")
+        self.tsdf = head(1, "tanh", self.residual)
         if weights:
             from uniffield.networks.unet3d import load_state_file
 
             load_state_file(self, Path(weights), "head")
 
-    def forward(self, z: torch.Tensor) -> dict[str, torch.Tensor | None]:
-        """Decode unified features ``z (..., in_dim)`` into the six outputs (see the class)."""
-        rgb, rgb_lv = self.rgb(z)
-        tsdf, tsdf_lv = self.tsdf(z)
+    def forward(
+        self, z: torch.Tensor, prior: dict[str, torch.Tensor] | None = None
+    ) -> dict[str, torch.Tensor | None]:
+        """Decode unified features ``z (..., in_dim)`` into the six outputs (see the class).
+
+        ``prior`` optionally maps ``"rgb"`` (``(..., 3)`` logits) and ``"tsdf"`` (``(..., 1)``
+        ``atanh`` values) to priors the heads refine (see :class:`MLPHead`).
+        """
+        prior = prior or {}
+        rgb, rgb_lv = self.rgb(z, prior.get("rgb"))
+        tsdf, tsdf_lv = self.tsdf(z, prior.get("tsdf"))
         feat, feat_lv = self.feature(z) if self.feature is not None else (None, None)
         return {
             "rgb": rgb,

@@ -56,6 +56,32 @@ def gt_tsdf_at(
     return s.values[0, :, 0].reshape(shape), known.reshape(shape)
 
 
+def voxel_samples(
+    gt: Tensor, observed: Tensor, grid: VoxelGrid, n: int, generator: torch.Generator | None
+) -> Tensor | None:
+    """``n`` random world points in observed voxels (jittered within the voxel), half of them in
+    voxels within the truncation band (``|tsdf| < 1``), for the voxel TSDF loss; ``None`` when
+    nothing is observed."""
+    flat_obs = observed.reshape(-1)
+    if not bool(flat_obs.any()):
+        return None
+    band = flat_obs & (gt.reshape(-1).abs() < 0.999)
+    pools = [p for p in (band.nonzero()[:, 0], flat_obs.nonzero()[:, 0]) if len(p)]
+    picks = []
+    for i, pool in enumerate(pools):
+        k = n // len(pools) if i < len(pools) - 1 else n - (n // len(pools)) * (len(pools) - 1)
+        j = torch.randint(len(pool), (k,), generator=generator)
+        picks.append(pool[j.to(pool.device)])
+    flat = torch.cat(picks)
+    dims = grid.dims
+    ijk = torch.stack(
+        [flat // (dims[1] * dims[2]), (flat // dims[2]) % dims[1], flat % dims[2]], dim=-1
+    ).float()
+    jitter = torch.rand(ijk.shape, generator=generator).to(ijk.device) - 0.5
+    lower = torch.as_tensor(grid.lower, dtype=torch.float32, device=ijk.device)
+    return lower + (ijk + 0.5 + jitter) * grid.voxel_size
+
+
 class UniFFieldModule(L.LightningModule):
     """The model, its losses and optimiser, built from a plain training config.
 
@@ -78,6 +104,7 @@ class UniFFieldModule(L.LightningModule):
         self.uncertainty = unc if unc is not None else PlainLoss()
         self.weights = {k: float(v) for k, v in config["loss"].items()}
         self.n_rays = int(config["data"]["n_rays"])
+        self.n_voxel_samples = int(self.weights.pop("tsdf_voxel_samples", 0))
 
     def configure_optimizers(self) -> Any:
         o = self.config["optim"]
@@ -138,9 +165,20 @@ class UniFFieldModule(L.LightningModule):
                     self.uncertainty.loss(l_t, None if lv is None else lv[known][:, None])
                 )
                 acc.setdefault("tsdf_l1", []).append(l_t.mean())
+        if self.n_voxel_samples and self.weights.get("tsdf_voxels", 0.0) > 0:
+            pts = voxel_samples(
+                s["gt_tsdf"], s["gt_observed"], grid, self.n_voxel_samples, generator
+            )
+            if pts is not None:
+                gt, known = gt_tsdf_at(pts, s["gt_tsdf"], s["gt_observed"], grid)
+                out = field(pts[known])
+                l_v = tsdf_loss(out["tsdf"], gt[known][:, None])
+                acc["tsdf_voxels"] = [self.uncertainty.loss(l_v, out.get("tsdf_logvar"))]
+                acc["tsdf_voxels_l1"] = [l_v.mean()]
         stats = {k: torch.stack(v).mean() for k, v in acc.items()}
+        losses = ("rgb", "feature", "tsdf", "tsdf_voxels")
         total = sum(
-            (self.weights.get(k, 0.0) * stats[k] for k in ("rgb", "feature", "tsdf") if k in stats),
+            (self.weights.get(k, 0.0) * stats[k] for k in losses if k in stats),
             torch.zeros((), device=self.device),
         )
         stats["loss"] = total
@@ -165,6 +203,7 @@ class UniFFieldModule(L.LightningModule):
         names = {
             "psnr": "val/psnr",
             "tsdf_l1": "val/tsdf_l1",
+            "tsdf_voxels_l1": "val/tsdf_voxels_l1",
             "cos_dist": "val/feature_cos_dist",
             "loss": "val/loss",
         }

@@ -21,8 +21,9 @@ refiner:
   depth: 2
   dropout: 0.1         # trained in, so that MC dropout can use the same weights
 renderer:
-  n_stratified: 32
-  n_surface: 16
+  beta_init: 0.03      # sharp from the start: the fused prior is already a good surface
+  n_stratified: 64
+  n_surface: 32
   far: 6.0
 data:
   train_scenes: 24
@@ -38,8 +39,10 @@ data:
     width: 160
     height: 120
     noise: true
+optim:
+  lr: 5.0e-4
 trainer:
-  max_steps: 1000
-  val_check_interval: 250
+  max_steps: 2400
+  val_check_interval: 400
   check_val_every_n_epoch: null
   limit_val_batches: 2
