@@ -4,7 +4,10 @@ For each test scene and each number of reference frames ``M_ref``: the model bui
 the reference frames and renders held-out target views (VolSDF, surface found from the field
 itself); its TSDF decoded at the voxel centres gives a mesh. The classical baseline fuses the same
 reference frames (depth and colour) into a TSDF at the same voxel size; its mesh, ray-cast at the
-target views, gives the baseline's colour. Prints one JSON line per scene and ``M_ref``, then the
+target views, gives the baseline's colour (``base_psnr``). A second, stronger classical baseline
+volume-renders the same fused TSDF and colour with the model's own VolSDF renderer and settings
+(``base_vr_psnr``; no network), so that the comparison of rendering methods is separated from the
+comparison of what the network adds. Prints one JSON line per scene and ``M_ref``, then the
 medians.
 
 Usage::
@@ -30,6 +33,23 @@ class FieldSource:
     def __init__(self, field_fn, truncation: float) -> None:
         self.field_fn = field_fn
         self.truncation = truncation
+
+
+def classical_field(backend, grid):
+    """The fused TSDF and colour of ``backend`` as a field function (trilinear; +1 outside)."""
+    from uniffield.networks.sampling import sample_volume
+
+    vol = torch.cat([backend.tsdf().float()[None], backend.color().float()], 0)[None]
+    lower = torch.as_tensor(grid.lower, dtype=torch.float32)
+
+    def fn(points):
+        idx = (points.float() - lower) / grid.voxel_size - 0.5
+        s = sample_volume(vol, idx[None])
+        v = s.values[0]
+        tsdf = torch.where(s.valid[0][:, None], v[:, :1], torch.ones_like(v[:, :1]))
+        return {"tsdf": tsdf, "rgb": v[:, 1:4].clamp(0, 1)}
+
+    return fn
 
 
 def evaluate_scene(module, scene, m_ref: int, n_tgt: int, teacher) -> dict[str, float]:
@@ -70,14 +90,18 @@ def evaluate_scene(module, scene, m_ref: int, n_tgt: int, teacher) -> dict[str, 
     out["ours_fscore"] = mesh_metrics(ours_mesh, gt)["mesh/fscore"]
     out["base_fscore"] = mesh_metrics(base_mesh, gt)["mesh/fscore"]
     source = FieldSource(field, trunc_m)
+    base_source = FieldSource(classical_field(backend, grid), trunc_m)
     caster = MeshRaycaster(base_mesh) if not base_mesh.is_empty else None
-    ps_ours, ps_base, cos = [], [], []
+    ps_ours, ps_base, ps_vr, cos = [], [], [], []
     for f in tgts:
         target = f.rgb.astype(np.float32) / 255.0
         maps = model.renderer.render(source, f.camera)
         ps_ours.append(psnr(np.clip(maps["rgb"], 0, 1), target))
         base_rgb = caster.render(f.camera)["rgb"] if caster else np.zeros_like(target)
         ps_base.append(psnr(base_rgb, target))
+        with torch.no_grad():
+            vr = model.renderer.render(base_source, f.camera)["rgb"]
+        ps_vr.append(psnr(np.clip(vr, 0, 1), target))
         if teacher is not None and "feature" in maps:
             teach = teacher.upsample(teacher.features(f), target.shape[:2])  # (D, H, W)
             pred = torch.from_numpy(maps["feature"]).permute(2, 0, 1)
@@ -86,6 +110,7 @@ def evaluate_scene(module, scene, m_ref: int, n_tgt: int, teacher) -> dict[str, 
             c = torch.nn.functional.cosine_similarity(pred, tt, dim=0)[valid]
             cos.append(float((1 - c).mean()))
     out["ours_psnr"], out["base_psnr"] = float(np.mean(ps_ours)), float(np.mean(ps_base))
+    out["base_vr_psnr"] = float(np.mean(ps_vr))
     if cos:
         out["ours_feature_cos_dist"] = float(np.mean(cos))
     return out

@@ -120,3 +120,62 @@ def test_ddp_cpu_ranks_end_with_identical_weights(tmp_path: Path) -> None:
     digests = {p.name: p.read_text() for p in out.glob("weights_rank*.sha256")}
     assert sorted(digests) == ["weights_rank0.sha256", "weights_rank1.sha256"]
     assert len(set(digests.values())) == 1, digests
+
+
+def test_guidance_prior_starts_as_classical_fusion(compose, scene) -> None:
+    """With ``guidance_prior`` the zero-initialised residual heads decode exactly the fused TSDF
+    and colour (clipped to PRIOR_CLIP) before training, so the learned field starts as good as
+    classical fusion; without depth guidance there is no prior."""
+    from omegaconf import OmegaConf
+
+    from uniffield.backends.dense import DenseBackend
+    from uniffield.model import PRIOR_CLIP, build_model
+    from uniffield.training.data import frames_tensors, scene_grid
+
+    cfg = OmegaConf.to_container(
+        compose("train", ["experiment=synthetic_small", "teacher=none"]), resolve=True
+    )
+    model = build_model(cfg, 0).eval()
+    assert model.guidance_prior and model.prior_channels == 4
+    frames = [scene.get_frame(i) for i in range(0, len(scene), 2)]
+    grid = scene_grid(scene, 0.16, model.refiner.multiple_of)
+    t = frames_tensors(frames)
+    with torch.no_grad():
+        v_psi = model(t["rgb"], t["depth"], t["K"], t["pose"], grid)
+        assert v_psi.shape[1] == model.field_channels == model.refiner.out_channels + 4
+        centres = torch.from_numpy(grid.voxel_centers().reshape(-1, 3)).float()
+        out = model.field(v_psi, grid)(centres)
+    backend = DenseBackend(
+        grid, truncation=model.truncation, depth_max=model.depth_max, culling=False
+    )
+    for f in frames:
+        backend.integrate(f)
+    fused = backend.tsdf().float().reshape(-1).clamp(-PRIOR_CLIP, PRIOR_CLIP)
+    torch.testing.assert_close(out["tsdf"][:, 0], fused, atol=1e-4, rtol=0)
+    seen = (backend.weight() > 0).reshape(-1)
+    assert seen.float().mean() > 0.2
+    colour = backend.color().float().reshape(3, -1).T.clamp(1 - PRIOR_CLIP, PRIOR_CLIP)
+    torch.testing.assert_close(out["rgb"][seen], colour[seen], atol=1e-4, rtol=0)
+
+    cfg["model"]["depth_guidance"] = False
+    plain = build_model(cfg, 0)
+    assert not plain.guidance_prior and plain.prior_channels == 0
+    assert plain.field_channels == plain.refiner.out_channels
+
+
+def test_voxel_samples_lie_in_observed_voxels_half_near_the_surface() -> None:
+    from uniffield.training.module import voxel_samples
+
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.1, (6, 5, 4))
+    gt = torch.ones(grid.dims)
+    gt[2, :, :] = 0.3  # the truncation band: one slab
+    observed = torch.zeros(grid.dims, dtype=torch.bool)
+    observed[:4] = True
+    g = torch.Generator().manual_seed(0)
+    pts = voxel_samples(gt, observed, grid, 1000, g)
+    assert pts is not None and pts.shape == (1000, 3)
+    ijk = torch.floor(pts / 0.1).long()
+    assert bool((ijk >= 0).all()) and bool((ijk[:, 0] < 4).all())  # observed voxels only
+    in_band = (ijk[:, 0] == 2).float().mean()
+    assert 0.5 <= float(in_band) <= 0.5 + 0.5 * 0.25 + 0.05  # half + the band's share of the rest
+    assert voxel_samples(gt, torch.zeros_like(observed), grid, 10, g) is None

@@ -199,23 +199,79 @@ class UniFFieldModel(nn.Module):
 
     def field(self, v_psi: Tensor, grid: VoxelGrid) -> FieldFn:
         """The continuous field of ``V_psi`` ``(1, C, X, Y, Z)``: world points ``(P, 3)`` to the
-        heads' outputs; outside the grid the TSDF is +1 (free, no density)."""
+        heads' outputs; outside the grid the TSDF is +1 (free, no density).
+
+        The composition of :meth:`field_features` (trilinear samples of ``V_psi``) and
+        :meth:`decode` (the heads)."""
+        features = self.field_features(v_psi, grid)
+
+        def fn(points: Tensor) -> dict[str, Tensor]:
+            z, inside = features(points)
+            return self.decode(z, inside)
+
+        return fn
+
+    def field_features(
+        self, v_psi: Tensor, grid: VoxelGrid
+    ) -> Callable[[Tensor], tuple[Tensor, Tensor]]:
+        """The unified features of ``V_psi`` ``(1, C, X, Y, Z)`` as a function of world points.
+
+        Returns:
+            ``fn(points (P, 3)) -> (z (P, C), inside (P,) bool)``: the trilinear interpolation of
+            ``V_psi`` at the points (voxel centres at ``grid.lower + (i + 0.5) * voxel_size``)
+            and whether each point lies inside the box of the voxel centres; ``z`` is 0 outside.
+            ``C = field_channels``; the last ``prior_channels`` are the fused prior
+            ``[tsdf, r, g, b]`` when the model has one.
+        """
         from uniffield.networks.sampling import sample_volume
 
         lower = torch.as_tensor(grid.lower, dtype=v_psi.dtype, device=v_psi.device)
-        n_prior = self.prior_channels
 
-        def fn(points: Tensor) -> dict[str, Tensor]:
+        def fn(points: Tensor) -> tuple[Tensor, Tensor]:
             idx = (points.to(v_psi.dtype) - lower) / grid.voxel_size - 0.5
             s = sample_volume(v_psi, idx[None])
-            z = s.values[0]
-            prior = prior_logits(z[:, -n_prior:]) if n_prior else None
-            out = {k: v for k, v in self.heads(z, prior).items() if v is not None}
-            inside = s.valid[0][:, None]
-            out["tsdf"] = torch.where(inside, out["tsdf"], torch.ones_like(out["tsdf"]))
-            return out
+            return s.values[0], s.valid[0]
 
         return fn
+
+    def _prior(self, z: Tensor) -> dict[str, Tensor] | None:
+        n_prior = self.prior_channels
+        return prior_logits(z[:, -n_prior:]) if n_prior else None
+
+    def decode(self, z: Tensor, inside: Tensor | None = None) -> dict[str, Tensor]:
+        """The heads' outputs for unified features ``z`` ``(P, C)`` (see :meth:`field`).
+
+        Args:
+            z: ``(P, field_channels)`` features, e.g. from :meth:`field_features` or composited
+                along rays; the last ``prior_channels`` are the ``[tsdf, r, g, b]`` prior, turned
+                into the heads' pre-activation priors with :func:`prior_logits`.
+            inside: optional ``(P,)`` bool; the TSDF is +1 where it is ``False`` (outside the
+                grid: free space).
+
+        Returns:
+            ``rgb`` (P, 3), ``rgb_logvar`` (P, 1), ``feature`` (P, D) and ``feature_logvar``
+            (P, 1) when the model has a feature head, ``tsdf`` (P, 1), ``tsdf_logvar`` (P, 1).
+        """
+        out = {k: v for k, v in self.heads(z, self._prior(z)).items() if v is not None}
+        if inside is not None:
+            keep = inside.reshape(-1, 1)
+            out["tsdf"] = torch.where(keep, out["tsdf"], torch.ones_like(out["tsdf"]))
+        return out
+
+    def decode_tsdf(self, z: Tensor, inside: Tensor | None = None) -> Tensor:
+        """The TSDF ``(P, 1)`` of :meth:`decode` from the TSDF head alone (cheap).
+
+        Equal to ``decode(z, inside)["tsdf"]``; heads without a separate ``tsdf`` head
+        (plugins) fall back to the full :meth:`decode`.
+        """
+        head = getattr(self.heads, "tsdf", None)
+        if not isinstance(head, nn.Module):
+            return self.decode(z, inside)["tsdf"]
+        prior = self._prior(z)
+        tsdf, _ = head(z, prior["tsdf"] if prior is not None else None)
+        if inside is not None:
+            tsdf = torch.where(inside.reshape(-1, 1), tsdf, torch.ones_like(tsdf))
+        return tsdf
 
     def forward(
         self, rgb: Tensor, depth: Tensor, k: Tensor, pose: Tensor, grid: VoxelGrid
