@@ -429,6 +429,18 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     trainer_kw = OmegaConf.to_container(cfg.trainer, resolve=True)
     assert isinstance(trainer_kw, dict)
     callbacks: list[Any] = [ckpt]
+    every = int(cfg.get("checkpoint_every") or 0)
+    if every > 0:  # a resumable checkpoint every N steps (long CPU runs can stop at any time)
+        callbacks.append(
+            ModelCheckpoint(
+                dirpath=out / "checkpoints",
+                filename="step-{step:06d}",
+                every_n_train_steps=every,
+                save_top_k=1,
+                monitor="step",
+                mode="max",
+            )
+        )
     if cfg.get("debug_weight_digest"):
         from uniffield.training.callbacks import WeightDigest
 

@@ -15,6 +15,7 @@ defaults:
 out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}  # run directory (checkpoints/, logs/, metrics.json)
 seed: 0
 resume: null          # a checkpoint to resume from (last.ckpt of an earlier run)
+checkpoint_every: 0   # also keep the newest checkpoints/step-*.ckpt every N steps (0: off)
 progress: true
 debug_weight_digest: false  # every rank writes weights_rank<r>.sha256 at the end (DDP checks)
 max_frames: null      # unused by training; kept so that debug configs compose
