@@ -1,0 +1,331 @@
+"""FeatureField: incremental statistics equal the model's batch volumes, lazy refinement equals a
+full refinement, queries, rendering, meshes, bad frames, save/load."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from uniffield.errors import InputError
+from uniffield.field import (
+    FeatureField,
+    auto_chunk,
+    axis_chunks,
+    colormap,
+    welford_group_update,
+)
+from uniffield.training.data import frames_tensors, scene_grid
+
+from .conftest import REPO
+
+CKPT = REPO / "checkpoints" / "synthetic_small" / "model.ckpt"
+needs_ckpt = pytest.mark.skipif(not CKPT.exists(), reason=f"no shipped checkpoint at {CKPT}")
+
+#: A tiny model: guidance prior, two indicator groups, a depth-1 U-Net (radius 9, multiple 2),
+#: a 4-d feature head, and a 2.5 m depth range so that one frame sees part of the grid.
+TINY = {
+    "encoder": {"name": "cnn_small", "out_channels": 8, "stride": 4, "width": 8, "weights": None},
+    "refiner": {
+        "name": "unet3d",
+        "out_channels": 8,
+        "base_channels": 4,
+        "depth": 1,
+        "dropout": 0.1,
+        "norm": "batch",
+        "upsample": "trilinear",
+        "weights": None,
+    },
+    "head": {"name": "mlp", "hidden": 16, "layers": 2, "feature_output": "none"},
+    "renderer": {"name": "volsdf", "n_stratified": 16, "n_surface": 8, "far": 6.0},
+    "model": {
+        "depth_guidance": True,
+        "guidance_prior": True,
+        "truncation": 3.0,
+        "depth_min": 0.1,
+        "depth_max": 2.5,
+        "indicator_groups": 2,
+    },
+    "data": {"voxel_size": 0.12},
+}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Small 3D convolutions gain little from threads and lose a lot on a busy machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def scene40():
+    from uniffield.data.synthetic import SyntheticScene
+
+    return SyntheticScene("test", 0, num_frames=40, width=160, height=120, noise=True)
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    from uniffield.model import build_model
+
+    torch.manual_seed(0)
+    model = build_model(TINY, 4).eval()
+    with torch.no_grad():  # non-trivial batch-norm statistics (eval mode uses them)
+        for m in model.refiner.modules():
+            if isinstance(m, torch.nn.BatchNorm3d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+    return model
+
+
+@pytest.fixture(scope="module")
+def tiny_field(tiny_model, scene40):
+    """A lazy tiny field with 5 frames integrated and refined."""
+    grid = scene_grid(scene40, 0.12, tiny_model.refiner.multiple_of)
+    field = FeatureField(tiny_model, grid, chunk=16, block_size=4, config=TINY)
+    for i in range(0, 40, 8):
+        field.integrate(scene40.get_frame(i))
+    field.refined()
+    return field
+
+
+def _batch(model, frames, grid):
+    t = frames_tensors(frames)
+    with torch.no_grad():
+        inputs = model.input_volumes(t["rgb"], t["depth"], t["K"], t["pose"], grid)
+        return inputs, model.refine(inputs)
+
+
+def _state(field: FeatureField) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in field._tensors().items()}
+
+
+# ----------------------------------------------------------------------------- pure helpers
+def test_group_welford_equals_torch_variance() -> None:
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(7, 5, 6, generator=g) * 3 + 100  # 7 observations of 5 voxels, 6 channels
+    count, mean, m2 = torch.zeros(5), torch.zeros(6, 5), torch.zeros(2, 5)
+    for obs in x:
+        welford_group_update(count, mean, m2, torch.arange(5), obs)
+    var = x.double().var(dim=0, unbiased=False)  # [5, 6]
+    expect = var.reshape(5, 2, 3).sum(-1).T * 7
+    torch.testing.assert_close(m2.double(), expect, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(mean.double(), x.double().mean(0).T, rtol=1e-6, atol=1e-5)
+    assert torch.all(count == 7)
+
+
+def test_axis_chunks_and_colormap() -> None:
+    assert axis_chunks(10, 4) == [(0, 4), (4, 8), (8, 10)]
+    assert auto_chunk((32, 40, 20), 4, 24, 1 << 20) == (32, 40, 20)  # one window fits
+    c = auto_chunk((400, 400, 104), 4, 24, 1_600_000)  # the shipped refiner's halo
+    assert c[2] == 104 and all(v % 4 == 0 for v in c[:2])
+    assert min(c[0] + 48, 400) * min(c[1] + 48, 400) * 104 <= 1_600_000
+    c = colormap(np.array([0.0, 1.0, 2.0, np.nan]))
+    assert c.shape == (4, 3) and c.min() >= 0 and c.max() <= 1
+    assert not np.allclose(c[0], c[2])
+
+
+# ----------------------------------------------------------------------------- exactness
+@needs_ckpt
+def test_incremental_equals_batch_shipped_checkpoint(scene40) -> None:
+    """Frames one by one equal model.input_volumes + model.refine on all frames at once; the
+    first refinement runs in chunked windows (halo 24, multiple of 4) and is still exact."""
+    from uniffield.training.checkpoint import load_module
+
+    module = load_module(CKPT)
+    model = module.model
+    grid = scene_grid(scene40, 0.16, model.refiner.multiple_of)
+    frames = [scene40.get_frame(i) for i in range(0, 40, 5)]
+    field = FeatureField(model, grid, chunk=8, config=module.config)
+    for f in frames:
+        field.integrate(f)
+    inputs, ref = _batch(model, frames, grid)
+    mine = field.input_volumes()
+    c = model.encoder.out_channels
+    torch.testing.assert_close(mine[:, :c], inputs[:, :c], atol=1e-5, rtol=1e-5)  # V_c
+    assert torch.equal(mine[:, c], inputs[:, c])  # V_d: the TSDF bit for bit
+    assert torch.equal(mine[:, c + 1], inputs[:, c + 1])  # log1p(count)
+    torch.testing.assert_close(mine[:, c + 2 :], inputs[:, c + 2 :], atol=1e-6, rtol=1e-4)
+    v = field.refined()
+    assert field.last_refined_chunks == field.num_chunks > 1
+    torch.testing.assert_close(v, ref, atol=2e-5, rtol=1e-4)
+    assert field.frames_integrated == len(frames)
+    assert 0.2 < field.observed_fraction < 1.0
+
+
+def test_incremental_equals_batch_guidance_prior(tiny_model, tiny_field, scene40) -> None:
+    """With the fused colour prior and grouped indicators too."""
+    frames = [scene40.get_frame(i) for i in range(0, 40, 8)]
+    inputs, ref = _batch(tiny_model, frames, tiny_field.grid)
+    torch.testing.assert_close(tiny_field.input_volumes(), inputs, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(tiny_field.refined(), ref, atol=1e-5, rtol=1e-4)
+
+
+def test_lazy_refine_after_one_frame_equals_full(tiny_model, tiny_field, scene40) -> None:
+    field = copy.deepcopy(tiny_field)
+    assert field.refined() is not None and field.last_refined_chunks == 0  # nothing changed
+    field.integrate(scene40.get_frame(37))
+    assert field.stats()["dirty_chunks"] > 0
+    v = field.refined()
+    assert 0 < field.last_refined_chunks < field.num_chunks
+    with torch.no_grad():
+        full = tiny_model.refine(field.input_volumes())
+    torch.testing.assert_close(v, full, atol=1e-5, rtol=1e-4)
+    frames = [scene40.get_frame(i) for i in [*range(0, 40, 8), 37]]
+    _, ref = _batch(tiny_model, frames, field.grid)
+    torch.testing.assert_close(v, ref, atol=1e-5, rtol=1e-4)
+
+
+def test_average_mode_one_batch_is_the_batch_refinement(tiny_model, tiny_field, scene40) -> None:
+    """The paper's mode: one batch of all frames gives the batch's V_psi where it observes."""
+    frames = [scene40.get_frame(i) for i in range(0, 40, 8)]
+    field = FeatureField(
+        tiny_model, tiny_field.grid, mode="average", average_batch=len(frames), chunk=16
+    )
+    for f in frames:
+        field.integrate(f)
+    assert field.stats()["pending_frames"] == 0
+    inputs, ref = _batch(tiny_model, frames, field.grid)
+    seen = inputs[0, tiny_model.encoder.out_channels + 4] > 0  # log1p(count) > 0
+    v = field.refined()
+    torch.testing.assert_close(v[:, :, seen], ref[:, :, seen], atol=1e-5, rtol=1e-4)
+    assert torch.all(field._avg_weight[seen] == 1) and torch.all(field._avg_weight[~seen] == 0)
+    # statistics are kept as in lazy mode
+    torch.testing.assert_close(field.input_volumes(), tiny_field.input_volumes())
+    field.integrate(scene40.get_frame(3))  # a second batch (of one frame) is averaged in
+    field.refined()
+    assert float(field._avg_weight.max()) == 2
+
+
+# ----------------------------------------------------------------------------- outputs
+def test_query_shapes_and_ranges(tiny_field) -> None:
+    grid = tiny_field.grid
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(grid.lower, grid.upper, size=(500, 3))
+    pts[0] = grid.upper + 1.0  # outside
+    out = tiny_field.query(pts)
+    assert out["rgb"].shape == (500, 3) and out["rgb_logvar"].shape == (500, 1)
+    assert out["feature"].shape == (500, 4) and out["feature_logvar"].shape == (500, 1)
+    assert out["tsdf"].shape == (500, 1) and out["tsdf_logvar"].shape == (500, 1)
+    assert all(isinstance(v, np.ndarray) for v in out.values())
+    assert out["rgb"].min() >= 0 and out["rgb"].max() <= 1
+    assert np.abs(out["tsdf"]).max() <= 1 and out["tsdf"][0, 0] == 1.0
+    t = tiny_field.query(torch.from_numpy(pts[:7]))
+    assert isinstance(t["rgb"], torch.Tensor)
+    np.testing.assert_allclose(t["rgb"].numpy(), out["rgb"][:7], atol=1e-6)
+    small = copy.copy(tiny_field)
+    small.query_chunk = 64  # chunked queries give the same outputs
+    np.testing.assert_allclose(small.query(pts)["tsdf"], out["tsdf"], atol=1e-6)
+    assert tiny_field.query(np.zeros((0, 3)))["rgb"].shape == (0, 3)
+    for bad in (np.zeros((4, 2)), np.full((2, 3), np.nan), "points"):
+        with pytest.raises(InputError, match="query"):
+            tiny_field.query(bad)
+
+
+def test_float16_storage(tiny_model, tiny_field, scene40) -> None:
+    field = FeatureField(tiny_model, tiny_field.grid, dtype=torch.float16, chunk=None)
+    for i in range(0, 40, 8):
+        field.integrate(scene40.get_frame(i))
+    pts = np.random.default_rng(1).uniform(field.grid.lower, field.grid.upper, (300, 3))
+    a, b = field.query(pts), tiny_field.query(pts)
+    assert field.refined().dtype == torch.float16
+    assert field.memory_bytes < 0.65 * tiny_field.memory_bytes
+    np.testing.assert_allclose(a["tsdf"], b["tsdf"], atol=0.05)
+    np.testing.assert_allclose(a["rgb"], b["rgb"], atol=0.05)
+
+
+def test_render_and_mesh(tiny_field, scene40) -> None:
+    cam = scene40.get_frame(5).camera.scaled(24, 18)
+    maps = tiny_field.render(cam)
+    assert set(maps) == {"rgb", "depth", "feature", "u_rgb", "u_feature", "u_tsdf"}
+    assert maps["rgb"].shape == (18, 24, 3) and maps["feature"].shape == (18, 24, 4)
+    for k in ("depth", "u_rgb", "u_feature", "u_tsdf"):
+        assert maps[k].shape == (18, 24, 1) and np.isfinite(maps[k]).all()
+    fast = tiny_field.render(cam, ("rgb", "depth"), fast=True, n_samples=4)
+    assert fast["rgb"].shape == (18, 24, 3)
+    with pytest.raises(InputError, match="layer"):
+        tiny_field.render(cam, ("nope",))
+
+    mesh = tiny_field.mesh()
+    n = len(mesh.vertices)
+    assert n > 0 and mesh.vertex_colors is not None
+    assert mesh.vertex_colors.min() >= 0 and mesh.vertex_colors.max() <= 1
+    u = tiny_field.mesh("u_tsdf")
+    assert len(u.vertices) == n and not np.allclose(u.vertex_colors, mesh.vertex_colors)
+    assert tiny_field.mesh(np.linspace(0, 1, n)).vertex_colors.shape == (n, 3)
+    assert tiny_field.mesh(lambda v: v[:, 2]).vertex_colors.shape == (n, 3)
+    with pytest.raises(InputError, match="colour"):
+        tiny_field.mesh(np.zeros(n + 1))
+    with pytest.raises(InputError, match="color"):
+        tiny_field.mesh("blue")
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_bad_frame_leaves_field_unchanged(tiny_field, scene40) -> None:
+    field = copy.deepcopy(tiny_field)
+    before, frames = _state(field), field.frames_integrated
+
+    nan_pose = copy.deepcopy(scene40.get_frame(11))
+    nan_pose.camera.pose[0, 3] = np.nan
+    wrong_depth = copy.deepcopy(scene40.get_frame(12))
+    wrong_depth.depth = np.zeros((10, 10), np.float32)
+    negative = copy.deepcopy(scene40.get_frame(13))
+    negative.depth[0, 0] = -1.0
+    bad_rgb = copy.deepcopy(scene40.get_frame(14))
+    bad_rgb.rgb = bad_rgb.rgb.astype(np.float32)
+    for frame, what in ((nan_pose, "NaN"), (wrong_depth, "depth"), (negative, "negative"),
+                        (bad_rgb, "uint8")):  # fmt: skip
+        with pytest.raises(InputError, match=what) as e:
+            field.integrate(frame)
+        assert repr(frame.frame_id) in str(e.value)
+    with pytest.raises(InputError, match="RGBDFrame"):
+        field.integrate("frame")  # type: ignore[arg-type]
+    after = _state(field)
+    assert field.frames_integrated == frames and set(after) == set(before)
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_constructor_checks(tiny_model, tiny_field) -> None:
+    with pytest.raises(InputError, match="mode"):
+        FeatureField(tiny_model, tiny_field.grid, mode="eager")
+    with pytest.raises(InputError, match="VoxelGrid"):
+        FeatureField(tiny_model, (1, 2, 3))  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="config"):
+        FeatureField(tiny_model, tiny_field.grid).save("/tmp/x.uff")
+
+
+# ----------------------------------------------------------------------------- files
+def test_save_load_round_trip(tiny_field, tmp_path: Path) -> None:
+    pytest.importorskip("uniffield.field_io")
+    path = tiny_field.save(tmp_path / "field.uff")
+    loaded = FeatureField.load(path)
+    assert loaded.frames_integrated == tiny_field.frames_integrated
+    assert loaded.grid == tiny_field.grid and loaded.chunk == tiny_field.chunk
+    for k, v in tiny_field._tensors().items():
+        if k not in ("refined", "dirty", "tsdf_cache"):
+            assert torch.equal(loaded._tensors()[k], v), k
+    pts = np.random.default_rng(2).uniform(tiny_field.grid.lower, tiny_field.grid.upper, (200, 3))
+    a, b = tiny_field.query(pts), loaded.query(pts)  # loaded refines from the statistics
+    assert set(a) == set(b)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    with_refined = FeatureField.load(tiny_field.save(tmp_path / "r.uff", include_refined=True))
+    assert torch.equal(with_refined.refined(), tiny_field.refined())
+    assert with_refined.last_refined_chunks == 0
+    with pytest.raises(InputError):
+        FeatureField.load(tmp_path / "missing.uff")
+
+
+@needs_ckpt
+def test_from_checkpoint_with_bounds() -> None:
+    field = FeatureField.from_checkpoint(CKPT, bounds=([0, 0, 0], [1.0, 0.7, 0.5]))
+    assert field.grid.voxel_size == pytest.approx(0.08)
+    assert all(d % field.multiple_of == 0 for d in field.grid.dims)
+    assert field.config is not None and field.frames_integrated == 0
+    with pytest.raises(InputError, match="either"):
+        FeatureField.from_checkpoint(CKPT)
