@@ -14,8 +14,11 @@ from typing import Any
 SUBCOMMANDS: dict[str, str] = {
     "demo": "the whole pipeline on an unseen synthetic test scene (the main job)",
     "export": "write a scene (default: synthetic) in a real-data layout (scannet, tum, ...)",
-    "fuse": "fuse a scene's RGB-D frames into a volume, extract and score the mesh",
+    "fuse": "fuse a scene's RGB-D frames into a volume (or, with model.checkpoint, a learned "
+    "field), extract and score the mesh",
+    "mesh": "the mesh of a saved learned field, coloured by rgb or an uncertainty",
     "plugins": "list registered components by kind, their distributions, and plugin errors",
+    "render": "render a saved learned field (rgb, depth, feature, uncertainties) at cameras",
     "train": "train the learned field (Lightning); experiment=synthetic_small on a CPU",
 }
 
@@ -31,6 +34,9 @@ examples:
   uniffield demo
   uniffield fuse dataset=synthetic dataset.split=test dataset.scene=0 out=runs/fuse-synthetic
   uniffield fuse dataset=sevenscenes dataset.root=../shared/data/7scenes-redkitchen
+  uniffield fuse model.checkpoint=shipped dataset.width=160 dataset.height=120 out=runs/field
+  uniffield render field=runs/field/field.uff camera=runs/field/cameras.json:0
+  uniffield mesh field=runs/field/field.uff color=u_tsdf
   uniffield export layout=tum dataset.scene=3 out=runs/export-tum
   uniffield fuse --cfg job          # print the composed config
   uniffield fuse -m grid.voxel_size=0.04,0.08   # a sweep

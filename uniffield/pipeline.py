@@ -345,15 +345,43 @@ def _fuse_score_render(cfg: DictConfig, name: str) -> dict[str, Any]:
     return _finish(cfg, res, name)
 
 
+def _learned(cfg: DictConfig) -> bool:
+    return cfg.get("model") is not None and cfg.model.get("checkpoint") is not None
+
+
 def run_fuse(cfg: DictConfig) -> dict[str, Any]:
-    """``uniffield fuse``: fuse, extract ``mesh.ply``, score it, write ``metrics.json``."""
+    """``uniffield fuse``: fuse, extract ``mesh.ply``, score it, write ``metrics.json``; with
+    ``model.checkpoint`` the learned field instead (``field_pipeline.run_field_fuse``)."""
+    if _learned(cfg):
+        from uniffield.field_pipeline import run_field_fuse
+
+        return run_field_fuse(cfg, "fuse")
     return _fuse_score_render(cfg, "fuse")
 
 
 def run_demo(cfg: DictConfig) -> dict[str, Any]:
-    """``uniffield demo``: the fuse pipeline on an unseen synthetic test scene, with novel views
-    (ground truth | ours | depths | depth error) written as PNG panels."""
+    """``uniffield demo``: an unseen synthetic test scene into the shipped checkpoint's learned
+    field (meshes, novel-view panels with uncertainties and errors, the saved field, metrics);
+    with ``model.checkpoint=null`` the classical fusion pipeline."""
+    if _learned(cfg):
+        from uniffield.field_pipeline import run_field_fuse
+
+        return run_field_fuse(cfg, "demo")
     return _fuse_score_render(cfg, "demo")
+
+
+def run_render(cfg: DictConfig) -> dict[str, Any]:
+    """``uniffield render``: see :func:`uniffield.field_pipeline.run_render`."""
+    from uniffield.field_pipeline import run_render as run
+
+    return run(cfg)
+
+
+def run_mesh(cfg: DictConfig) -> dict[str, Any]:
+    """``uniffield mesh``: see :func:`uniffield.field_pipeline.run_mesh`."""
+    from uniffield.field_pipeline import run_mesh as run
+
+    return run(cfg)
 
 
 def run_export(cfg: DictConfig) -> dict[str, Any]:

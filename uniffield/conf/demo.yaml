@@ -1,4 +1,7 @@
-# uniffield demo: the whole pipeline on an unseen synthetic test scene.
+# uniffield demo: the main job. An unseen synthetic test scene streamed into the learned field of
+# the shipped checkpoint; meshes coloured by rgb and by each uncertainty, novel views (rgb, depth,
+# feature PCA, the three uncertainty maps beside their error maps), the saved field, metrics.json.
+# `uniffield demo model.checkpoint=null` runs the classical fusion pipeline instead.
 defaults:
   - fuse
   - _self_
@@ -6,9 +9,16 @@ defaults:
 dataset:
   split: test
   scene: 0
+  num_frames: 60      # the shipped checkpoint's training resolution and noise
+  width: 160
+  height: 120
+  noise: true
+
+model:
+  checkpoint: shipped
 
 render:
-  views: 3            # novel views: ground truth | ours | depth | depth error, as PNG
+  views: 3
 
 hydra:
   job:

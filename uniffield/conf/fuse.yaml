@@ -15,6 +15,14 @@ strict: false         # true: the first bad frame is an error; false: skipped, w
 progress: true        # progress bar
 seed: 0
 
+model:                # the learned field (null checkpoint: classical fusion with the backend)
+  checkpoint: null    # a trained .ckpt, or "shipped" (checkpoints/synthetic_small); set: the
+                      # frames go into a FeatureField, saved as field.uff
+  voxel_size: null    # metres; null: the checkpoint's training voxel size (grid.voxel_size is
+                      # then not used)
+  mode: lazy          # lazy (exact, refines what changed) | average (the paper's running average)
+  dtype: float32      # storage of the running statistics: float32 | float16
+
 grid:
   voxel_size: 0.04    # metres
   origin: null        # [x, y, z] of voxel (0,0,0)'s corner; null: from the scene bounds
@@ -33,6 +41,7 @@ metrics:
 
 render:
   views: 0            # novel views rendered with the renderer next to the reference (PNG)
+  fast: true          # learned field: surface-guided rendering (false: the full VolSDF renderer)
 
 hydra:
   run:

@@ -304,11 +304,12 @@ class SyntheticScene(Scene):
         }
 
     def render_view(self, camera: Camera) -> dict[str, np.ndarray]:
-        """Noise-free ground truth at any camera: ``rgb`` float32 in [0, 1], ``depth`` metres."""
+        """Noise-free ground truth at any camera: ``rgb`` float32 in [0, 1], ``depth`` metres,
+        ``labels`` (H, W) class ids (-1 = none)."""
         out = self.renderer().render(
             camera.intrinsics, camera.pose, camera.width, camera.height, self.depth_max
         )
-        return {"rgb": out.rgb.astype(np.float32) / 255.0, "depth": out.depth}
+        return {"rgb": out.rgb.astype(np.float32) / 255.0, "depth": out.depth, "labels": out.labels}
 
     def _load(self, path: Path) -> dict[str, np.ndarray] | None:
         if not path.exists():

@@ -1,0 +1,96 @@
+"""The learned field from the command line: ``fuse model.checkpoint=...``, ``render``, ``mesh``,
+and the refusal of a damaged field file (issue: FeatureField, acceptance 3's building blocks)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from .test_cli import run
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("train")
+    r = run(
+        [
+            "train",
+            "experiment=synthetic_small",
+            "debug=fast",
+            "teacher.text_encoder=hashing",
+            f"out={out}",
+            "progress=false",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    return out / "checkpoints" / "last.ckpt"
+
+
+@pytest.fixture(scope="module")
+def fused(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("field")
+    r = run(
+        [
+            "fuse",
+            f"model.checkpoint={tiny_checkpoint}",
+            "model.voxel_size=0.16",
+            "dataset.num_frames=6",
+            "dataset.width=64",
+            "dataset.height=48",
+            "render.views=1",
+            f"out={out}",
+            "progress=false",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert "integrated into the learned field" in r.stdout
+    return out
+
+
+def test_fuse_with_a_checkpoint_writes_the_field_meshes_views_and_metrics(fused: Path) -> None:
+    for name in ("field.uff", "cameras.json", "mesh_rgb.ply", "mesh_u_tsdf.ply", "view_00.png"):
+        assert (fused / name).is_file(), name
+    assert (fused / "mesh_u_feature.ply").is_file()  # the hashing teacher: a feature head
+    m = json.loads((fused / "metrics.json").read_text())
+    assert m["field/frames"] == 6 and m["field/skipped_frames"] == 0
+    assert 0.0 < m["field/observed_fraction"] <= 1.0
+    assert np.isfinite(m["render/psnr"]) and m["render/views"] == 1
+    assert len(json.loads((fused / "cameras.json").read_text())) == 6
+
+
+def test_render_and_mesh_work_from_the_field_file_alone(fused: Path, tmp_path: Path) -> None:
+    out = tmp_path / "render"
+    r = run(
+        [
+            "render",
+            f"field={fused / 'field.uff'}",
+            f"camera={fused / 'cameras.json'}:2",
+            "width=32",
+            "height=24",
+            f"out={out}",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    rgb = np.load(out / "rgb_00.npy")
+    assert rgb.shape == (24, 32, 3) and np.isfinite(rgb).all()
+    for layer in ("depth", "feature", "u_rgb", "u_feature", "u_tsdf"):
+        assert (out / f"{layer}_00.png").is_file(), layer
+    out = tmp_path / "mesh"
+    r = run(["mesh", f"field={fused / 'field.uff'}", "color=[rgb,u_tsdf]", f"out={out}"])
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert (out / "mesh_rgb.ply").is_file() and (out / "mesh_u_tsdf.ply").is_file()
+
+
+def test_a_damaged_field_file_is_refused_by_name(fused: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.uff"
+    data = bytearray((fused / "field.uff").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    r = run(["mesh", f"field={bad}", f"out={tmp_path / 'm'}"])
+    assert r.returncode == 1
+    assert str(bad) in r.stderr and "checksum" in r.stderr
+    r = run(["render", f"field={fused / 'field.uff'}", f"camera={tmp_path / 'none.json'}"])
+    assert r.returncode == 1 and "none.json not found" in r.stderr

@@ -1,0 +1,16 @@
+# uniffield mesh field=<file.uff> [color=rgb]: the decoded-TSDF mesh of a saved learned field.
+defaults:
+  - _self_
+
+field: null           # a field file written by `uniffield fuse model.checkpoint=...` (field.uff)
+color: rgb            # rgb | u_tsdf | u_rgb | u_feature, or a list: [rgb,u_tsdf]
+device: cpu
+out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+progress: true
+
+hydra:
+  run:
+    dir: ${out}
+  job:
+    name: mesh
+    chdir: false

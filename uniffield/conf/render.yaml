@@ -1,0 +1,20 @@
+# uniffield render field=<file.uff> camera=<cameras.json[:index]>: render a saved learned field.
+defaults:
+  - _self_
+
+field: null           # a field file written by `uniffield fuse model.checkpoint=...` (field.uff)
+camera: null          # a JSON camera or list of cameras (cameras.json of a fuse run); file:<i> picks one
+layers: [rgb, depth, feature, u_rgb, u_feature, u_tsdf]
+width: null           # render at another resolution (intrinsics scaled); null: the camera's
+height: null
+fast: true            # surface-guided rendering (false: the full VolSDF renderer)
+device: cpu
+out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+progress: true
+
+hydra:
+  run:
+    dir: ${out}
+  job:
+    name: render
+    chdir: false
