@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -144,7 +142,8 @@ def write_ply(mesh: Mesh, path: str | Path) -> Path:
     """Write a binary little-endian PLY (vertex colours as uchar when present), atomically.
 
     The file is written next to ``path`` under a temporary name and moved into place with
-    :func:`os.replace`, so readers never see a half-written file.
+    :func:`os.replace` (:func:`uniffield.io_utils.atomic_write`), so readers never see a
+    half-written file.
 
     Returns:
         The path written.
@@ -174,17 +173,15 @@ def write_ply(mesh: Mesh, path: str | Path) -> Path:
     if has_c:
         header += ["property uchar red", "property uchar green", "property uchar blue"]
     header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
+    from uniffield.io_utils import atomic_write
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
             fh.write(("\n".join(header) + "\n").encode("ascii"))
             fh.write(v.tobytes())
             fh.write(f.tobytes())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+
+    return atomic_write(p, write)
 
 
 def read_mesh(path: str | Path) -> Mesh:
