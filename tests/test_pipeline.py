@@ -178,11 +178,45 @@ def test_memory_budget_fails_before_allocating(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_demo_writes_everything(tmp_path: Path) -> None:
+    """The main job (FeatureField issue, acceptance 3): the shipped checkpoint's learned field of
+    an unseen test scene, meshes by rgb and each uncertainty, panels, the field file, metrics."""
+    from uniffield.field import FeatureField
+
     out = tmp_path / "demo"
     r = run(["demo", f"out={out}"])
     assert r.returncode == 0, r.stderr[-3000:]
     m = metrics_of(out)
     assert m["dataset/scene"].startswith("synthetic-test-")
+    assert m["field/frames"] == 60 and m["mesh/fscore"] >= 0.85
+    assert m["render/views"] == 3 and m["render/psnr"] > 18.0
+    assert m["render/feature_cos_dist"] <= 0.325
+    for u in ("u_rgb", "u_tsdf", "u_feature"):  # each uncertainty tracks its error
+        assert m[f"uncertainty/spearman_{u}"] > 0.0, u
+        assert (out / f"mesh_{u}.ply").is_file()
+    assert (out / "mesh_rgb.ply").is_file() and len(list(out.glob("view_*.png"))) == 3
+    field = FeatureField.load(out / "field.uff")
+    assert field.frames_integrated == 60
+    q = field.query(field.grid.voxel_centers().reshape(-1, 3)[:100])
+    assert q["rgb"].shape == (100, 3) and q["feature"].shape == (100, 384)
+    assert "━" in r.stdout or "integrating" in r.stdout  # the progress bar
+    assert str(out.resolve()) in r.stdout  # where the outputs are
+
+
+@pytest.mark.slow
+def test_classical_demo_writes_everything(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    r = run(
+        [
+            "demo",
+            "model.checkpoint=null",
+            "dataset.width=640",
+            "dataset.height=480",
+            "dataset.noise=false",
+            f"out={out}",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = metrics_of(out)
     assert m["mesh/fscore"] >= 0.90
     assert m["render/views"] == 3 and m["render/psnr"] > 20.0
     assert len(list(out.glob("view_*.png"))) == 3
