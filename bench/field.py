@@ -117,7 +117,7 @@ def speed(args) -> None:
 
     full = []
     for _ in range(max(1, args.runs - 1)):
-        field._dirty.fill_(True)  # everything changed: a full (chunked) refinement
+        field.invalidate()  # everything changed: a full (chunked) refinement
         full.append(timed(field.refined))
     n_chunks = field.last_refined_chunks
     vols = field.input_volumes()
@@ -135,7 +135,7 @@ def speed(args) -> None:
 
     meshes = []
     for _ in range(args.runs):
-        field._tsdf_cache = None  # decode again
+        field._tsdf_cache = None  # decode the TSDF again (the refined field stays)
         meshes.append(timed(lambda: field.mesh(color=None)))
     obs = field.observed().float()
 
