@@ -811,13 +811,13 @@ class FeatureField:
                 self.refined_dtype
             )
 
-    @torch.no_grad()
     def invalidate(self) -> None:
         """Mark every input block as changed: the next query refines (and decodes) the whole grid
         (e.g. after swapping the model's weights, or to time a full refinement)."""
         self._dirty.fill_(True)
         self._tsdf_cache = None
 
+    @torch.no_grad()
     def refined(self) -> Tensor:
         """``V_psi`` ``(1, field_channels, X, Y, Z)``, brought up to date first.
 
