@@ -52,7 +52,9 @@ def classical_field(backend, grid):
     return fn
 
 
-def evaluate_scene(module, scene, m_ref: int, n_tgt: int, teacher) -> dict[str, float]:
+def evaluate_scene(
+    module, scene, m_ref: int, n_tgt: int, teacher, dilate: int = 0
+) -> dict[str, float]:
     from uniffield.backends.dense import DenseBackend
     from uniffield.eval.images import psnr
     from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
@@ -83,7 +85,12 @@ def evaluate_scene(module, scene, m_ref: int, n_tgt: int, teacher) -> dict[str, 
     for f in refs:
         backend.integrate(f)
     observed = backend.weight() > 0
-    ours_mesh = extract_mesh(tsdf, observed.float(), grid)
+    ours_region = observed
+    if dilate > 0:  # the learned TSDF is defined beyond the fused band: mesh a little further
+        from scipy.ndimage import binary_dilation
+
+        ours_region = torch.from_numpy(binary_dilation(observed.numpy(), iterations=dilate))
+    ours_mesh = extract_mesh(tsdf, ours_region.float(), grid)
     base_mesh = backend.extract_mesh()
     gt = cull_mesh_to_observed(scene.gt_mesh(), refs)
     out = {"m_ref": m_ref}
@@ -124,6 +131,12 @@ def main() -> None:
     ap.add_argument("--m-ref", type=int, nargs="+", default=[10, 50])
     ap.add_argument("--targets", type=int, default=3)
     ap.add_argument("--frames", type=int, default=80, help="frames per test scene")
+    ap.add_argument(
+        "--dilate",
+        type=int,
+        default=0,
+        help="mesh the learned TSDF over the fused observed voxels dilated by this many voxels",
+    )
     args = ap.parse_args()
 
     from uniffield import plugins
@@ -149,7 +162,10 @@ def main() -> None:
         if teacher is not None:
             teacher.set_class_names(scene.class_names())
         for m in args.m_ref:
-            row = {"scene": scene.name, **evaluate_scene(module, scene, m, args.targets, teacher)}
+            row = {
+                "scene": scene.name,
+                **evaluate_scene(module, scene, m, args.targets, teacher, args.dilate),
+            }
             rows.append(row)
             print(json.dumps(row), flush=True)
     for m in args.m_ref:
