@@ -64,11 +64,11 @@ def timed(fn) -> float:
     return time.perf_counter() - t0
 
 
-def build_model(channels: int = 32):
+def build_model(channels: int = 32, ckpt: Path = CKPT):
     from uniffield.model import build_model as build
     from uniffield.training.checkpoint import read_checkpoint
 
-    cfg = read_checkpoint(CKPT)["hyper_parameters"]["config"]
+    cfg = read_checkpoint(ckpt)["hyper_parameters"]["config"]
     cfg["encoder"] = {**cfg["encoder"], "out_channels": channels}
     torch.manual_seed(0)
     return build(cfg, 384).eval(), cfg
@@ -98,7 +98,7 @@ def speed(args) -> None:
     from uniffield.geometry.mesh import extract_mesh
     from uniffield.training.data import frames_tensors
 
-    model, cfg = build_model(32)
+    model, cfg = build_model(32, args.checkpoint)
     scene, frames = scene_frames(args.frames + args.runs + 1)
     grid = centred_grid(scene, (240, 240, 96), 0.04)
     field = FeatureField(model, grid, config=cfg)
@@ -167,7 +167,7 @@ def accuracy(args) -> None:
     from uniffield.training.data import scene_grid
 
     scene, frames = scene_frames(30, 160, 120, "test", 1, noise=True)
-    field = FeatureField.from_checkpoint(CKPT, grid=scene_grid(scene, 0.08, 4))
+    field = FeatureField.from_checkpoint(args.checkpoint, grid=scene_grid(scene, 0.08, 4))
     for f in frames[::2]:
         field.integrate(f)
     rows = []
@@ -210,7 +210,7 @@ def peak_child(args) -> None:
     """Runs in a child process: a 400x400x104 field, float16 storage, a few frames."""
     from uniffield.field import FeatureField
 
-    model, cfg = build_model(32)
+    model, cfg = build_model(32, args.checkpoint)
     scene, frames = scene_frames(3)
     grid = centred_grid(scene, (400, 400, 104), 0.04)
     field = FeatureField(model, grid, config=cfg, dtype=torch.float16)
@@ -223,7 +223,7 @@ def peak_child(args) -> None:
 
 
 def peak(args) -> None:
-    cmd = [sys.executable, __file__, "--peak-child"]
+    cmd = [sys.executable, __file__, "--peak-child", "--checkpoint", str(args.checkpoint)]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         print(json.dumps({"figure": "peak_gb_400x400x104", "error": r.stderr[-500:]}))
@@ -247,6 +247,12 @@ def peak(args) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=CKPT,
+        help="trained checkpoint (accuracy); its architecture, 32 channels, for the speed figures",
+    )
     ap.add_argument("--frames", type=int, default=5, help="frames timed for integrate_s")
     ap.add_argument("--skip-peak", action="store_true")
     ap.add_argument("--skip-accuracy", action="store_true")

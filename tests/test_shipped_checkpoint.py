@@ -30,7 +30,7 @@ def test_shipped_checkpoint_builds_a_field(scene) -> None:
 
     module = load_module(CKPT)
     model = module.model
-    assert model.feature_dim == 384 and model.depth_guidance
+    assert model.feature_dim == 384 and model.depth_guidance and model.guidance_prior
     assert isinstance(model.refiner, UNet3D)
     assert any(isinstance(m, torch.nn.Dropout3d) and m.p > 0 for m in model.refiner.modules())
     frames = [scene.get_frame(i) for i in range(0, len(scene), 2)]

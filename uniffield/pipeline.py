@@ -463,6 +463,7 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
             ModelCheckpoint(
                 dirpath=out / "checkpoints",
                 filename="step-{step:06d}",
+                auto_insert_metric_name=False,
                 every_n_train_steps=every,
                 save_top_k=1,
                 monitor="step",

@@ -42,7 +42,7 @@ data:
 optim:
   lr: 5.0e-4
 trainer:
-  max_steps: 2000
+  max_steps: 1600
   val_check_interval: 400
   check_val_every_n_epoch: null
   limit_val_batches: 2
