@@ -1,3 +1,4 @@
+# The composed training config of the shipped checkpoint (uniffield train experiment=synthetic_small).
 dataset:
   name: synthetic
   split: test
@@ -47,11 +48,11 @@ teacher:
   normalize: true
 renderer:
   name: volsdf
-  beta_init: 0.1
+  beta_init: 0.03
   beta_min: 0.0001
   learn_beta: true
-  n_stratified: 32
-  n_surface: 16
+  n_stratified: 64
+  n_surface: 32
   surface_sigma: 0.05
   near: 0.05
   far: 6.0
@@ -67,19 +68,21 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 1000
+  max_steps: 2000
   log_every_n_steps: 10
-  val_check_interval: 250
+  val_check_interval: 400
   check_val_every_n_epoch: null
   limit_val_batches: 2
 out: runs/train-synthetic_small
 seed: 0
 resume: null
+checkpoint_every: 100
 progress: false
 debug_weight_digest: false
 max_frames: null
 model:
   depth_guidance: true
+  guidance_prior: true
   truncation: 3.0
   depth_min: 0.1
   depth_max: 5.0
@@ -106,8 +109,10 @@ loss:
   rgb: 1.0
   feature: 0.5
   tsdf: 1.0
+  tsdf_voxels: 1.0
+  tsdf_voxel_samples: 2048
 optim:
-  lr: 0.001
+  lr: 0.0005
   weight_decay: 0.0
 grid:
   voxel_size: 0.08
