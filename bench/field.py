@@ -16,8 +16,8 @@ weights random: speed does not depend on them). One JSON line per figure: ``ours
   only, chunked). Reference: every head decoded at every voxel (``query``) + marching cubes.
 - ``render_rgb_s`` / ``render_feature_s``: one 640x480 map, surface-guided (feature: composite
   then decode). Reference: the full VolSDF renderer (``n_stratified + n_surface`` samples).
-- ``peak_gb_400x400x104``: peak resident memory of a child process that builds a 400x400x104
-  field (float16 storage), integrates frames, refines, meshes and renders; no reference.
+- ``peak_gb_400x400x104``: peak resident memory (``VmHWM``) of a child process that builds a
+  400x400x104 field (float16 storage), integrates frames, refines, meshes and renders.
 
 Accuracy of the fast renderer (``fast_render_accuracy``): with the trained shipped checkpoint on
 an unseen test scene, PSNR of fast and full renders against the ground truth, their gap, and the
@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
@@ -219,7 +218,11 @@ def peak_child(args) -> None:
     field.refined()
     field.mesh(color=None)
     field.render(frames[-1].color_camera.scaled(320, 240), ("rgb", "feature"), fast=True)
-    print(json.dumps({"bytes": field.memory_bytes}))
+    # VmHWM: this process image's own peak (ru_maxrss would count the parent's pages that the
+    # fork before exec mapped, i.e. everything the bench held at that moment)
+    status = Path("/proc/self/status").read_text().splitlines()
+    hwm_kb = next(int(line.split()[1]) for line in status if line.startswith("VmHWM:"))
+    print(json.dumps({"bytes": field.memory_bytes, "peak_bytes": hwm_kb * 1024}))
 
 
 def peak(args) -> None:
@@ -228,13 +231,13 @@ def peak(args) -> None:
     if r.returncode != 0:
         print(json.dumps({"figure": "peak_gb_400x400x104", "error": r.stderr[-500:]}))
         return
-    kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    held = json.loads(r.stdout.strip().splitlines()[-1])["bytes"]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    held, peak_b = got["bytes"], got["peak_bytes"]
     print(
         json.dumps(
             {
                 "figure": "peak_gb_400x400x104",
-                "ours": round(kb / 1e6, 3),
+                "ours": round(peak_b / 1e9, 3),
                 "volumes_gb": round(held / 1e9, 3),
                 "dtype": "float16",
                 "goal": 4.0,
