@@ -248,6 +248,11 @@ def test_render_and_mesh(tiny_field, scene40) -> None:
         assert maps[k].shape == (18, 24, 1) and np.isfinite(maps[k]).all()
     fast = tiny_field.render(cam, ("rgb", "depth"), fast=True, n_samples=4)
     assert fast["rgb"].shape == (18, 24, 3)
+    # a colour-only fast render skips the feature head and gives the same colour and depth
+    every = tiny_field.render(cam, ("rgb", "depth", "feature"), fast=True, n_samples=4)
+    np.testing.assert_allclose(fast["rgb"], every["rgb"], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(fast["depth"], every["depth"], atol=1e-6, rtol=0)
+    assert "feature" not in tiny_field._render_maps(cam, True, {"n_samples": 4}, ["rgb"])
     with pytest.raises(InputError, match="layer"):
         tiny_field.render(cam, ("nope",))
 

@@ -114,6 +114,8 @@ MESH_COLORS = {
     "u_tsdf": "tsdf_logvar",
 }
 MODES = ("lazy", "average")
+#: The head a render layer needs (the fast renderer decodes only those; the TSDF always runs).
+HEAD_OF_LAYER = {"rgb": "rgb", "u_rgb": "rgb", "feature": "feature", "u_feature": "feature"}
 
 
 # ----------------------------------------------------------------------------- pure helpers
@@ -919,11 +921,14 @@ class FeatureField:
         self.total_refined_chunks += self.last_refined_chunks
 
     # ------------------------------------------------------------------ decoding
-    def _decode(self, z: Tensor, inside: Tensor | None = None) -> dict[str, Tensor]:
-        """The heads on unified features (the model's :meth:`decode` when it has one)."""
+    def _decode(
+        self, z: Tensor, inside: Tensor | None = None, outputs: Sequence[str] | None = None
+    ) -> dict[str, Tensor]:
+        """The heads on unified features (the model's :meth:`decode` when it has one);
+        ``outputs``: only these heads (and the TSDF), when the model supports it."""
         decode = getattr(self.model, "decode", None)
         if decode is not None:
-            return decode(z, inside)
+            return decode(z, inside, outputs) if outputs is not None else decode(z, inside)
         from uniffield.model import prior_logits
 
         n_prior = int(self.model.prior_channels)
@@ -1010,15 +1015,20 @@ class FeatureField:
         self._cache_stale.zero_()
         return self._tsdf_cache
 
-    def split_field(self) -> Any:
+    def split_field(self, outputs: Sequence[str] | None = None) -> Any:
         """The field as a :class:`uniffield.rendering.fast.SplitField` (trilinear features,
-        decoders, the decoded-TSDF cache) on the up-to-date ``V_psi``."""
+        decoders, the decoded-TSDF cache) on the up-to-date ``V_psi``; ``outputs``: decode only
+        these heads (``"rgb"``, ``"feature"``; the TSDF always)."""
         from uniffield.rendering.fast import SplitField
 
         v = self.refined()
+
+        def decode(z: Tensor, inside: Tensor | None = None) -> dict[str, Tensor]:
+            return self._decode(z, inside, outputs)
+
         return SplitField(
             features=self._features_fn(v),
-            decode=self._decode,
+            decode=decode,
             decode_tsdf=self._decode_tsdf,
             tsdf_volume=self.decoded_tsdf(),
             grid=self.grid,
@@ -1068,7 +1078,13 @@ class FeatureField:
         return {k: v.cpu().numpy() for k, v in out.items()} if as_numpy else out
 
     # ------------------------------------------------------------------ rendering
-    def _render_maps(self, camera: Camera, fast: bool, options: dict[str, Any]) -> dict:
+    def _render_maps(
+        self,
+        camera: Camera,
+        fast: bool,
+        options: dict[str, Any],
+        heads: Sequence[str] | None = None,
+    ) -> dict:
         """The one place that picks the renderer: the model's reference renderer, or the
         surface-guided one of :mod:`uniffield.rendering.fast`."""
         if not fast:
@@ -1079,7 +1095,7 @@ class FeatureField:
         from uniffield.rendering.fast import render_surface_guided
 
         return render_surface_guided(
-            self.split_field(), camera, renderer=self.model.renderer, **options
+            self.split_field(heads), camera, renderer=self.model.renderer, **options
         )
 
     @torch.no_grad()
@@ -1112,7 +1128,8 @@ class FeatureField:
         if not isinstance(camera, Camera):
             raise InputError(f"FeatureField.render: expected a Camera, got {type(camera).__name__}")
         layers = [layers] if isinstance(layers, str) else list(layers)
-        maps = self._render_maps(camera, fast, options)
+        heads = sorted({HEAD_OF_LAYER[k] for k in layers if k in HEAD_OF_LAYER})
+        maps = self._render_maps(camera, fast, options, heads)
         missing = [k for k in layers if k not in maps]
         if missing:
             raise InputError(

@@ -10,7 +10,7 @@ volume-renders them.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any
 
 import numpy as np
@@ -238,7 +238,9 @@ class UniFFieldModel(nn.Module):
         n_prior = self.prior_channels
         return prior_logits(z[:, -n_prior:]) if n_prior else None
 
-    def decode(self, z: Tensor, inside: Tensor | None = None) -> dict[str, Tensor]:
+    def decode(
+        self, z: Tensor, inside: Tensor | None = None, outputs: Collection[str] | None = None
+    ) -> dict[str, Tensor]:
         """The heads' outputs for unified features ``z`` ``(P, C)`` (see :meth:`field`).
 
         Args:
@@ -247,12 +249,20 @@ class UniFFieldModel(nn.Module):
                 into the heads' pre-activation priors with :func:`prior_logits`.
             inside: optional ``(P,)`` bool; the TSDF is +1 where it is ``False`` (outside the
                 grid: free space).
+            outputs: optional heads to run (``"rgb"``, ``"feature"``; the TSDF always runs),
+                for heads that support it (:class:`~uniffield.networks.heads.FieldHeads`).
 
         Returns:
             ``rgb`` (P, 3), ``rgb_logvar`` (P, 1), ``feature`` (P, D) and ``feature_logvar``
             (P, 1) when the model has a feature head, ``tsdf`` (P, 1), ``tsdf_logvar`` (P, 1).
         """
-        out = {k: v for k, v in self.heads(z, self._prior(z)).items() if v is not None}
+        from uniffield.networks.heads import FieldHeads
+
+        if outputs is not None and isinstance(self.heads, FieldHeads):
+            raw = self.heads(z, self._prior(z), outputs={*outputs, "tsdf"})
+        else:
+            raw = self.heads(z, self._prior(z))
+        out = {k: v for k, v in raw.items() if v is not None}
         if inside is not None:
             keep = inside.reshape(-1, 1)
             out["tsdf"] = torch.where(keep, out["tsdf"], torch.ones_like(out["tsdf"]))

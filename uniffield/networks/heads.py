@@ -8,7 +8,7 @@ into ``logvar_range`` so that ``exp(-u)`` in the heteroscedastic loss stays fini
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 
 import torch
@@ -202,17 +202,28 @@ class FieldHeads(nn.Module):
             load_state_file(self, Path(weights), "head")
 
     def forward(
-        self, z: torch.Tensor, prior: dict[str, torch.Tensor] | None = None
+        self,
+        z: torch.Tensor,
+        prior: dict[str, torch.Tensor] | None = None,
+        outputs: Collection[str] | None = None,
     ) -> dict[str, torch.Tensor | None]:
         """Decode unified features ``z (..., in_dim)`` into the six outputs (see the class).
 
         ``prior`` optionally maps ``"rgb"`` (``(..., 3)`` logits) and ``"tsdf"`` (``(..., 1)``
-        ``atanh`` values) to priors the heads refine (see :class:`MLPHead`).
+        ``atanh`` values) to priors the heads refine (see :class:`MLPHead`). ``outputs``
+        optionally names the heads to run (``"rgb"``, ``"feature"``, ``"tsdf"``); the others'
+        outputs are ``None`` (e.g. a colour-only render skips the wide feature head).
         """
         prior = prior or {}
-        rgb, rgb_lv = self.rgb(z, prior.get("rgb"))
-        tsdf, tsdf_lv = self.tsdf(z, prior.get("tsdf"))
-        feat, feat_lv = self.feature(z) if self.feature is not None else (None, None)
+
+        def want(name: str) -> bool:
+            return outputs is None or name in outputs
+
+        rgb, rgb_lv = self.rgb(z, prior.get("rgb")) if want("rgb") else (None, None)
+        tsdf, tsdf_lv = self.tsdf(z, prior.get("tsdf")) if want("tsdf") else (None, None)
+        feat, feat_lv = (
+            self.feature(z) if self.feature is not None and want("feature") else (None, None)
+        )
         return {
             "rgb": rgb,
             "rgb_logvar": rgb_lv,
