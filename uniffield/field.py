@@ -76,9 +76,9 @@ from uniffield.fusion import tsdf as tsdf_fusion
 from uniffield.fusion.features import (
     block_voxels,
     feature_intrinsics,
-    frustum_planes,
     project_camera_points,
     sample_features,
+    visible_blocks,
     voxel_coords,
     voxel_points_camera,
 )
@@ -151,29 +151,13 @@ def frustum_blocks(
     depth_max: float | None,
     block_size: int,
     device: torch.device,
-    slack: float = CULL_SLACK,
 ) -> Tensor:
-    """``(B, 3)`` int64 coordinates of the blocks that may hold a voxel centre in the view.
-
-    :func:`uniffield.fusion.features.visible_blocks` with a slack of ``slack`` voxels on every
-    frustum plane, so that a voxel the per-voxel float32 test accepts is never culled.
-    """
-    w2c = torch.as_tensor(camera.world_to_camera, dtype=torch.float64, device=device)
-    a, b = tsdf_fusion.index_to_camera(grid, w2c)
-    k = feature_intrinsics(camera, feat_hw, device)
-    planes = frustum_planes(k, feat_hw, depth_min, depth_max)
-    n_idx = planes[:, :3] @ a
-    d_idx = planes[:, :3] @ b + planes[:, 3]
-    tol = slack * grid.voxel_size * planes[:, :3].norm(dim=1)  # [P], in the plane's units
-    nb = [math.ceil(s / block_size) for s in grid.dims]
-    blocks = torch.stack(
-        torch.meshgrid(*[torch.arange(n, device=device) for n in nb], indexing="ij"), dim=-1
-    ).reshape(-1, 3)
-    lo = (blocks * block_size).double()
-    hi = torch.minimum(lo + (block_size - 1), torch.tensor(grid.dims, device=device) - 1.0)
-    centre, half = (lo + hi) / 2.0, (hi - lo) / 2.0
-    reach = centre @ n_idx.T + half @ n_idx.abs().T + d_idx
-    return blocks[(reach >= -tol).all(dim=1)]
+    """``(B, 3)`` int64 coordinates of the blocks that may hold a voxel centre in the view:
+    :func:`uniffield.fusion.features.visible_blocks` with a slack of :data:`CULL_SLACK` voxels
+    on every frustum plane, so that a voxel the per-voxel float32 test accepts is never culled."""
+    return visible_blocks(
+        grid, camera, feat_hw, depth_min, depth_max, block_size, device, slack=CULL_SLACK
+    )
 
 
 def welford_group_update(

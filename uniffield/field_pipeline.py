@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -263,12 +262,12 @@ def run_field_fuse(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     from uniffield.pipeline import (
         FrameStream,
         FuseResult,
-        _progress,
         frame_indices,
         novel_cameras,
         resolve_grid,
         run_dir,
         score_mesh,
+        stream_frames,
     )
     from uniffield.training.checkpoint import load_module
 
@@ -301,23 +300,15 @@ def run_field_fuse(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
         names = scene.class_names()
         if teacher is not None and names and hasattr(teacher, "set_class_names"):
             teacher.set_class_names(names)
-    t_int, n, cams = 0.0, 0, []
-    with _progress(bool(cfg.progress)) as progress:
-        task = progress.add_task(f"integrating {scene.name}", total=len(frames.indices))
-        for frame in frames:
-            t0 = time.perf_counter()
-            try:
-                field.integrate(frame)
-            except InputError as e:
-                if cfg.strict:
-                    raise
-                warnings.warn(f"skipping {frame.frame_id}: {e}", stacklevel=1)
-                frames.skipped[frame.frame_id] = str(e)
-            else:
-                n += 1
-                t_int += time.perf_counter() - t0
-                cams.append(camera_to_dict(frame.color_camera))
-            progress.advance(task)
+    cams: list[dict[str, Any]] = []
+    n, t_int = stream_frames(
+        frames,
+        field.integrate,
+        bool(cfg.strict),
+        bool(cfg.progress),
+        "integrating",
+        lambda frame: cams.append(camera_to_dict(frame.color_camera)),
+    )
     if n == 0:
         raise InputError(
             f"{scene.name}: no frame could be integrated ({len(frames.skipped)} skipped)"

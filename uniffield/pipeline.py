@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -136,6 +136,43 @@ def _progress(enabled: bool) -> Any:
     )
 
 
+def stream_frames(
+    frames: FrameStream,
+    integrate: Callable[[RGBDFrame], None],
+    strict: bool,
+    progress: bool,
+    verb: str,
+    on_integrated: Callable[[RGBDFrame], None] | None = None,
+) -> tuple[int, float]:
+    """Feed every frame of ``frames`` to ``integrate`` under a progress bar.
+
+    A frame that ``integrate`` refuses (:class:`InputError`) is warned about and recorded in
+    ``frames.skipped``, or, when ``strict``, re-raised. ``on_integrated(frame)`` runs after each
+    accepted frame. Returns the number of frames integrated and the seconds spent in
+    ``integrate`` on them.
+    """
+    n, seconds = 0, 0.0
+    with _progress(progress) as bar:
+        task = bar.add_task(f"{verb} {frames.scene.name}", total=len(frames.indices))
+        for frame in frames:
+            t0 = time.perf_counter()
+            try:
+                integrate(frame)
+            except InputError as e:
+                if strict:
+                    raise
+                warnings.warn(f"skipping {frame.frame_id}: {e}", stacklevel=1)
+                frames.skipped[frame.frame_id] = str(e)
+            else:
+                n += 1
+                seconds += time.perf_counter() - t0
+                if on_integrated is not None:
+                    on_integrated(frame)
+            bar.advance(task)
+        bar.update(task, completed=len(frames.indices))
+    return n, seconds
+
+
 @dataclass
 class FuseResult:
     scene: Scene
@@ -170,26 +207,15 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
     backend = regs.build("backend", cfg.backend, grid=grid, device=str(cfg.device))
     log.info("grid %s at %.3f m, origin %s", grid.dims, grid.voxel_size, grid.origin)
 
-    t_fuse = 0.0
-    n = 0
     coverage = np.zeros(2, dtype=np.int64)  # depth points inside the grid, all depth points
-    with _progress(bool(cfg.progress)) as progress:
-        task = progress.add_task(f"fusing {scene.name}", total=len(frames.indices))
-        for frame in frames:
-            t0 = time.perf_counter()
-            try:
-                backend.integrate(frame)
-            except InputError as e:
-                if cfg.strict:
-                    raise
-                warnings.warn(f"skipping {frame.frame_id}: {e}", stacklevel=1)
-                frames.skipped[frame.frame_id] = str(e)
-            else:
-                n += 1
-                t_fuse += time.perf_counter() - t0
-                coverage += points_in_grid(frame, grid, depth_max)
-            progress.advance(task)
-        progress.update(task, completed=len(frames.indices))
+
+    def count_coverage(frame: RGBDFrame) -> None:
+        nonlocal coverage
+        coverage += points_in_grid(frame, grid, depth_max)
+
+    n, t_fuse = stream_frames(
+        frames, backend.integrate, bool(cfg.strict), bool(cfg.progress), "fusing", count_coverage
+    )
     if n == 0:
         raise InputError(f"{scene.name}: no frame could be fused ({len(frames.skipped)} skipped)")
     t0 = time.perf_counter()

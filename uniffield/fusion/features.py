@@ -244,6 +244,7 @@ def visible_blocks(
     depth_max: float | None = None,
     block_size: int = 8,
     device: str | torch.device = "cpu",
+    slack: float = 0.0,
 ) -> Tensor:
     """Blocks of the grid that may hold a voxel centre inside the camera's view frustum.
 
@@ -254,6 +255,8 @@ def visible_blocks(
     Args:
         grid, camera, feat_hw, depth_min, depth_max, device: see :func:`project_voxels`.
         block_size: block edge, voxels.
+        slack: blocks up to this many voxels outside a plane are kept too (so that a per-voxel
+            float32 test that accepts a voxel never finds it culled).
 
     Returns:
         ``(B, 3)`` int64 block coordinates (block ``(a, b, c)`` holds voxels
@@ -273,7 +276,8 @@ def visible_blocks(
     hi = torch.minimum(lo + (block_size - 1), torch.tensor(grid.dims, device=dev) - 1.0)
     centre, half = (lo + hi) / 2.0, (hi - lo) / 2.0
     reach = centre @ n_idx.T + half @ n_idx.abs().T + d_idx  # [B, P]: max over the box
-    return blocks[(reach >= -1e-9).all(dim=1)]
+    tol = 1e-9 + slack * grid.voxel_size * planes[:, :3].norm(dim=1)  # [P], the plane's units
+    return blocks[(reach >= -tol).all(dim=1)]
 
 
 def block_voxels(blocks: Tensor, block_size: int, dims: tuple[int, int, int]) -> Tensor:

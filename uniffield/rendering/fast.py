@@ -72,6 +72,7 @@ from uniffield.rendering.volsdf import (
     LOGVAR_SUFFIX,
     composite,
     composite_values,
+    image_maps,
     laplace_cdf,
     laplace_cdf_density,
     surface_from_sdf,
@@ -984,11 +985,4 @@ def render_surface_guided(
                 out["surface_depth"] = torch.nan_to_num(st * zs, nan=0.0)
             for k, v in out.items():
                 parts.setdefault(k, []).append(v)
-    h, w = camera.height, camera.width
-    maps = {}
-    for k, vs in parts.items():
-        v = torch.cat(vs, dim=0).float().cpu()
-        if v.ndim == 2 and (k.startswith("u_") or (v.shape[1] == 1 and k != "feature")):
-            v = v[:, 0]
-        maps[k] = v.reshape(h, w, *v.shape[1:]).numpy()
-    return maps
+    return image_maps(parts, camera)

@@ -335,6 +335,20 @@ def surface_from_sdf(t: Tensor, sdf: Tensor) -> Tensor:
 # --------------------------------------------------------------------------------------------
 
 
+def image_maps(parts: Mapping[str, list[Tensor]], camera: Camera) -> dict[str, np.ndarray]:
+    """Per-ray outputs of a whole image, rendered in chunks (``name -> [(R_i, C) ...]`` in pixel
+    order), as ``(H, W)`` maps for scalars (``u_*``, depth, opacity) and ``(H, W, C)`` otherwise
+    (``feature`` always keeps its channel axis)."""
+    h, w = camera.height, camera.width
+    maps = {}
+    for k, vs in parts.items():
+        v = torch.cat(list(vs), dim=0).float().cpu()
+        if v.ndim == 2 and (k.startswith("u_") or (v.shape[1] == 1 and k != "feature")):
+            v = v[:, 0]
+        maps[k] = v.reshape(h, w, *v.shape[1:]).numpy()
+    return maps
+
+
 def _per_ray(x: Tensor | float, r: int, like: Tensor) -> Tensor:
     """``x`` (scalar or ``(R,)``) as an ``(R,)`` tensor of ``like``'s dtype and device."""
     v = torch.as_tensor(x, dtype=like.dtype, device=like.device).reshape(-1)
@@ -575,11 +589,4 @@ class VolSDFRenderer(nn.Module):
                 for k, v in out.items():
                     if k not in self.PER_SAMPLE:
                         parts.setdefault(k, []).append(v)
-        h, w = camera.height, camera.width
-        maps = {}
-        for k, vs in parts.items():
-            v = torch.cat(vs, dim=0).float().cpu()
-            if v.ndim == 2 and (k.startswith("u_") or (v.shape[1] == 1 and k != "feature")):
-                v = v[:, 0]
-            maps[k] = v.reshape(h, w, *v.shape[1:]).numpy()
-        return maps
+        return image_maps(parts, camera)
