@@ -1163,8 +1163,23 @@ class FeatureField:
         obs = self.observed()
         # the one place to switch to a narrow-band extraction (geometry.mesh.narrow_band_mesh)
         mesh = extract_mesh(self.decoded_tsdf(), obs.float(), self.grid, level=level)
-        if color is None:
-            return mesh
+        return mesh if color is None else self.colorize(mesh, color)
+
+    @torch.no_grad()
+    def colorize(
+        self, mesh: Mesh, color: str | np.ndarray | Callable[[np.ndarray], np.ndarray]
+    ) -> Mesh:
+        """``mesh`` with vertex colours from the field (see :meth:`mesh`'s ``color``): several
+        colourings of one extracted mesh need only one marching cubes.
+
+        Raises:
+            InputError: an unknown colouring, or colours of the wrong length.
+        """
+        if isinstance(color, str) and color not in MESH_COLORS:
+            raise InputError(
+                f"FeatureField.mesh: color must be one of {sorted(MESH_COLORS)}, an array or a "
+                f"callable; got {color!r}"
+            )
         v = mesh.vertices
         if isinstance(color, str):
             key = MESH_COLORS[color]

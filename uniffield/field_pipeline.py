@@ -244,8 +244,7 @@ def _write_meshes(field: Any, out: Path) -> tuple[Any, dict[str, Any]]:
     for name in MESH_COLORINGS:
         if name == "u_feature" and not field.model.feature_dim:
             continue
-        colored = field.mesh(color=name)
-        write_ply(colored, out / f"mesh_{name}.ply")
+        write_ply(field.colorize(base, name), out / f"mesh_{name}.ply")
     metrics["mesh/vertices"] = len(base.vertices)
     metrics["mesh/faces"] = len(base.faces)
     return base, metrics
@@ -442,13 +441,16 @@ def run_mesh(cfg: DictConfig) -> dict[str, Any]:
     out = run_dir(cfg)
     field = _load_field(cfg, "mesh")
     colors = [str(c) for c in (cfg.color if not isinstance(cfg.color, str) else [cfg.color])]
-    metrics: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    mesh = field.mesh(color=None)
+    metrics: dict[str, Any] = {
+        "mesh/extract_s": time.perf_counter() - t0,
+        "mesh/vertices": len(mesh.vertices),
+    }
     for c in colors:
         t0 = time.perf_counter()
-        mesh = field.mesh(color=c)
-        metrics[f"mesh/{c}_s"] = time.perf_counter() - t0
-        write_ply(mesh, out / f"mesh_{c}.ply")
-        metrics["mesh/vertices"] = len(mesh.vertices)
+        write_ply(field.colorize(mesh, c), out / f"mesh_{c}.ply")
+        metrics[f"mesh/{c}_s"] = time.perf_counter() - t0  # colouring and writing
     write_metrics(out / "metrics.json", metrics)
     print(
         f"uniffield mesh: {metrics.get('mesh/vertices', 0)} vertices from {cfg.field}; "
