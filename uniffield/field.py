@@ -72,6 +72,7 @@ import torch
 from torch import Tensor
 
 from uniffield.errors import InputError
+from uniffield.eval.images import colormap
 from uniffield.fusion import tsdf as tsdf_fusion
 from uniffield.fusion.features import (
     block_voxels,
@@ -244,37 +245,6 @@ def auto_chunk(
                         best = (key, chunk)
     assert fallback is not None
     return best[1] if best is not None else fallback[1]
-
-
-def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    """``(N,)`` values as ``(N, 3)`` float32 colours in ``[0, 1]`` (viridis).
-
-    Values are scaled linearly from ``lo`` (default: the 2nd percentile) to ``hi`` (default:
-    the 98th). Uses matplotlib's viridis when installed, otherwise a five-stop approximation.
-    """
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.size == 0:
-        return np.zeros((0, 3), np.float32)
-    finite = v[np.isfinite(v)]
-    lo = float(np.percentile(finite, 2)) if lo is None and finite.size else (lo or 0.0)
-    hi = float(np.percentile(finite, 98)) if hi is None and finite.size else (hi or 1.0)
-    t = np.clip((np.nan_to_num(v, nan=lo) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
-    try:
-        from matplotlib import colormaps
-
-        return np.asarray(colormaps["viridis"](t)[:, :3], dtype=np.float32)
-    except ImportError:
-        stops = np.array(
-            [
-                [0.267, 0.005, 0.329],
-                [0.229, 0.322, 0.546],
-                [0.128, 0.567, 0.551],
-                [0.369, 0.789, 0.383],
-                [0.993, 0.906, 0.144],
-            ]
-        )
-        x = np.linspace(0.0, 1.0, len(stops))
-        return np.stack([np.interp(t, x, stops[:, i]) for i in range(3)], 1).astype(np.float32)
 
 
 @dataclass(frozen=True)

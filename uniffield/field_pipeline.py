@@ -130,7 +130,7 @@ def _spearman(u: np.ndarray, err: np.ndarray) -> float | None:
 
 
 def _cmap(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    from uniffield.field import colormap
+    from uniffield.eval.images import colormap
 
     return colormap(values.reshape(-1), lo, hi).reshape(*values.shape[:2], 3)
 

@@ -1,4 +1,4 @@
-"""Image metrics and picture helpers (PSNR, colour-mapped depth, PNG writing)."""
+"""Image metrics and picture helpers (PSNR, colour maps, colour-mapped depth, PNG writing)."""
 
 from __future__ import annotations
 
@@ -39,6 +39,29 @@ _COLORS = np.array(
     ]
 )
 _STOPS = np.linspace(0.0, 1.0, len(_COLORS))
+
+
+def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """``(N,)`` values as ``(N, 3)`` float32 colours in ``[0, 1]`` (viridis).
+
+    Values are scaled linearly from ``lo`` (default: the 2nd percentile) to ``hi`` (default:
+    the 98th). Uses matplotlib's viridis when installed, otherwise the anchor colours above.
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if v.size == 0:
+        return np.zeros((0, 3), np.float32)
+    finite = v[np.isfinite(v)]
+    lo = float(np.percentile(finite, 2)) if lo is None and finite.size else (lo or 0.0)
+    hi = float(np.percentile(finite, 98)) if hi is None and finite.size else (hi or 1.0)
+    t = np.clip((np.nan_to_num(v, nan=lo) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+    try:
+        from matplotlib import colormaps
+
+        return np.asarray(colormaps["viridis"](t)[:, :3], dtype=np.float32)
+    except ImportError:
+        return np.stack([np.interp(t, _STOPS, _COLORS[:, c]) for c in range(3)], 1).astype(
+            np.float32
+        )
 
 
 def depth_to_rgb(depth: np.ndarray, vmax: float | None = None) -> np.ndarray:
