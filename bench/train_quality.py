@@ -53,7 +53,7 @@ def classical_field(backend, grid):
 
 
 def evaluate_scene(
-    module, scene, m_ref: int, n_tgt: int, teacher, dilate: int = 0
+    module, scene, m_ref: int, n_tgt: int, teacher, render: bool = True
 ) -> dict[str, float]:
     from uniffield.backends.dense import DenseBackend
     from uniffield.eval.images import psnr
@@ -84,18 +84,17 @@ def evaluate_scene(
     backend = DenseBackend(grid, truncation=model.truncation, depth_max=model.depth_max)
     for f in refs:
         backend.integrate(f)
-    observed = backend.weight() > 0
-    ours_region = observed
-    if dilate > 0:  # the learned TSDF is defined beyond the fused band: mesh a little further
-        from scipy.ndimage import binary_dilation
-
-        ours_region = torch.from_numpy(binary_dilation(observed.numpy(), iterations=dilate))
-    ours_mesh = extract_mesh(tsdf, ours_region.float(), grid)
+    observed = (backend.weight() > 0).float()
     base_mesh = backend.extract_mesh()
     gt = cull_mesh_to_observed(scene.gt_mesh(), refs)
     out = {"m_ref": m_ref}
-    out["ours_fscore"] = mesh_metrics(ours_mesh, gt)["mesh/fscore"]
-    out["base_fscore"] = mesh_metrics(base_mesh, gt)["mesh/fscore"]
+    # both meshes over the voxels the reference frames observed
+    for key, mesh in (("ours", extract_mesh(tsdf, observed, grid)), ("base", base_mesh)):
+        m = mesh_metrics(mesh, gt)
+        for k in ("precision", "recall", "fscore"):
+            out[f"{key}_{k}"] = m[f"mesh/{k}"]
+    if not render:
+        return out
     source = FieldSource(field, trunc_m)
     base_source = FieldSource(classical_field(backend, grid), trunc_m)
     caster = MeshRaycaster(base_mesh) if not base_mesh.is_empty else None
@@ -132,11 +131,12 @@ def main() -> None:
     ap.add_argument("--targets", type=int, default=3)
     ap.add_argument("--frames", type=int, default=80, help="frames per test scene")
     ap.add_argument(
-        "--dilate",
-        type=int,
-        default=0,
-        help="mesh the learned TSDF over the fused observed voxels dilated by this many voxels",
+        "--split",
+        default="test",
+        choices=["test", "val"],
+        help="synthetic split (choose checkpoints and settings on val, report test)",
     )
+    ap.add_argument("--mesh-only", action="store_true", help="F-scores only (no rendering)")
     args = ap.parse_args()
 
     from uniffield import plugins
@@ -152,7 +152,7 @@ def main() -> None:
     rows: list[dict[str, float]] = []
     for i in range(args.first_scene, args.first_scene + args.scenes):
         scene = SyntheticScene(
-            "test",
+            args.split,
             i,
             num_frames=max(args.frames, max(args.m_ref) + 5),
             width=int(ov.get("width", 160)),
@@ -164,7 +164,7 @@ def main() -> None:
         for m in args.m_ref:
             row = {
                 "scene": scene.name,
-                **evaluate_scene(module, scene, m, args.targets, teacher, args.dilate),
+                **evaluate_scene(module, scene, m, args.targets, teacher, not args.mesh_only),
             }
             rows.append(row)
             print(json.dumps(row), flush=True)

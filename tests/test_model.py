@@ -92,6 +92,42 @@ def test_train_debug_fast_writes_a_loadable_checkpoint(tmp_path: Path) -> None:
     assert metrics2["train/steps"] == 3
 
 
+def test_fine_tune_with_weight_averaging(tmp_path: Path) -> None:
+    """``init_from`` starts from a checkpoint's weights (settings may differ where shapes do not);
+    ``ema_decay`` saves the moving average as the checkpoint's weights, the raw ones beside it;
+    a checkpoint of another architecture is refused, naming the weights that do not fit."""
+    from uniffield.training.checkpoint import read_checkpoint
+
+    _, first = _train(tmp_path / "a", "teacher=none")
+    src = first / "checkpoints" / "last.ckpt"
+    _, out = _train(
+        tmp_path / "b", "teacher=none", f"init_from={src}", "ema_decay=0.5", "optim.lr=0.01"
+    )
+    start = read_checkpoint(src)["state_dict"]
+    ckpt = read_checkpoint(out / "checkpoints" / "last.ckpt")
+    assert ckpt["global_step"] == 2
+    avg, raw = ckpt["state_dict"], ckpt["current_model_state"]
+    key = "model.heads.tsdf.trunk.0.weight"
+    assert key in avg and key in start
+    # trained on from the start weights; the average is neither the start nor the last weights
+    assert (raw[key] - start[key]).abs().max() > 1e-4
+    assert (avg[key] - start[key]).abs().max() > 1e-6
+    assert (avg[key] - raw[key]).abs().max() > 1e-6
+    bad = run(
+        [
+            "train",
+            "experiment=synthetic_small",
+            "debug=fast",
+            "teacher=none",
+            "refiner.out_channels=4",
+            f"init_from={src}",
+            f"out={tmp_path / 'c'}",
+        ]
+    )
+    assert bad.returncode != 0
+    assert "init_from" in bad.stderr and "other shapes" in bad.stderr
+
+
 def test_depth_guidance_is_one_override(tmp_path: Path) -> None:
     _, out = _train(tmp_path, "model.depth_guidance=false", "teacher=none")
     from uniffield.training.checkpoint import load_module
@@ -150,10 +186,20 @@ def test_guidance_prior_starts_as_classical_fusion(compose, scene) -> None:
     )
     for f in frames:
         backend.integrate(f)
-    fused = backend.tsdf().float().reshape(-1).clamp(-PRIOR_CLIP, PRIOR_CLIP)
-    torch.testing.assert_close(out["tsdf"][:, 0], fused, atol=1e-4, rtol=0)
     seen = (backend.weight() > 0).reshape(-1)
-    assert seen.float().mean() > 0.2
+    assert 0.2 < seen.float().mean() < 0.95
+    # observed voxels: the fused TSDF; voxels a frame looked at that no depth reached (behind
+    # surfaces): "solid"; the others: "unknown"
+    assert (model.unobserved_tsdf, model.occluded_tsdf) == (0.5, -1.0)
+    with torch.no_grad():
+        inputs = model.input_volumes(t["rgb"], t["depth"], t["K"], t["pose"], grid)
+    c = model.encoder.out_channels + model.guidance_channels  # log1p(count) channel
+    in_view = (inputs[0, c] > 0).reshape(-1)
+    behind = in_view & ~seen
+    assert behind.float().mean() > 0.01
+    fused = torch.where(seen, backend.tsdf().float().reshape(-1), torch.tensor(0.5))
+    fused = torch.where(behind, torch.tensor(-1.0), fused).clamp(-PRIOR_CLIP, PRIOR_CLIP)
+    torch.testing.assert_close(out["tsdf"][:, 0], fused, atol=1e-4, rtol=0)
     colour = backend.color().float().reshape(3, -1).T.clamp(1 - PRIOR_CLIP, PRIOR_CLIP)
     torch.testing.assert_close(out["rgb"][seen], colour[seen], atol=1e-4, rtol=0)
 

@@ -689,10 +689,14 @@ class FeatureField:
         count = self._count[sl]
         parts = [self._mean[(slice(None), *sl)].float()]
         if self._tsdf is not None:
-            parts.append(self._tsdf[sl].float()[None])
+            from uniffield.model import guidance_tsdf
+
+            assert self._weight is not None
+            seen = (self._weight[sl] > 0)[None]
+            m = self.model
+            tsdf = self._tsdf[sl].float()[None]
+            parts.append(guidance_tsdf(tsdf, seen, count > 0, m.unobserved_tsdf, m.occluded_tsdf))
             if self._color is not None:
-                assert self._weight is not None
-                seen = (self._weight[sl] > 0)[None]
                 col = self._color[(slice(None), *sl)].float()
                 parts.append(torch.where(seen, col, torch.full_like(col, 0.5)))
         var = group_variance(count, self._m2[(slice(None), *sl)], self.channels // self.groups)
@@ -816,7 +820,7 @@ class FeatureField:
         n_guide = int(m.guidance_channels)
         inp = torch.zeros((1, int(m.in_channels), *side), device=self.device)
         if n_guide:
-            inp[:, self.channels] = 1.0  # unobserved TSDF
+            inp[:, self.channels] = m.unobserved_tsdf  # unobserved TSDF
             inp[:, self.channels + 1 : self.channels + n_guide] = 0.5  # unobserved colour
         with torch.no_grad():
             out = m.refine(inp)[0]
@@ -855,7 +859,9 @@ class FeatureField:
             parts = [mean, uncertainty_indicators(count, var, self.groups)]
             if m.depth_guidance:
                 trunc, dmax, prior = m.truncation, m.depth_max, m.guidance_prior
-                parts.insert(1, fuse_depth(rgb, depth, cams, sub, trunc, dmax, prior).to(dev))
+                u0, occ = m.unobserved_tsdf, m.occluded_tsdf
+                guide = fuse_depth(rgb, depth, cams, sub, trunc, dmax, prior, u0, occ, count > 0)
+                parts.insert(1, guide.to(dev))
             return torch.cat(parts, dim=0)[None], count
 
         assert self._refined is not None and self._avg_weight is not None

@@ -79,8 +79,13 @@ def fuse_depth(
     truncation: float,
     depth_max: float,
     color: bool = False,
+    unobserved: float = 1.0,
+    occluded: float | None = None,
+    in_view: Tensor | None = None,
 ) -> Tensor:
-    """The input depth fused into a TSDF ``(1, X, Y, Z)`` (every voxel in view; unobserved: 1).
+    """The input depth fused into a TSDF ``(1, X, Y, Z)`` (every voxel in view; for the voxels
+    no depth measurement updated see :func:`guidance_tsdf`: by default 1, the classical
+    convention, free space).
 
     With ``color=True`` the fused colour follows: ``(4, X, Y, Z)`` = ``[tsdf, r, g, b]``, colour
     in ``[0, 1]`` and 0.5 where unobserved. These are the classical baseline's volumes.
@@ -99,12 +104,33 @@ def fuse_depth(
             else cam.scaled(d.shape[1], d.shape[0])
         )
         backend.integrate(RGBDFrame(rgb8[i].numpy(), d, cam_d, f"ref{i}"))
-    tsdf = backend.tsdf().float()[None]
+    seen = backend.weight() > 0
+    tsdf = guidance_tsdf(backend.tsdf().float(), seen, in_view, unobserved, occluded)[None]
     if not color:
         return tsdf
-    seen = backend.weight() > 0
     rgb_v = torch.where(seen[None], backend.color().float(), torch.full_like(tsdf, 0.5))
     return torch.cat([tsdf, rgb_v], dim=0)
+
+
+def guidance_tsdf(
+    tsdf: Tensor,
+    seen: Tensor,
+    in_view: Tensor | None,
+    unobserved: float = 1.0,
+    occluded: float | None = None,
+) -> Tensor:
+    """The TSDF of ``V_d`` ``(X, Y, Z)``: the fused ``tsdf`` where a depth measurement updated
+    the voxel (``seen``); ``occluded`` where a reference frame looked at it (``in_view``, e.g.
+    the feature observation count > 0) but no measurement reached it, which means it lies behind
+    an observed surface, past the truncation band (or behind a hole in the depth); ``unobserved``
+    elsewhere (``occluded=None``: ``unobserved`` there too)."""
+    out = tsdf
+    if unobserved != 1.0:
+        out = torch.where(seen, out, torch.full_like(out, float(unobserved)))
+    if occluded is not None and in_view is not None:
+        behind = ~seen & in_view.to(device=seen.device, dtype=torch.bool)
+        out = torch.where(behind, torch.full_like(out, float(occluded)), out)
+    return out
 
 
 def prior_logits(raw: Tensor) -> dict[str, Tensor]:
@@ -134,6 +160,15 @@ class UniFFieldModel(nn.Module):
         depth_min: metres.
         depth_max: metres.
         indicator_groups: variance channel groups in ``V_u`` (1: the mean over channels).
+        unobserved_tsdf: the fused TSDF of ``V_d`` (and so the TSDF prior) where no reference
+            frame observed the voxel. The classical 1 (free) saturates the prior's ``atanh``, so
+            the TSDF head gets almost no gradient there and can never learn that the voxels
+            behind an observed surface are solid; a value inside ``(-1, 1)`` marks them as
+            unknown, which the refiner can tell from observed free space (1).
+        occluded_tsdf: the same for voxels a reference frame looked at that no depth reached
+            (behind an observed surface, see :func:`guidance_tsdf`); ``None``: as unobserved.
+            ``-1`` (solid) is right for most of them, and a mesh of the learned TSDF need not
+            close every surface with a false one at the far end of the truncation band.
     """
 
     def __init__(
@@ -149,8 +184,15 @@ class UniFFieldModel(nn.Module):
         depth_min: float = 0.1,
         depth_max: float = 5.0,
         indicator_groups: int = 1,
+        unobserved_tsdf: float = 1.0,
+        occluded_tsdf: float | None = None,
     ) -> None:
         super().__init__()
+        for name, v in (("unobserved_tsdf", unobserved_tsdf), ("occluded_tsdf", occluded_tsdf)):
+            if v is not None and not -1.0 <= float(v) <= 1.0:
+                raise ValueError(f"model.{name} must lie in [-1, 1], got {v}")
+        self.unobserved_tsdf = float(unobserved_tsdf)
+        self.occluded_tsdf = None if occluded_tsdf is None else float(occluded_tsdf)
         self.encoder = encoder
         self.depth_guidance = bool(depth_guidance)
         self.guidance_prior = bool(depth_guidance and guidance_prior)
@@ -193,7 +235,18 @@ class UniFFieldModel(nn.Module):
         parts = [mean, uncertainty_indicators(count, var, self.indicator_groups)]
         if self.depth_guidance:
             trunc, dmax = self.truncation, self.depth_max
-            guide = fuse_depth(rgb, depth, cams, grid, trunc, dmax, self.guidance_prior)
+            guide = fuse_depth(
+                rgb,
+                depth,
+                cams,
+                grid,
+                trunc,
+                dmax,
+                self.guidance_prior,
+                self.unobserved_tsdf,
+                self.occluded_tsdf,
+                count > 0,
+            )
             parts.insert(1, guide.to(mean.device))
         return torch.cat(parts, dim=0)[None]
 
@@ -325,4 +378,6 @@ def build_model(cfg: Any, feature_dim: int) -> UniFFieldModel:
         depth_min=float(m["depth_min"]),
         depth_max=float(m["depth_max"]),
         indicator_groups=int(m["indicator_groups"]),
+        unobserved_tsdf=float(m.get("unobserved_tsdf", 1.0)),
+        occluded_tsdf=None if m.get("occluded_tsdf") is None else float(m["occluded_tsdf"]),
     )

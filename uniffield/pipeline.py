@@ -463,6 +463,10 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
     teacher = plugins.registries().build("teacher", cfg.teacher)
     feature_dim = int(teacher.dim) if teacher is not None else 0
     module = UniFFieldModule(config, feature_dim)
+    if cfg.get("init_from"):
+        from uniffield.training.checkpoint import init_weights
+
+        init_weights(module, cfg.init_from)
     multiple = int(getattr(module.model.refiner, "multiple_of", 1))
     data = SceneDataModule(
         config["dataset"],
@@ -496,6 +500,13 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
                 mode="max",
             )
         )
+    ema = float(cfg.get("ema_decay") or 0.0)
+    if ema > 0:  # validate and save an exponential moving average of the weights
+        from lightning.pytorch.callbacks import EMAWeightAveraging
+
+        if not ema < 1:
+            raise ConfigError(f"ema_decay must lie in [0, 1), got {ema}")
+        callbacks.append(EMAWeightAveraging(decay=ema))
     if cfg.get("debug_weight_digest"):
         from uniffield.training.callbacks import WeightDigest
 

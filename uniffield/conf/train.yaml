@@ -15,6 +15,8 @@ defaults:
 out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}  # run directory (checkpoints/, logs/, metrics.json)
 seed: 0
 resume: null          # a checkpoint to resume from (last.ckpt of an earlier run)
+init_from: null       # start from this checkpoint's weights (fine-tuning: new optimiser, step 0)
+ema_decay: 0.0        # validate and save an exponential moving average of the weights (0: off)
 checkpoint_every: 0   # also keep the newest checkpoints/step-*.ckpt every N steps (0: off)
 progress: true
 debug_weight_digest: false  # every rank writes weights_rank<r>.sha256 at the end (DDP checks)
@@ -29,6 +31,10 @@ model:
   depth_min: 0.1         # metres
   depth_max: 5.0         # metres
   indicator_groups: 1    # variance channel groups in V_u
+  unobserved_tsdf: 0.5   # V_d (and the TSDF prior) where no reference frame saw the voxel: not 1,
+                         # which saturates the prior and keeps voxels behind surfaces "free"
+  occluded_tsdf: -1.0    # V_d where a reference frame looked but no depth reached (behind an
+                         # observed surface); null: as unobserved
 
 data:
   train_scenes: 8        # synthetic train scenes 0..N-1

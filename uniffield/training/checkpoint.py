@@ -68,6 +68,33 @@ def load_module(path: str | Path, expect: dict[str, Any] | None = None) -> Any:
     return module.eval()
 
 
+def init_weights(module: Any, path: str | Path) -> None:
+    """Start ``module`` from the weights of the checkpoint at ``path`` (``init_from=``).
+
+    Fine-tuning: unlike ``resume=``, the optimiser, step count and settings start afresh, so the
+    checkpoint's config may differ in anything that leaves every weight's shape unchanged.
+
+    Raises:
+        InputError: unreadable file, or weights missing, extra or of another shape.
+    """
+    ckpt = read_checkpoint(path)
+    own = module.state_dict()
+    theirs = ckpt["state_dict"]
+    missing = sorted(set(own) - set(theirs))
+    unexpected = sorted(set(theirs) - set(own))
+    shapes = sorted(
+        f"{k} {tuple(theirs[k].shape)} != {tuple(own[k].shape)}"
+        for k in set(own) & set(theirs)
+        if tuple(theirs[k].shape) != tuple(own[k].shape)
+    )
+    if missing or unexpected or shapes:
+        raise InputError(
+            f"init_from={path}: weights do not fit this model (missing {missing[:5]}, unexpected "
+            f"{unexpected[:5]}, other shapes {shapes[:5]})"
+        )
+    module.load_state_dict(theirs, strict=True)
+
+
 def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
     """Write the model part of a training checkpoint (weights, config; no optimiser or loop
     state) atomically to ``dst``: what ships, and what :func:`load_module` reads."""
