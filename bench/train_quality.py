@@ -7,8 +7,9 @@ reference frames (depth and colour) into a TSDF at the same voxel size; its mesh
 target views, gives the baseline's colour (``base_psnr``). A second, stronger classical baseline
 volume-renders the same fused TSDF and colour with the model's own VolSDF renderer and settings
 (``base_vr_psnr``; no network), so that the comparison of rendering methods is separated from the
-comparison of what the network adds. Prints one JSON line per scene and ``M_ref``, then the
-medians.
+comparison of what the network adds. ``exact_fscore`` meshes the scene's exact TSDF at the same
+voxel centres and over the same observed voxels: the F-score of a perfect TSDF at this voxel
+size, a ceiling for both. Prints one JSON line per scene and ``M_ref``, then the medians.
 
 Usage::
 
@@ -88,8 +89,15 @@ def evaluate_scene(
     base_mesh = backend.extract_mesh()
     gt = cull_mesh_to_observed(scene.gt_mesh(), refs)
     out = {"m_ref": m_ref}
-    # both meshes over the voxels the reference frames observed
-    for key, mesh in (("ours", extract_mesh(tsdf, observed, grid)), ("base", base_mesh)):
+    # all meshes over the voxels the reference frames observed; ``exact``: the scene's exact
+    # TSDF at the same voxel centres, what a perfect TSDF at this voxel size would score
+    exact = torch.from_numpy(scene.gt_tsdf(grid, trunc_m))
+    meshes = {
+        "ours": extract_mesh(tsdf, observed, grid),
+        "base": base_mesh,
+        "exact": extract_mesh(exact, observed, grid),
+    }
+    for key, mesh in meshes.items():
         m = mesh_metrics(mesh, gt)
         for k in ("precision", "recall", "fscore"):
             out[f"{key}_{k}"] = m[f"mesh/{k}"]

@@ -48,6 +48,8 @@ TINY = {
         "depth_min": 0.1,
         "depth_max": 2.5,
         "indicator_groups": 2,
+        "unobserved_tsdf": 0.5,  # both "no depth reached" values, so both paths are exercised
+        "occluded_tsdf": -1.0,
     },
     "data": {"voxel_size": 0.12},
 }

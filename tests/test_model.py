@@ -169,7 +169,8 @@ def test_guidance_prior_starts_as_classical_fusion(compose, scene) -> None:
     from uniffield.training.data import frames_tensors, scene_grid
 
     cfg = OmegaConf.to_container(
-        compose("train", ["experiment=synthetic_small", "teacher=none"]), resolve=True
+        compose("train", ["experiment=synthetic_small", "teacher=none", "model.occluded_tsdf=-1"]),
+        resolve=True,
     )
     model = build_model(cfg, 0).eval()
     assert model.guidance_prior and model.prior_channels == 4

@@ -33,8 +33,8 @@ model:
   indicator_groups: 1    # variance channel groups in V_u
   unobserved_tsdf: 0.5   # V_d (and the TSDF prior) where no reference frame saw the voxel: not 1,
                          # which saturates the prior and keeps voxels behind surfaces "free"
-  occluded_tsdf: -1.0    # V_d where a reference frame looked but no depth reached (behind an
-                         # observed surface); null: as unobserved
+  occluded_tsdf: null    # V_d where a reference frame looked but no depth reached (behind an
+                         # observed surface), e.g. -1 (solid); null: as unobserved
 
 data:
   train_scenes: 8        # synthetic train scenes 0..N-1
