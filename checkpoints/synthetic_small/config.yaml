@@ -1,4 +1,5 @@
-# The composed training config of the shipped checkpoint (uniffield train experiment=synthetic_small).
+# The composed training config of the shipped checkpoint: its last stage (a fine-tune, see
+# README.md; the config is stored in model.ckpt too).
 dataset:
   name: synthetic
   split: test
@@ -68,15 +69,17 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 2000
+  max_steps: 500
   log_every_n_steps: 10
-  val_check_interval: 400
+  val_check_interval: 500
   check_val_every_n_epoch: null
   limit_val_batches: 2
-out: runs/train-synthetic_small
+out: runs/ft_ema
 seed: 0
 resume: null
-checkpoint_every: 100
+init_from: runs/ft_u05/keep/step-000800.ckpt
+ema_decay: 0.99
+checkpoint_every: 50
 progress: false
 debug_weight_digest: false
 max_frames: null
@@ -87,6 +90,8 @@ model:
   depth_min: 0.1
   depth_max: 5.0
   indicator_groups: 1
+  unobserved_tsdf: 0.5
+  occluded_tsdf: null
 data:
   train_scenes: 24
   val_scenes: 2
