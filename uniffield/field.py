@@ -12,7 +12,9 @@ statistics the model's input volumes are made of, over one :class:`~uniffield.ty
   of the variance (``indicator_groups``), so this costs ``G`` instead of ``C`` channels;
 - ``V_d``: the fused TSDF (and, for a model with ``guidance_prior``, the fused colour) of the
   input depth, every voxel in view (:func:`~uniffield.fusion.tsdf.integrate_reference`'s maths,
-  visited over the frustum's blocks only).
+  visited over the frustum's blocks only); where no depth reached, the model's
+  ``unobserved_tsdf`` / ``occluded_tsdf`` (:func:`uniffield.model.guidance_tsdf`), applied when
+  the input volumes are assembled.
 
 Exactness: the statistics equal what :meth:`UniFFieldModel.input_volumes` computes from the same
 frames in one batch, to float32 rounding (the TSDF bit for bit). The field builds its cameras as the
