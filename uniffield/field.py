@@ -301,6 +301,15 @@ class Window:
 
 
 # ----------------------------------------------------------------------------- the field
+def _check_mesh_color(color: object) -> None:
+    """Refuse an unknown colouring name (:meth:`FeatureField.mesh`, before marching cubes)."""
+    if isinstance(color, str) and color not in MESH_COLORS:
+        raise InputError(
+            f"FeatureField.mesh: color must be one of {sorted(MESH_COLORS)}, an array or a "
+            f"callable; got {color!r}"
+        )
+
+
 class FeatureField:
     """An uncertainty-aware feature field built incrementally from posed RGB-D frames.
 
@@ -1133,11 +1142,7 @@ class FeatureField:
         """
         from uniffield.geometry.mesh import extract_mesh
 
-        if isinstance(color, str) and color not in MESH_COLORS:
-            raise InputError(
-                f"FeatureField.mesh: color must be one of {sorted(MESH_COLORS)}, an array or a "
-                f"callable; got {color!r}"
-            )
+        _check_mesh_color(color)
         obs = self.observed()
         # the one place to switch to a narrow-band extraction (geometry.mesh.narrow_band_mesh)
         mesh = extract_mesh(self.decoded_tsdf(), obs.float(), self.grid, level=level)
@@ -1153,11 +1158,7 @@ class FeatureField:
         Raises:
             InputError: an unknown colouring, or colours of the wrong length.
         """
-        if isinstance(color, str) and color not in MESH_COLORS:
-            raise InputError(
-                f"FeatureField.mesh: color must be one of {sorted(MESH_COLORS)}, an array or a "
-                f"callable; got {color!r}"
-            )
+        _check_mesh_color(color)
         v = mesh.vertices
         if isinstance(color, str):
             key = MESH_COLORS[color]
