@@ -59,12 +59,7 @@ def load_module(path: str | Path, expect: dict[str, Any] | None = None) -> Any:
                 + "; ".join(diff)
             )
     module = UniFFieldModule(config, feature_dim)
-    missing, unexpected = module.load_state_dict(ckpt["state_dict"], strict=False)
-    if missing or unexpected:
-        raise InputError(
-            f"{path}: weights do not fit the model (missing {sorted(missing)[:5]}, unexpected "
-            f"{sorted(unexpected)[:5]})"
-        )
+    load_weights(module, ckpt["state_dict"], f"{path}: weights do not fit the model")
     return module.eval()
 
 
@@ -77,22 +72,28 @@ def init_weights(module: Any, path: str | Path) -> None:
     Raises:
         InputError: unreadable file, or weights missing, extra or of another shape.
     """
-    ckpt = read_checkpoint(path)
+    state = read_checkpoint(path)["state_dict"]
+    load_weights(module, state, f"init_from={path}: weights do not fit this model")
+
+
+def load_weights(module: Any, state: dict[str, Any], error: str) -> None:
+    """Load ``state`` into ``module`` when every weight is there with its shape; otherwise raise
+    ``InputError(error + " (missing [...], unexpected [...], other shapes [...])")``, the first
+    five names of each."""
     own = module.state_dict()
-    theirs = ckpt["state_dict"]
-    missing = sorted(set(own) - set(theirs))
-    unexpected = sorted(set(theirs) - set(own))
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
     shapes = sorted(
-        f"{k} {tuple(theirs[k].shape)} != {tuple(own[k].shape)}"
-        for k in set(own) & set(theirs)
-        if tuple(theirs[k].shape) != tuple(own[k].shape)
+        f"{k} {tuple(state[k].shape)} != {tuple(own[k].shape)}"
+        for k in set(own) & set(state)
+        if tuple(state[k].shape) != tuple(own[k].shape)
     )
     if missing or unexpected or shapes:
         raise InputError(
-            f"init_from={path}: weights do not fit this model (missing {missing[:5]}, unexpected "
-            f"{unexpected[:5]}, other shapes {shapes[:5]})"
+            f"{error} (missing {missing[:5]}, unexpected {unexpected[:5]}, "
+            f"other shapes {shapes[:5]})"
         )
-    module.load_state_dict(theirs, strict=True)
+    module.load_state_dict(state, strict=True)
 
 
 def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
