@@ -501,11 +501,11 @@ def run_train(cfg: DictConfig) -> dict[str, Any]:
             )
         )
     ema = float(cfg.get("ema_decay") or 0.0)
+    if not 0 <= ema < 1:
+        raise ConfigError(f"ema_decay must lie in [0, 1), got {ema}")
     if ema > 0:  # validate and save an exponential moving average of the weights
         from lightning.pytorch.callbacks import EMAWeightAveraging
 
-        if not ema < 1:
-            raise ConfigError(f"ema_decay must lie in [0, 1), got {ema}")
         callbacks.append(EMAWeightAveraging(decay=ema))
     if cfg.get("debug_weight_digest"):
         from uniffield.training.callbacks import WeightDigest
