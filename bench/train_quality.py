@@ -7,14 +7,37 @@ reference frames (depth and colour) into a TSDF at the same voxel size; its mesh
 target views, gives the baseline's colour (``base_psnr``). A second, stronger classical baseline
 volume-renders the same fused TSDF and colour with the model's own VolSDF renderer and settings
 (``base_vr_psnr``; no network), so that the comparison of rendering methods is separated from the
-comparison of what the network adds. ``exact_fscore`` meshes the scene's exact TSDF at the same
-voxel centres and over the same observed voxels: the F-score of a perfect TSDF at this voxel
-size, a ceiling for both. Prints one JSON line per scene and ``M_ref``, then the medians.
+comparison of what the network adds.
+
+Meshes (precision, recall and F-score at 5 cm):
+
+- ``base``: the fused TSDF over the voxels the reference frames observed.
+- ``ours``: the decoded TSDF over the same observed voxels.
+- ``ours_ext``: the decoded TSDF also ``--extend`` voxels beyond them into voxels no reference
+  view saw (``FeatureField.mesh(extend=...)``): the learned completion at the edges of the views.
+- ``ours_ext_occ``: the extension also into voxels a view saw but no depth reached (behind
+  observed surfaces), for comparison; it adds surfaces inside solids.
+- ``exact``: the scene's exact TSDF at the same voxel centres over the observed voxels, what a
+  perfect TSDF at this voxel size would score there.
+
+Two protocols, both reported:
+
+- ``ref_*``: the ground truth culled to what the reference frames saw, meshes as they are. What
+  the sparse views missed is not in the ground truth, so completing it cannot count (and counts
+  against precision).
+- ``seq_*``: the ground truth culled to what the whole sequence (every frame of the scene) saw,
+  and each mesh culled to the same visibility, as in the TransformerFusion / NeuralRecon /
+  FineRecon evaluations: what the reference frames missed but the sequence saw counts, what no
+  frame saw is not scored.
+
+Prints one JSON line per scene and ``M_ref``, then the medians (``--summarize`` prints the medians
+of JSON lines written by several runs, e.g. over parts of the scenes).
 
 Usage::
 
     python bench/train_quality.py --checkpoint checkpoints/synthetic_small/model.ckpt \
-        [--scenes 10] [--m-ref 10 50] [--targets 3]
+        [--scenes 10] [--m-ref 10 50] [--targets 3] [--extend 1]
+    python bench/train_quality.py --summarize part1.jsonl part2.jsonl
 """
 
 from __future__ import annotations
@@ -53,13 +76,25 @@ def classical_field(backend, grid):
     return fn
 
 
+def in_view_mask(frames, grid, depth_min: float, depth_max: float) -> np.ndarray:
+    """``(X, Y, Z)`` bool: the voxels inside some frame's frustum (between the depth limits)."""
+    from uniffield.fusion.features import project_voxels
+
+    seen = np.zeros(grid.dims, dtype=bool)
+    for f in frames:
+        cam = f.camera
+        proj = project_voxels(grid, cam, (cam.height, cam.width), None, depth_min, depth_max, "cpu")
+        seen |= proj.valid.reshape(grid.dims).numpy()
+    return seen
+
+
 def evaluate_scene(
-    module, scene, m_ref: int, n_tgt: int, teacher, render: bool = True
+    module, scene, m_ref: int, n_tgt: int, teacher, render: bool = True, extend: int = 1
 ) -> dict[str, float]:
     from uniffield.backends.dense import DenseBackend
     from uniffield.eval.images import psnr
     from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
-    from uniffield.geometry.mesh import extract_mesh
+    from uniffield.geometry.mesh import completion_mask, extract_mesh
     from uniffield.rendering.mesh_raycast import MeshRaycaster
     from uniffield.training.data import frames_tensors, scene_grid
 
@@ -68,8 +103,9 @@ def evaluate_scene(
     ref_idx = np.linspace(0, n - 1, m_ref).round().astype(int)
     free = [i for i in range(n) if i not in set(ref_idx.tolist())]
     tgt_idx = [free[int(k)] for k in np.linspace(0, len(free) - 1, n_tgt).round()]
-    refs = [scene.get_frame(int(i)) for i in ref_idx]
-    tgts = [scene.get_frame(int(i)) for i in tgt_idx]
+    frames = [scene.get_frame(i) for i in range(n)]
+    refs = [frames[int(i)] for i in ref_idx]
+    tgts = [frames[int(i)] for i in tgt_idx]
     grid = scene_grid(
         scene,
         float(module.config["data"]["voxel_size"]),
@@ -85,22 +121,29 @@ def evaluate_scene(
     backend = DenseBackend(grid, truncation=model.truncation, depth_max=model.depth_max)
     for f in refs:
         backend.integrate(f)
-    observed = (backend.weight() > 0).float()
+    observed = backend.weight() > 0
+    in_view = in_view_mask(refs, grid, model.depth_min, model.depth_max)
     base_mesh = backend.extract_mesh()
-    gt = cull_mesh_to_observed(scene.gt_mesh(), refs)
     out = {"m_ref": m_ref}
-    # all meshes over the voxels the reference frames observed; ``exact``: the scene's exact
-    # TSDF at the same voxel centres, what a perfect TSDF at this voxel size would score
+    # ``exact``: the scene's exact TSDF at the same voxel centres over the observed voxels
     exact = torch.from_numpy(scene.gt_tsdf(grid, trunc_m))
     meshes = {
-        "ours": extract_mesh(tsdf, observed, grid),
+        "ours": extract_mesh(tsdf, observed.float(), grid),
+        "ours_ext": extract_mesh(tsdf, completion_mask(observed, extend, in_view), grid),
+        "ours_ext_occ": extract_mesh(tsdf, completion_mask(observed, extend), grid),
         "base": base_mesh,
-        "exact": extract_mesh(exact, observed, grid),
+        "exact": extract_mesh(exact, observed.float(), grid),
     }
-    for key, mesh in meshes.items():
-        m = mesh_metrics(mesh, gt)
-        for k in ("precision", "recall", "fscore"):
-            out[f"{key}_{k}"] = m[f"mesh/{k}"]
+    gt = scene.gt_mesh()
+    protocols = {
+        "ref": (cull_mesh_to_observed(gt, refs), lambda m: m),
+        "seq": (cull_mesh_to_observed(gt, frames), lambda m: cull_mesh_to_observed(m, frames)),
+    }
+    for proto, (gt_p, cull) in protocols.items():
+        for key, mesh in meshes.items():
+            m = mesh_metrics(cull(mesh), gt_p)
+            for k in ("precision", "recall", "fscore"):
+                out[f"{proto}_{key}_{k}"] = m[f"mesh/{k}"]
     if not render:
         return out
     source = FieldSource(field, trunc_m)
@@ -130,14 +173,34 @@ def evaluate_scene(
     return out
 
 
+def summarize(rows: list[dict]) -> None:
+    """Print the medians of ``rows`` per ``M_ref``."""
+    for m in sorted({r["m_ref"] for r in rows}):
+        sel = [r for r in rows if r["m_ref"] == m]
+        keys = [k for k in sel[0] if k not in ("scene", "m_ref")]
+        med = {k: statistics.median(r[k] for r in sel) for k in keys}
+        print(
+            json.dumps(
+                {
+                    "summary": "median",
+                    "m_ref": m,
+                    "scenes": len(sel),
+                    **{k: round(v, 4) for k, v in med.items()},
+                }
+            ),
+            flush=True,
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--checkpoint", type=Path)
     ap.add_argument("--scenes", type=int, default=10)
     ap.add_argument("--first-scene", type=int, default=0)
     ap.add_argument("--m-ref", type=int, nargs="+", default=[10, 50])
     ap.add_argument("--targets", type=int, default=3)
     ap.add_argument("--frames", type=int, default=80, help="frames per test scene")
+    ap.add_argument("--extend", type=int, default=1, help="voxels of learned completion (ours_ext)")
     ap.add_argument(
         "--split",
         default="test",
@@ -145,7 +208,27 @@ def main() -> None:
         help="synthetic split (choose checkpoints and settings on val, report test)",
     )
     ap.add_argument("--mesh-only", action="store_true", help="F-scores only (no rendering)")
+    ap.add_argument(
+        "--summarize",
+        type=Path,
+        nargs="+",
+        metavar="JSONL",
+        help="print the medians of the per-scene lines in these files (no evaluation)",
+    )
     args = ap.parse_args()
+    if args.summarize:
+        rows = []
+        for path in args.summarize:
+            for line in path.read_text().splitlines():
+                row = json.loads(line) if line.startswith("{") else {}
+                if "scene" in row:
+                    rows.append(row)
+        if not rows:
+            ap.error(f"--summarize: no per-scene lines in {[str(p) for p in args.summarize]}")
+        summarize(rows)
+        return
+    if args.checkpoint is None:
+        ap.error("--checkpoint is required (unless --summarize)")
 
     from uniffield import plugins
     from uniffield.data.synthetic import SyntheticScene
@@ -172,26 +255,13 @@ def main() -> None:
         for m in args.m_ref:
             row = {
                 "scene": scene.name,
-                **evaluate_scene(module, scene, m, args.targets, teacher, not args.mesh_only),
+                **evaluate_scene(
+                    module, scene, m, args.targets, teacher, not args.mesh_only, args.extend
+                ),
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
-    for m in args.m_ref:
-        sel = [r for r in rows if r["m_ref"] == m]
-        med = {
-            k: statistics.median(r[k] for r in sel) for k in sel[0] if k not in ("scene", "m_ref")
-        }
-        print(
-            json.dumps(
-                {
-                    "summary": "median",
-                    "m_ref": m,
-                    "scenes": len(sel),
-                    **{k: round(v, 4) for k, v in med.items()},
-                }
-            ),
-            flush=True,
-        )
+    summarize(rows)
 
 
 if __name__ == "__main__":

@@ -272,6 +272,46 @@ def test_render_and_mesh(tiny_field, scene40) -> None:
         tiny_field.mesh("blue")
 
 
+def test_completion_mask() -> None:
+    from uniffield.geometry.mesh import completion_mask
+
+    obs = np.zeros((5, 5, 5), bool)
+    obs[2, 2, 2] = True
+    assert (completion_mask(obs, 0) == obs).all()
+    one = completion_mask(obs, 1)  # the 6 face neighbours, not the diagonal ones
+    assert one.sum() == 7 and one[1, 2, 2] and one[2, 2, 3] and not one[1, 1, 2]
+    assert completion_mask(obs, 2).sum() == 25  # the L1 ball of radius 2
+    in_view = np.zeros_like(obs)
+    in_view[:2] = True  # a view saw x < 2 (without depth): the extension stays out of it
+    m = completion_mask(torch.from_numpy(obs), 1, torch.from_numpy(in_view))
+    assert m.sum() == 6 and not m[1, 2, 2] and m[3, 2, 2]
+    with pytest.raises(InputError, match="extend"):
+        completion_mask(obs, -1)
+    with pytest.raises(InputError, match="in_view"):
+        completion_mask(obs, 1, in_view[:4])
+
+
+def test_mesh_extend_completes_only_outside_the_views(tiny_field) -> None:
+    from uniffield.geometry.mesh import completion_mask
+
+    m0 = tiny_field.mesh(None)
+    m1 = tiny_field.mesh(None, extend=1)
+    obs = tiny_field.observed().numpy()
+    allowed = completion_mask(obs, 1, (tiny_field._count > 0).numpy())
+    assert (allowed & ~obs).any()
+    # every vertex lies on a grid edge between two allowed voxels, and some need the extension
+    g = tiny_field.grid
+    idx = (m1.vertices.astype(np.float64) - g.lower) / g.voxel_size - 0.5
+    lo = np.floor(idx + 1e-4).astype(int)
+    hi = np.ceil(idx - 1e-4).astype(int)
+    ends_ok = allowed[tuple(lo.T)] & allowed[tuple(hi.T)]
+    assert ends_ok.all()
+    assert (~(obs[tuple(lo.T)] & obs[tuple(hi.T)])).any()
+    assert len(m1.faces) > len(m0.faces)
+    with pytest.raises(InputError, match="extend"):
+        tiny_field.mesh(None, extend=-1)
+
+
 # ----------------------------------------------------------------------------- bad input
 def test_bad_frame_leaves_field_unchanged(tiny_field, scene40) -> None:
     field = copy.deepcopy(tiny_field)

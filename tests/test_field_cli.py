@@ -82,6 +82,12 @@ def test_render_and_mesh_work_from_the_field_file_alone(fused: Path, tmp_path: P
     r = run(["mesh", f"field={fused / 'field.uff'}", "color=[rgb,u_tsdf]", f"out={out}"])
     assert r.returncode == 0, r.stderr[-4000:]
     assert (out / "mesh_rgb.ply").is_file() and (out / "mesh_u_tsdf.ply").is_file()
+    # learned completion one voxel beyond the observed ones: a superset of the surface
+    ext = tmp_path / "mesh_ext"
+    r = run(["mesh", f"field={fused / 'field.uff'}", "color=rgb", "extend=1", f"out={ext}"])
+    assert r.returncode == 0, r.stderr[-4000:]
+    n0 = json.loads((out / "metrics.json").read_text())["mesh/vertices"]
+    assert json.loads((ext / "metrics.json").read_text())["mesh/vertices"] >= n0 > 0
 
 
 def test_a_damaged_field_file_is_refused_by_name(fused: Path, tmp_path: Path) -> None:

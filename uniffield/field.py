@@ -1123,6 +1123,7 @@ class FeatureField:
         self,
         color: str | np.ndarray | Callable[[np.ndarray], np.ndarray] | None = "rgb",
         level: float = 0.0,
+        extend: int = 0,
     ) -> Mesh:
         """Marching-cubes mesh of the decoded TSDF over the observed voxels, with vertex colours.
 
@@ -1132,18 +1133,26 @@ class FeatureField:
                 a ``(V,)`` array (colormapped) or ``(V, 3)`` array of colours in ``[0, 1]`` for the
                 ``V`` vertices, a callable ``vertices (V, 3) -> (V,) or (V, 3)``, or ``None``.
             level: iso-value, TSDF units.
+            extend: also mesh up to this many voxels (6-connected steps) beyond the observed
+                ones, into voxels outside every frame's view, where the learned prior completes
+                the surface at the edges of the views
+                (:func:`~uniffield.geometry.mesh.completion_mask`); 0: the observed voxels only,
+                like classical fusion.
 
         Returns:
             A :class:`~uniffield.types.Mesh` in world coordinates (empty when there is no
             surface).
 
         Raises:
-            InputError: an unknown colouring, or colours of the wrong length.
+            InputError: an unknown colouring, colours of the wrong length, or a negative
+                ``extend``.
         """
-        from uniffield.geometry.mesh import extract_mesh
+        from uniffield.geometry.mesh import completion_mask, extract_mesh
 
         _check_mesh_color(color)
         obs = self.observed()
+        if extend:
+            obs = torch.from_numpy(completion_mask(obs, extend, self._count > 0))
         # the one place to switch to a narrow-band extraction (geometry.mesh.narrow_band_mesh)
         mesh = extract_mesh(self.decoded_tsdf(), obs.float(), self.grid, level=level)
         return mesh if color is None else self.colorize(mesh, color)

@@ -432,8 +432,9 @@ def run_render(cfg: DictConfig) -> dict[str, Any]:
 
 
 def run_mesh(cfg: DictConfig) -> dict[str, Any]:
-    """``uniffield mesh field=<file> [color=rgb|u_tsdf|u_rgb|u_feature]``: the decoded-TSDF mesh
-    of a saved field, coloured by rgb or an uncertainty, as ``mesh_<color>.ply``."""
+    """``uniffield mesh field=<file> [color=rgb|u_tsdf|u_rgb|u_feature] [extend=K]``: the
+    decoded-TSDF mesh of a saved field (``extend``: see :meth:`FeatureField.mesh`), coloured by
+    rgb or an uncertainty, as ``mesh_<color>.ply``."""
     from uniffield.geometry.mesh import write_ply
     from uniffield.io_utils import write_metrics
     from uniffield.pipeline import run_dir
@@ -442,7 +443,7 @@ def run_mesh(cfg: DictConfig) -> dict[str, Any]:
     field = _load_field(cfg, "mesh")
     colors = [str(c) for c in (cfg.color if not isinstance(cfg.color, str) else [cfg.color])]
     t0 = time.perf_counter()
-    mesh = field.mesh(color=None)
+    mesh = field.mesh(color=None, extend=cfg.get("extend", 0))
     metrics: dict[str, Any] = {
         "mesh/extract_s": time.perf_counter() - t0,
         "mesh/vertices": len(mesh.vertices),

@@ -4,6 +4,7 @@ defaults:
 
 field: null           # a field file written by `uniffield fuse model.checkpoint=...` (field.uff)
 color: rgb            # rgb | u_tsdf | u_rgb | u_feature, or a list: [rgb,u_tsdf]
+extend: 0             # also mesh this many voxels beyond the observed ones, outside every view (learned completion)
 device: cpu
 out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
 progress: true

@@ -68,6 +68,46 @@ def _edge_endpoints_observed(verts: np.ndarray, observed: np.ndarray) -> np.ndar
     return observed[a[:, 0], a[:, 1], a[:, 2]] & observed[b[:, 0], b[:, 1], b[:, 2]]
 
 
+def completion_mask(
+    observed: Tensor | np.ndarray, extend: int, in_view: Tensor | np.ndarray | None = None
+) -> np.ndarray:
+    """The voxels a mesh of a learned TSDF may use: the observed ones and up to ``extend`` steps
+    (6-connected) beyond them, where the network's prior completes what the views missed.
+
+    With ``in_view``, the extension only enters voxels *no* view saw (outside every frustum, as
+    at the edges of the views); voxels a view looked at without a depth measurement reaching
+    them (behind an observed surface) stay excluded: there the network cannot tell the far side
+    of a thin object from the inside of a thick one, and meshing them adds surfaces inside
+    solids.
+
+    Args:
+        observed: ``(X, Y, Z)`` bool, the voxels with a depth observation.
+        extend: steps beyond the observed voxels (0: the observed voxels only).
+        in_view: optional ``(X, Y, Z)`` bool, the voxels inside some view's frustum.
+
+    Returns:
+        ``(X, Y, Z)`` bool.
+
+    Raises:
+        InputError: a negative ``extend`` or masks of different shapes.
+    """
+    obs = _numpy(observed).astype(bool)
+    if int(extend) != extend or extend < 0:
+        raise InputError(f"completion_mask: extend must be an integer >= 0, got {extend!r}")
+    if in_view is not None and _numpy(in_view).shape != obs.shape:
+        raise InputError(
+            f"completion_mask: in_view {_numpy(in_view).shape} must match observed {obs.shape}"
+        )
+    if extend == 0:
+        return obs
+    from scipy.ndimage import binary_dilation, generate_binary_structure
+
+    grown = binary_dilation(obs, generate_binary_structure(3, 1), iterations=int(extend))
+    if in_view is not None:
+        grown &= ~_numpy(in_view).astype(bool)
+    return obs | grown
+
+
 def extract_mesh(
     tsdf: Tensor | np.ndarray,
     weight: Tensor | np.ndarray,
