@@ -43,3 +43,36 @@ def test_shipped_checkpoint_builds_a_field(scene) -> None:
     tsdf = out["tsdf"].numpy()
     assert np.isfinite(tsdf).all() and (tsdf < 0).mean() > 0.05 and (tsdf > 0).mean() > 0.05
     assert torch.isfinite(out["feature"]).all() and torch.isfinite(out["rgb_logvar"]).all()
+
+
+@pytest.mark.slow
+def test_learned_completion_beats_fusion_where_the_scan_saw_more() -> None:
+    """Issue 4's mesh criterion on one unseen val scene through the user-facing API: 10 of 40
+    frames integrated, the ground truth and every mesh culled to what all 40 saw. The mesh with
+    one voxel of learned completion beats classical fusion of the same 10 frames (measured
+    +0.009 F-score; required > +0.002), and beats the field's own observed-voxel mesh."""
+    from uniffield.backends.dense import DenseBackend
+    from uniffield.data.synthetic import SyntheticScene
+    from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
+    from uniffield.field import FeatureField
+    from uniffield.training.data import scene_grid
+
+    scene = SyntheticScene("val", 0, num_frames=40, width=160, height=120, noise=True)
+    frames = [scene.get_frame(i) for i in range(40)]
+    refs = [frames[i] for i in np.linspace(0, 39, 10).round().astype(int)]
+    grid = scene_grid(scene, 0.08, 4)
+    field = FeatureField.from_checkpoint(CKPT, grid=grid)
+    m = field.model
+    fusion = DenseBackend(grid, truncation=m.truncation, depth_max=m.depth_max)
+    for f in refs:
+        field.integrate(f)
+        fusion.integrate(f)
+    gt = cull_mesh_to_observed(scene.gt_mesh(), frames)
+
+    def fscore(mesh) -> float:
+        return mesh_metrics(cull_mesh_to_observed(mesh, frames), gt)["mesh/fscore"]
+
+    base, ours = fscore(fusion.extract_mesh()), fscore(field.mesh(None))
+    ext = fscore(field.mesh(None, extend=1))
+    assert ext > base + 0.002, (ext, base)
+    assert ext > ours, (ext, ours)
