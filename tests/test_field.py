@@ -291,6 +291,21 @@ def test_completion_mask() -> None:
         completion_mask(obs, 1, in_view[:4])
 
 
+def test_mesh_decodes_only_where_it_may_go(tiny_field) -> None:
+    """With a stale TSDF cache the mesh decodes the observed voxels only, leaves the cache
+    alone, and gives the mesh of the full decoded grid (to float rounding of other batches)."""
+    tiny_field._tsdf_cache = None
+    partial = tiny_field.mesh(None, extend=1)
+    assert tiny_field._tsdf_cache is None
+    full_tsdf = tiny_field.decoded_tsdf()  # fills the cache: the mesh now reads it
+    obs = tiny_field.observed()
+    masked = tiny_field._decoded_tsdf_at(obs & False)  # cache up to date: returned as is
+    assert masked is full_tsdf
+    cached = tiny_field.mesh(None, extend=1)
+    assert len(partial.vertices) > 0 and np.array_equal(partial.faces, cached.faces)
+    np.testing.assert_allclose(partial.vertices, cached.vertices, atol=1e-5, rtol=0)
+
+
 def test_mesh_extend_completes_only_outside_the_views(tiny_field) -> None:
     from uniffield.geometry.mesh import completion_mask
 

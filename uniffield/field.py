@@ -986,6 +986,24 @@ class FeatureField:
         self._cache_stale.zero_()
         return self._tsdf_cache
 
+    def _decoded_tsdf_at(self, mask: Tensor) -> Tensor:
+        """The TSDF head at the voxel centres of ``mask`` ``(X, Y, Z)`` bool, +1 elsewhere: the
+        values of :meth:`decoded_tsdf` where the mesh needs them. Read from the cache when it
+        is up to date; otherwise only the masked voxels are decoded (the cache is left as is),
+        so a mesh after new frames decodes what was observed, not the whole grid."""
+        v = self.refined()[0]
+        if self._tsdf_cache is not None and not self._cache_stale.any():
+            return self._tsdf_cache
+        out = torch.ones(self.grid.dims, dtype=torch.float32, device=self.device)
+        flat = mask.to(self.device).reshape(-1).nonzero()[:, 0]
+        c = v.shape[0]
+        vv, oo = v.reshape(c, -1), out.view(-1)
+        for idx in flat.split(self.query_chunk):
+            z = vv[:, idx].T.float()
+            inside = torch.ones(len(idx), dtype=torch.bool, device=self.device)
+            oo[idx] = self._decode_tsdf(z, inside).float().reshape(-1)
+        return out
+
     def split_field(self, outputs: Sequence[str] | None = None) -> Any:
         """The field as a :class:`uniffield.rendering.fast.SplitField` (trilinear features,
         decoders, the decoded-TSDF cache) on the up-to-date ``V_psi``; ``outputs``: decode only
@@ -1153,8 +1171,10 @@ class FeatureField:
         obs = self.observed()
         if extend:
             obs = torch.from_numpy(completion_mask(obs, extend, self._count > 0))
-        # the one place to switch to a narrow-band extraction (geometry.mesh.narrow_band_mesh)
-        mesh = extract_mesh(self.decoded_tsdf(), obs.float(), self.grid, level=level)
+        # decode where the mesh may go; the one place to switch to a narrow-band extraction
+        # (geometry.mesh.narrow_band_mesh)
+        tsdf = self._decoded_tsdf_at(obs)
+        mesh = extract_mesh(tsdf, obs.float(), self.grid, level=level)
         return mesh if color is None else self.colorize(mesh, color)
 
     @torch.no_grad()
