@@ -88,6 +88,8 @@ def test_render_and_mesh_work_from_the_field_file_alone(fused: Path, tmp_path: P
     assert r.returncode == 0, r.stderr[-4000:]
     n0 = json.loads((out / "metrics.json").read_text())["mesh/vertices"]
     assert json.loads((ext / "metrics.json").read_text())["mesh/vertices"] >= n0 > 0
+    r = run(["mesh", f"field={fused / 'field.uff'}", "extend=-1", f"out={tmp_path / 'bad'}"])
+    assert r.returncode != 0 and "extend must be an integer >= 0" in r.stderr, r.stderr[-2000:]
 
 
 def test_a_damaged_field_file_is_refused_by_name(fused: Path, tmp_path: Path) -> None:

@@ -235,11 +235,20 @@ def render_panels(
     return metrics
 
 
-def _write_meshes(field: Any, out: Path) -> tuple[Any, dict[str, Any]]:
+def _extend(value: Any, key: str) -> int:
+    """The mesh completion setting ``key`` (``None``: 0), checked."""
+    if value is None:
+        return 0
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ConfigError(f"{key} must be an integer >= 0 (voxels of completion), got {value!r}")
+    return value
+
+
+def _write_meshes(field: Any, out: Path, extend: int = 0) -> tuple[Any, dict[str, Any]]:
     from uniffield.geometry.mesh import write_ply
 
     t0 = time.perf_counter()
-    base = field.mesh(color=None)
+    base = field.mesh(color=None, extend=extend)
     metrics: dict[str, Any] = {"mesh/extract_s": time.perf_counter() - t0}
     for name in MESH_COLORINGS:
         if name == "u_feature" and not field.model.feature_dim:
@@ -334,7 +343,9 @@ def run_field_fuse(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     field.save(out / "field.uff")
     metrics["field/save_s"] = time.perf_counter() - t0
     atomic_write_text(out / "cameras.json", json.dumps(cams))
-    mesh, mmetrics = _write_meshes(field, out)
+    mesh, mmetrics = _write_meshes(
+        field, out, _extend(cfg.model.get("mesh_extend"), "model.mesh_extend")
+    )
     metrics.update(mmetrics)
     # score like the classical fuse (the culled ground truth, or Open3D fusion of the frames)
     holder = type("Fused", (), {"truncation": model.truncation, "depth_max": model.depth_max})()
@@ -443,7 +454,7 @@ def run_mesh(cfg: DictConfig) -> dict[str, Any]:
     field = _load_field(cfg, "mesh")
     colors = [str(c) for c in (cfg.color if not isinstance(cfg.color, str) else [cfg.color])]
     t0 = time.perf_counter()
-    mesh = field.mesh(color=None, extend=cfg.get("extend", 0))
+    mesh = field.mesh(color=None, extend=_extend(cfg.get("extend"), "extend"))
     metrics: dict[str, Any] = {
         "mesh/extract_s": time.perf_counter() - t0,
         "mesh/vertices": len(mesh.vertices),

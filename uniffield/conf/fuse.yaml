@@ -22,6 +22,7 @@ model:                # the learned field (null checkpoint: classical fusion wit
                       # then not used)
   mode: lazy          # lazy (exact, refines what changed) | average (the paper's running average)
   dtype: float32      # storage of the running statistics: float32 | float16
+  mesh_extend: 0      # mesh this many voxels past the observed ones, outside every view (learned completion)
 
 grid:
   voxel_size: 0.04    # metres
