@@ -12,8 +12,9 @@ weights random: speed does not depend on them). One JSON line per figure: ``ours
 - ``refine_full_s``: the refiner over the whole grid (chunked windows with the receptive halo).
   Reference: one call of the refiner over the whole volume.
 - ``refine_after_frame_s``: lazy refinement after one new frame. Reference: the full refine.
-- ``mesh_s``: TSDF decode at the voxel centres + marching cubes from a refined field (TSDF head
-  only, chunked). Reference: every head decoded at every voxel (``query``) + marching cubes.
+- ``mesh_s``: from a refined field whose TSDF cache is stale (as after new frames), the TSDF head
+  at the centres of the voxels the mesh may use (the observed ones) + marching cubes. Reference:
+  every head decoded at every voxel (``query``) + marching cubes.
 - ``render_rgb_s`` / ``render_feature_s``: one 640x480 map, surface-guided (feature: composite
   then decode). Reference: the full VolSDF renderer (``n_stratified + n_surface`` samples).
 - ``peak_gb_400x400x104``: peak resident memory (``VmHWM``) of a child process that builds a
