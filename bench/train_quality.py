@@ -29,6 +29,8 @@ Two protocols, both reported:
   and each mesh culled to the same visibility, as in the TransformerFusion / NeuralRecon /
   FineRecon evaluations: what the reference frames missed but the sequence saw counts, what no
   frame saw is not scored.
+- ``sequncut_*``: the same ground truth, the meshes not culled: every surface a method outputs is
+  scored, also where no frame of the sequence looked (stricter on completion).
 
 Prints one JSON line per scene and ``M_ref``, then the medians (``--summarize`` prints the medians
 of JSON lines written by several runs, e.g. over parts of the scenes).
@@ -135,9 +137,11 @@ def evaluate_scene(
         "exact": extract_mesh(exact, observed.float(), grid),
     }
     gt = scene.gt_mesh()
+    gt_seq = cull_mesh_to_observed(gt, frames)
     protocols = {
         "ref": (cull_mesh_to_observed(gt, refs), lambda m: m),
-        "seq": (cull_mesh_to_observed(gt, frames), lambda m: cull_mesh_to_observed(m, frames)),
+        "seq": (gt_seq, lambda m: cull_mesh_to_observed(m, frames)),
+        "sequncut": (gt_seq, lambda m: m),
     }
     for proto, (gt_p, cull) in protocols.items():
         for key, mesh in meshes.items():

@@ -986,6 +986,7 @@ class FeatureField:
         self._cache_stale.zero_()
         return self._tsdf_cache
 
+    @torch.no_grad()
     def _decoded_tsdf_at(self, mask: Tensor) -> Tensor:
         """The TSDF head at the voxel centres of ``mask`` ``(X, Y, Z)`` bool, +1 elsewhere: the
         values of :meth:`decoded_tsdf` where the mesh needs them. Read from the cache when it
