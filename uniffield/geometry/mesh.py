@@ -94,17 +94,16 @@ def completion_mask(
     obs = _numpy(observed).astype(bool)
     if int(extend) != extend or extend < 0:
         raise InputError(f"completion_mask: extend must be an integer >= 0, got {extend!r}")
-    if in_view is not None and _numpy(in_view).shape != obs.shape:
-        raise InputError(
-            f"completion_mask: in_view {_numpy(in_view).shape} must match observed {obs.shape}"
-        )
+    view = None if in_view is None else _numpy(in_view).astype(bool)
+    if view is not None and view.shape != obs.shape:
+        raise InputError(f"completion_mask: in_view {view.shape} must match observed {obs.shape}")
     if extend == 0:
         return obs
     from scipy.ndimage import binary_dilation, generate_binary_structure
 
     grown = binary_dilation(obs, generate_binary_structure(3, 1), iterations=int(extend))
-    if in_view is not None:
-        grown &= ~_numpy(in_view).astype(bool)
+    if view is not None:
+        grown &= ~view
     return obs | grown
 
 
