@@ -1,0 +1,117 @@
+"""The sample window of the fast renderer: each ray's surface and the window around it.
+
+A stage of :mod:`uniffield.rendering.fast`: from the cheap pass's march, the surface of each ray
+(its first crossing, a dip before it, or its lowest cached TSDF) and the window ``[t_a, t_b]``
+where the heavy pass puts its samples (:func:`_window`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from uniffield.rendering.volsdf import surface_from_sdf
+
+#: Slope of the cached TSDF along a ray (metres of SDF per metre of ray) is clamped into this
+#: range when it sizes the window behind the surface (grazing rays get at most 4x wider windows).
+SLOPE_RANGE = (0.25, 1.0)
+#: Window samples sit at ``surface + sign(x) |x|^WINDOW_POWER * (front or back)`` for ``n_samples``
+#: evenly spaced ``x`` in ``[-1, 1]``: denser near the surface, where the weights peak.
+WINDOW_POWER = 2.0
+#: The window starts where the cached TSDF drops below at most this level.
+MAX_FRONT_LEVEL = 0.9
+
+
+def _first(mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Index of the first ``True`` per row, and whether there is one."""
+    if mask.shape[1] == 0:
+        z = torch.zeros(mask.shape[0], dtype=torch.long, device=mask.device)
+        return z, torch.zeros_like(z, dtype=torch.bool)
+    return mask.to(torch.uint8).argmax(dim=1), mask.any(dim=1)
+
+
+def _gather(x: Tensor, idx: Tensor) -> Tensor:
+    return x.gather(1, idx.clamp(0, x.shape[1] - 1)[:, None])[:, 0]
+
+
+@dataclass
+class _Window:
+    """Per ray: the surface, the window ``[t_a, t_b]`` and whether there is a surface."""
+
+    surface: Tensor  # (R,) NaN where none
+    t_a: Tensor  # (R,)
+    t_b: Tensor  # (R,)
+    has: Tensor  # (R,) bool
+    dip: Tensor  # (R,) bool: the surface is a dip or a minimum, not a crossing
+
+
+def _window(
+    t: Tensor,
+    c: Tensor,
+    lo: Tensor,
+    hi: Tensor,
+    t_in: Tensor,
+    beta: float,
+    truncation: float,
+    window: tuple[float, float],
+    dip_level: float | None,
+) -> _Window:
+    """The surface of each ray and the sample window around it.
+
+    The surface is the first crossing, or a dip (a local minimum below ``dip_level``) before it;
+    on rays without either, the lowest cached TSDF when it is below the window's front level (a
+    ray passing within a few betas of a surface, e.g. near a silhouette, still gathers density
+    there)."""
+    r, n = t.shape
+    dev = t.device
+    surf = surface_from_sdf(t, c)
+    crossing = (c[:, :-1] > 0) & (c[:, 1:] <= 0)
+    k, has_cross = _first(crossing)
+    if dip_level is not None and n >= 2:
+        ones = torch.ones_like(c[:, :1])
+        prev = torch.cat([ones, c[:, :-1]], dim=1)
+        nxt = torch.cat([c[:, 1:], ones], dim=1)
+        j, has_dip = _first((c < dip_level) & (c <= prev) & (c < nxt))
+    else:
+        j = torch.zeros(r, dtype=torch.long, device=dev)
+        has_dip = torch.zeros(r, dtype=torch.bool, device=dev)
+    level = min(window[0] * beta / truncation, MAX_FRONT_LEVEL)
+    c_min, g = c.min(dim=1)
+    use_dip = has_dip & (~has_cross | (j <= k))
+    use_min = ~has_cross & ~use_dip & (c_min < level) & (dip_level is not None)
+    has = has_cross | use_dip | use_min
+    j = torch.where(use_dip, j, g)
+    use_dip = use_dip | use_min
+    idx = torch.where(use_dip, j, k)  # the candidate's sample (the one before a crossing)
+    t_dip = _gather(t, j)
+    surface = torch.where(use_dip, t_dip, surf)
+    surface = torch.where(has, surface, torch.full_like(surface, float("nan")))
+    s0 = torch.where(has, surface, hi)
+
+    # front: where the cached TSDF last rises above the level before the candidate
+    cols = torch.arange(n, device=dev)[None, :]
+    above = (c >= level) & (cols <= idx[:, None])
+    last = torch.where(above, cols, torch.full_like(cols, -1)).max(dim=1).values
+    i0 = last.clamp(min=0)
+    ca, cb = _gather(c, i0), _gather(c, i0 + 1)
+    ta, tb = _gather(t, i0), _gather(t, i0 + 1)
+    frac = ((ca - level) / (ca - cb).clamp(min=1e-12)).clamp(0.0, 1.0)
+    t_level = torch.where(last >= 0, ta + frac * (tb - ta), t_in)
+    g_min, g_max = SLOPE_RANGE
+    front = level * truncation  # the front's distance at slope 1
+    t_a = torch.minimum(torch.maximum(t_level, s0 - front / g_min), s0 - front / g_max)
+    t_a = torch.maximum(t_a, lo)
+
+    # back: window[1] betas over the slope of the cached TSDF at the crossing
+    c0, c1 = _gather(c, k), _gather(c, k + 1)
+    dt = (_gather(t, k + 1) - _gather(t, k)).clamp(min=1e-9)
+    slope = ((c0 - c1) * truncation / dt).clamp(g_min, g_max)
+    back_cross = window[1] * beta / slope
+    back_dip = torch.clamp(s0 - t_a, min=window[1] * beta)
+    t_b = s0 + torch.where(use_dip, back_dip, back_cross)
+    t_b = torch.minimum(t_b, hi)
+    t_a = torch.where(has, torch.minimum(t_a, t_b), hi)
+    t_b = torch.where(has, t_b, hi)
+    return _Window(surface, t_a, t_b, has, has & use_dip)
