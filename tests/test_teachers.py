@@ -232,7 +232,10 @@ def test_label_teacher_class_names_and_errors() -> None:
 def test_label_teacher_from_names_and_yaml() -> None:
     from omegaconf import OmegaConf
 
-    teacher = LabelEmbeddingTeacher("hashing", NAMES, patch=8)  # built through the registry
+    from uniffield.plugins import registries
+
+    spec = {"name": "label_embedding", "text_encoder": "hashing", "class_names": NAMES, "patch": 8}
+    teacher = registries().build("teacher", spec)  # built through the registry
     assert teacher.dim == 64 and teacher.features(make_frame(boundary_labels())).shape == (
         64,
         15,
@@ -241,7 +244,7 @@ def test_label_teacher_from_names_and_yaml() -> None:
     cfg = OmegaConf.to_container(OmegaConf.load(CONF / "teacher" / "label_embedding.yaml"))
     assert cfg.pop("name") == "label_embedding" and cfg["text_encoder"] == "minilm"
     cfg["text_encoder"] = {"name": "hashing", "dim": 32}
-    assert LabelEmbeddingTeacher(**cfg).dim == 32
+    assert registries().build("teacher", {"name": "label_embedding", **cfg}).dim == 32
     enc_cfg = OmegaConf.to_container(OmegaConf.load(CONF / "text_encoder" / "minilm.yaml"))
     assert enc_cfg.pop("name") == "minilm"
     from uniffield.text.minilm import MiniLMTextEncoder
@@ -448,6 +451,9 @@ def test_onnx_teacher_missing_file(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="maskclip.onnx") as e:
         teacher.features(make_frame(None))
     assert "contrib/" in str(e.value) and "does not exist" in str(e.value)
+    # the hint names the export script; until the repository has it, it says so
+    script = Path(__file__).resolve().parents[1] / "contrib" / "export_maskclip_onnx.py"
+    assert script.exists() or "not in this release" in str(e.value)
     with pytest.raises(ConfigError, match="teacher.path"):
         OnnxTeacher(None, dim=512).features(make_frame(None))
     bad = tmp_path / "bad.onnx"

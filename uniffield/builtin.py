@@ -29,19 +29,12 @@ def _sevenscenes(**kw: Any) -> Any:
 
 
 def torch_dtype(name: Any) -> Any:
-    """``"float16"`` (or a torch dtype) to the torch dtype; a clear error otherwise."""
-    import torch
+    """``"float16"`` (or a torch dtype) to the torch dtype (see
+    :func:`uniffield.backends.base.torch_dtype`; kept here for plugins written against it, it
+    imports torch only when called)."""
+    from uniffield.backends.base import torch_dtype as convert
 
-    from uniffield.errors import ConfigError
-
-    if isinstance(name, torch.dtype):
-        return name
-    dtype = getattr(torch, str(name), None)
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise ConfigError(
-            f"backend.dtype: {name!r} is not a torch floating dtype (float16, bfloat16, float32)"
-        )
-    return dtype
+    return convert(name)
 
 
 def _reader(module: str, cls: str, doc: str) -> Any:
@@ -143,25 +136,48 @@ def _minilm(device: str = "cpu", batch_size: int = 64, prompt: str = "{}") -> An
     return MiniLMTextEncoder(device=device, batch_size=batch_size, prompt=prompt)
 
 
-def _label_embedding(
-    text_encoder: Any = "minilm",
-    class_names: list[str] | None = None,
-    patch: int = 16,
-    smoothing: str = "bilinear",
-    unlabeled: str = "zero",
-    normalize: bool = True,
-) -> Any:
-    """Synthetic teacher: class-name text embeddings pooled to patches, like MaskCLIP's."""
-    from uniffield.teachers.label_embedding import LabelEmbeddingTeacher
+def _text_encoder(registry: Registries, spec: Any) -> Any:
+    """A teacher's text encoder: a registered name or a config mapping, built with the same
+    registries the teacher was registered in (so no component imports the plugin loader)."""
+    from collections.abc import Mapping
 
-    return LabelEmbeddingTeacher(
-        text_encoder,
-        class_names,
-        patch=patch,
-        smoothing=smoothing,
-        unlabeled=unlabeled,
-        normalize=normalize,
-    )
+    from uniffield.errors import ConfigError
+
+    if isinstance(spec, str | Mapping):
+        cfg = {"name": spec} if isinstance(spec, str) else dict(spec)
+        built = registry.build("text_encoder", cfg)
+        if built is None:
+            raise ConfigError(
+                "teacher=label_embedding needs a text encoder; text_encoder=none switches it off"
+            )
+        return built
+    return spec  # a ready encoder (or a mistake the teacher names)
+
+
+def _label_embedding(registry: Registries) -> Any:
+    """The ``label_embedding`` factory, building its text encoder through ``registry``."""
+
+    def label_embedding(
+        text_encoder: Any = "minilm",
+        class_names: list[str] | None = None,
+        patch: int = 16,
+        smoothing: str = "bilinear",
+        unlabeled: str = "zero",
+        normalize: bool = True,
+    ) -> Any:
+        """Synthetic teacher: class-name text embeddings pooled to patches, like MaskCLIP's."""
+        from uniffield.teachers.label_embedding import LabelEmbeddingTeacher
+
+        return LabelEmbeddingTeacher(
+            _text_encoder(registry, text_encoder),
+            class_names,
+            patch=patch,
+            smoothing=smoothing,
+            unlabeled=unlabeled,
+            normalize=normalize,
+        )
+
+    return label_embedding
 
 
 def _maskclip_onnx(
@@ -175,7 +191,7 @@ def _maskclip_onnx(
     threads: int | None = None,
     providers: list[str] | None = None,
 ) -> Any:
-    """MaskCLIP dense features from a user's ONNX file (export it with contrib/)."""
+    """MaskCLIP dense features from a user's ONNX image model (CLIP normalisation, patch 16)."""
     from uniffield.teachers.onnx_teacher import CLIP_MEAN, CLIP_STD, OnnxTeacher
 
     return OnnxTeacher(
@@ -218,7 +234,7 @@ def uniffield_register(registry: Registries) -> None:
     registry.head.register("mlp", _mlp_heads)
     registry.text_encoder.register("hashing", _hashing)
     registry.text_encoder.register("minilm", _minilm)
-    registry.teacher.register("label_embedding", _label_embedding)
+    registry.teacher.register("label_embedding", _label_embedding(registry))
     registry.teacher.register("maskclip_onnx", _maskclip_onnx)
     registry.renderer.register("mesh", _mesh_renderer)
     registry.renderer.register("volsdf", _volsdf)

@@ -95,26 +95,41 @@ def _hydra_command(name: str, args: list[str]) -> int:
     from omegaconf import DictConfig
 
     from uniffield import plugins
+    from uniffield.commands import config
     from uniffield.errors import UniFFieldError
 
     rep = plugins.report()
+    if "--help" in args or "-h" in args:
+        print(config.help_text(name, SUBCOMMANDS[name], args, rep))
+        return 0
+    try:
+        config.check_overrides(name, args, rep.searchpath)
+    except UniFFieldError as e:
+        _error(name, e)
+        return 2
     extra = []
     if rep.searchpath and not any(a.startswith("hydra.searchpath") for a in args):
         extra.append("hydra.searchpath=[" + ",".join(rep.searchpath) + "]")
     result: dict[str, Any] = {}
 
     def task(cfg: DictConfig) -> None:
-        from uniffield import pipeline
+        import importlib
+        import logging
 
-        fn: Callable[[DictConfig], Any] = getattr(pipeline, f"run_{name}")
+        fn: Callable[[DictConfig], Any] = importlib.import_module(f"uniffield.commands.{name}").run
+        logging.captureWarnings(True)  # warnings (skipped frames...) into the run's log too
         try:
             result["value"] = fn(cfg)
         except UniFFieldError as e:
-            print(f"uniffield {name}: error: {e}", file=sys.stderr)
+            _error(name, e)
+            logging.getLogger("uniffield.file").error("uniffield %s: error: %s", name, e)
             result["error"] = e
+            _remove_if_empty()
+        finally:
+            logging.captureWarnings(False)
 
     argv = sys.argv
-    sys.argv = [f"uniffield-{name}", *args, *extra]
+    sys.argv = [f"uniffield-{name}", *extra, *args]  # overrides before options
     try:
         hydra.main(version_base="1.3", config_path="conf", config_name=name)(task)()
     except SystemExit as e:  # Hydra exits on --help, --cfg and config errors
@@ -124,6 +139,46 @@ def _hydra_command(name: str, args: list[str]) -> int:
     finally:
         sys.argv = argv
     return 1 if "error" in result else 0
+
+
+def _error(name: str, e: BaseException) -> None:
+    """``uniffield <name>: error: <message>`` on stderr, without repeating the prefix when the
+    message starts with it."""
+    msg = str(e)
+    for prefix in (f"uniffield {name}: error: ", f"uniffield {name}: "):
+        if msg.startswith(prefix):
+            msg = msg[len(prefix) :]
+            break
+    print(f"uniffield {name}: error: {msg}", file=sys.stderr)
+
+
+def _remove_if_empty() -> None:
+    """Remove the run directory of a failed run when it holds nothing but Hydra's bookkeeping
+    (``.hydra/`` and the log): a failed run leaves no empty folders behind."""
+    import logging
+    import shutil
+    from pathlib import Path
+
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        out = Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:
+        return
+    if not out.is_dir():
+        return
+    if any(p.name != ".hydra" and p.suffix != ".log" for p in out.iterdir()):
+        return
+    for lg in (
+        logging.getLogger(),
+        logging.getLogger("uniffield.out"),
+        logging.getLogger("uniffield.file"),
+    ):
+        for h in list(lg.handlers):
+            if isinstance(h, logging.FileHandler) and Path(h.baseFilename).parent == out:
+                lg.removeHandler(h)
+                h.close()
+    shutil.rmtree(out, ignore_errors=True)
 
 
 def _explain_missing_config(rep: Any) -> None:

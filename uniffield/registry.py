@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -98,7 +99,15 @@ class ComponentSpec:
             sig.bind(**kwargs)
         except TypeError as e:
             raise ConfigError(f"{self.kind}={self.name}: {e}") from None
-        return self.factory(**kwargs)
+        try:
+            return self.factory(**kwargs)
+        except TypeError as e:  # a factory taking **kw passed a key its class does not take
+            bad = re.search(r"unexpected keyword argument '(\w+)'", str(e))
+            if bad is None or bad.group(1) not in kwargs:
+                raise
+            raise ConfigError(
+                f"{self.kind}={self.name}: unknown key {bad.group(1)!r} ({e})"
+            ) from None
 
 
 @dataclass

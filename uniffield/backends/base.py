@@ -16,8 +16,21 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from uniffield.errors import InputError, MemoryBudgetError
+from uniffield.errors import ConfigError, InputError, MemoryBudgetError
 from uniffield.types import Mesh, RGBDFrame, VoxelGrid
+
+
+def torch_dtype(name: Any) -> torch.dtype:
+    """``"float16"`` (or a torch dtype) to the torch dtype; a clear error otherwise."""
+    if isinstance(name, torch.dtype):
+        return name
+    dtype = getattr(torch, str(name), None)
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ConfigError(
+            f"backend.dtype: {name!r} is not a torch floating dtype (float16, bfloat16, float32)"
+        )
+    return dtype
+
 
 #: Names of the volumes the TSDF fusion owns.
 TSDF_VOLUMES = ("tsdf", "weight", "color")

@@ -14,6 +14,8 @@ dataset:
   height: 120
   noise: true
 
+out: runs/demo/${now:%Y-%m-%d_%H-%M-%S}
+
 model:
   checkpoint: shipped
 

@@ -4,8 +4,9 @@ defaults:
   - _self_
   - experiment: null
   - debug: null
+  - override hydra/job_logging: uniffield
 
-out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}  # run directory; the export goes to out/<layout>
+out: runs/export/${now:%Y-%m-%d_%H-%M-%S}  # run directory; the export goes to out/<layout>
 layout: scannet       # scannet, tum, sevenscenes, redwood, replica, folder
 stride: 1             # export every stride-th frame
 max_frames: null      # unused by export; kept so that debug configs compose

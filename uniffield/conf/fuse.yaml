@@ -6,8 +6,9 @@ defaults:
   - _self_
   - experiment: null
   - debug: null
+  - override hydra/job_logging: uniffield
 
-out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}  # run directory (outputs, metrics.json)
+out: runs/fuse/${now:%Y-%m-%d_%H-%M-%S}  # run directory (outputs, metrics.json)
 device: cpu           # torch device of the volumes (cpu, cuda)
 max_frames: null      # stop after this many frames (null: all)
 stride: 1             # use every stride-th frame of the scene

@@ -1,17 +1,21 @@
 # uniffield mesh field=<file.uff> [color=rgb]: the decoded-TSDF mesh of a saved learned field.
 defaults:
   - _self_
+  - override hydra/job_logging: uniffield
 
 field: null           # a field file written by `uniffield fuse model.checkpoint=...` (field.uff)
 color: rgb            # rgb | u_tsdf | u_rgb | u_feature, or a list: [rgb,u_tsdf]
 extend: 0             # also mesh this many voxels beyond the observed ones, outside every view (learned completion)
 device: cpu
-out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}
+out: runs/mesh/${now:%Y-%m-%d_%H-%M-%S}
 progress: true
 
 hydra:
   run:
     dir: ${out}
+  sweep:
+    dir: ${out}
+    subdir: ${hydra.job.num}
   job:
     name: mesh
     chdir: false

@@ -11,8 +11,9 @@ defaults:
   - _self_
   - experiment: null
   - debug: null
+  - override hydra/job_logging: uniffield
 
-out: runs/${hydra:job.name}/${now:%Y-%m-%d_%H-%M-%S}  # run directory (checkpoints/, logs/, metrics.json)
+out: runs/train/${now:%Y-%m-%d_%H-%M-%S}  # run directory (checkpoints/, logs/, metrics.json)
 seed: 0
 resume: null          # a checkpoint to resume from (last.ckpt of an earlier run)
 init_from: null       # start from this checkpoint's weights (fine-tuning: new optimiser, step 0)

@@ -159,29 +159,23 @@ def upsample_features(
     return l2_normalize(out, axis=0) if normalize else np.ascontiguousarray(out, dtype=np.float32)
 
 
-def resolve_text_encoder(text_encoder: Any) -> TextEncoder:
-    """A text encoder from a registered name, a config mapping, or a ready object.
+def check_text_encoder(text_encoder: Any) -> TextEncoder:
+    """``text_encoder`` if it is one (has ``dim`` and ``encode``); a :class:`ConfigError` otherwise.
 
-    Args:
-        text_encoder: ``"minilm"`` / ``"hashing"`` (a registered ``text_encoder`` name), a
-            mapping with a ``name`` key and the encoder's keys, or an object with ``dim`` and
-            ``encode``.
+    The teacher receives a built encoder: its factory (``teacher=label_embedding``, in
+    :mod:`uniffield.builtin`) builds a configured name or mapping through the registries.
     """
-    if isinstance(text_encoder, str | Mapping):
-        from uniffield.plugins import registries
-
-        cfg = {"name": text_encoder} if isinstance(text_encoder, str) else dict(text_encoder)
-        built = registries().build("text_encoder", cfg)
-        if built is None:
-            raise ConfigError(
-                "teacher=label_embedding needs a text encoder; text_encoder=none switches it off"
-            )
-        return built
     if isinstance(text_encoder, TextEncoder):
         return text_encoder
+    hint = (
+        " (a name or config is built by the teacher's factory: "
+        "registries.build('teacher', {'name': 'label_embedding', 'text_encoder': ...}))"
+        if isinstance(text_encoder, str | Mapping)
+        else ""
+    )
     raise ConfigError(
-        "teacher=label_embedding: text_encoder must name a registered text encoder (minilm, "
-        f"hashing) or be one, got {type(text_encoder).__name__}"
+        "teacher=label_embedding: text_encoder must be a text encoder (an object with dim and "
+        f"encode), got {type(text_encoder).__name__}{hint}"
     )
 
 
@@ -189,8 +183,9 @@ class LabelEmbeddingTeacher:
     """Class-name text embeddings of a frame's labels, pooled to patches and L2-normalised.
 
     Args:
-        text_encoder: encodes class names; its ``dim`` is the teacher's. A registered name
-            (``"minilm"``, ``"hashing"``) or a mapping is built through the plugin registries.
+        text_encoder: encodes class names; its ``dim`` is the teacher's. The registered factory
+            (``teacher=label_embedding``) builds it from a name (``"minilm"``, ``"hashing"``) or a
+            mapping; the class takes the built encoder.
         class_names: the name of every class id used in frame labels; ``None``: set at run time
             with :meth:`set_class_names` / :meth:`with_classes` / :meth:`for_scene` (the teacher
             is built from config before the scene is known).
@@ -200,13 +195,16 @@ class LabelEmbeddingTeacher:
             give the same directions; they differ when ``normalize`` is off.
         normalize: L2-normalise each patch vector (zero vectors stay zero).
 
-    >>> teacher = LabelEmbeddingTeacher("hashing", ["floor", "chair"], patch=4)  # doctest: +SKIP
-    >>> teacher.features(frame).shape  # (dim, ceil(H / 4), ceil(W / 4))  # doctest: +SKIP
+    >>> from uniffield.text.hashing import HashingTextEncoder
+    >>> teacher = LabelEmbeddingTeacher(HashingTextEncoder(), ["floor", "chair"], patch=4)
+    >>> teacher.dim
+    64
+    >>> teacher.features(frame).shape  # (dim, ceil(H / 4), ceil(W / 4)) # doctest: +SKIP
     """
 
     def __init__(
         self,
-        text_encoder: TextEncoder | str | Mapping[str, Any],
+        text_encoder: TextEncoder,
         class_names: Sequence[str] | None = None,
         patch: int = 16,
         smoothing: str = "bilinear",
@@ -223,7 +221,7 @@ class LabelEmbeddingTeacher:
             raise ConfigError(
                 f"teacher.unlabeled must be one of {list(UNLABELED)}, got {unlabeled!r}"
             )
-        self.text_encoder = resolve_text_encoder(text_encoder)
+        self.text_encoder = check_text_encoder(text_encoder)
         self.dim = int(self.text_encoder.dim)
         self.patch = int(patch)
         self.smoothing = smoothing

@@ -30,9 +30,10 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 #: How to get a model file, for error messages.
 EXPORT_HINT = (
-    "export one on a machine with internet access with the scripts in contrib/ (e.g. "
-    "`python contrib/export_maskclip_onnx.py --out maskclip.onnx`), copy it here and pass "
-    "teacher.path=/path/to/maskclip.onnx"
+    "any ONNX model mapping a (1, 3, H, W) image to a (1, D, h, w) feature map works; MaskCLIP's "
+    "export script (contrib/export_maskclip_onnx.py, run on a machine with internet access) comes "
+    "with the language-query release (issue 14) and is not in this release yet; copy the file "
+    "here and pass teacher.path=/path/to/maskclip.onnx"
 )
 
 

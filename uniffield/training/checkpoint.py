@@ -11,6 +11,24 @@ from uniffield.errors import InputError
 ARCHITECTURE_KEYS = ("encoder", "refiner", "head", "renderer", "model")
 
 
+def _load_failure(e: BaseException) -> str:
+    """Why ``torch.load(weights_only=True)`` refused a file, in one line, without torch's advice
+    to load it with ``weights_only=False`` (which would execute the file's code)."""
+    import re
+
+    text = str(e)
+    found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", text)
+    if found:
+        return (
+            f"it holds a Python object ({found.group(1)}) that only code execution could load; "
+            "UniFField loads weights only: give a .ckpt written by `uniffield train`"
+        )
+    if isinstance(e, EOFError) or not text.strip():
+        return f"{type(e).__name__}: the file is empty or truncated"
+    first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
+    return f"not a torch checkpoint file ({type(e).__name__}: {first[:200]})"
+
+
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The checkpoint's contents, loaded without executing code (``weights_only=True``)."""
     import torch
@@ -21,9 +39,7 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated files, pickles with code, other formats
-        raise InputError(
-            f"{p}: not a loadable UniFField checkpoint ({type(e).__name__}: {e})"
-        ) from None
+        raise InputError(f"{p}: not a UniFField checkpoint ({_load_failure(e)})") from None
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "hyper_parameters" not in ckpt:
         raise InputError(
             f"{p}: not a UniFField training checkpoint (no state_dict/hyper_parameters)"

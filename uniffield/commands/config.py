@@ -1,0 +1,293 @@
+"""The command line's side of the configuration: checking overrides before a run, and ``--help``.
+
+Hydra composes each subcommand's config; two things it does not do well for our users are done
+here, with Hydra's own compose API and override parser:
+
+- a mistyped key (``grid.voxl_size=0.04``) gets "did you mean grid.voxel_size?" instead of
+  Hydra's hint to append it with ``+``, and an appended key (``+grid.voxl_size=0.04``) that
+  nothing reads is refused the same way instead of silently ignored. A ``+key`` under a
+  component's group (``+backend.foo=1``) is accepted when the component's factory takes it;
+  under ``trainer`` when Lightning's ``Trainer`` takes it;
+- ``uniffield <subcommand> --help`` lists every component that can be chosen, those of plugins
+  included (Hydra's own help lists only the config folders it was started with).
+"""
+
+from __future__ import annotations
+
+import difflib
+import inspect
+import re
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from uniffield.errors import ConfigError
+from uniffield.registry import KINDS
+
+#: Hydra options that take a value (``--cfg job``).
+_WITH_VALUE = {"--cfg", "-c", "--package", "-p"}
+#: Hydra options after which we leave everything to Hydra (another config, shell completion...).
+_HANDS_OFF = {
+    "--config-path",
+    "-cp",
+    "--config-name",
+    "-cn",
+    "--config-dir",
+    "-cd",
+    "--shell-completion",
+    "-sc",
+    "--experimental-rerun",
+    "--info",
+    "-i",
+    "--hydra-help",
+}
+
+
+def plain_overrides(args: Sequence[str]) -> list[str] | None:
+    """The ``key=value`` overrides of a command line, or ``None`` when an option hands the
+    command line to Hydra alone (another config, ``--info``, shell completion)."""
+    out, skip = [], False
+    for a in args:
+        if skip:
+            skip = False
+            continue
+        name = a.split("=", 1)[0]
+        if name in _HANDS_OFF:
+            return None
+        if name in _WITH_VALUE and "=" not in a:
+            skip = True
+            continue
+        if a.startswith("-"):
+            continue
+        out.append(a)
+    return out
+
+
+def _searchpath_override(searchpath: Sequence[str]) -> list[str]:
+    return ["hydra.searchpath=[" + ",".join(searchpath) + "]"] if searchpath else []
+
+
+def compose(name: str, overrides: Sequence[str], searchpath: Sequence[str] = ()) -> Any:
+    """The config ``uniffield <name> overrides...`` runs with (``hydra`` node included)."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+
+    with initialize_config_module("uniffield.conf", version_base="1.3"):
+        return hydra_compose(
+            config_name=name,
+            overrides=[*overrides, *_searchpath_override(searchpath)],
+            return_hydra_config=True,
+        )
+
+
+def _first_values(overrides: Sequence[str]) -> list[Any] | None:
+    """Parsed overrides, sweeps (``a=1,2``) reduced to their first value; ``hydra`` keys dropped.
+    ``None`` when Hydra cannot parse them (it reports that itself)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(list(overrides))
+    except Exception:
+        return None
+    out = []
+    for o in parsed:
+        if o.key_or_group == "hydra" or o.key_or_group.startswith(("hydra.", "hydra/")):
+            continue
+        line = o.input_line
+        if o.is_sweep_override():
+            try:
+                first = next(iter(o.sweep_string_iterator()))
+            except Exception:  # glob() and other sweeps we cannot expand here
+                return None
+            line = f"{o.get_key_element()}={first}"
+        out.append((o, line))
+    return out
+
+
+def _closest(word: str, choices: Sequence[str]) -> str | None:
+    found = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return found[0] if found else None
+
+
+def _unknown_key(key: str, parent_keys: Sequence[str], note: str = "") -> ConfigError:
+    parent, _, leaf = key.rpartition(".")
+    guess = _closest(leaf, parent_keys)
+    where = f" in {parent}" if parent else ""
+    if guess is not None:
+        full = f"{parent}.{guess}" if parent else guess
+        return ConfigError(f"{key}: no such key{where}; did you mean {full}?")
+    keys = ", ".join(sorted(k for k in parent_keys if k != "name"))
+    return ConfigError(f"{key}: no such key{where} (it has: {keys}){note}")
+
+
+def _factory_keys(kind: str, cfg: Any) -> tuple[set[str], bool]:
+    """The keys the selected component's factory takes, and whether it takes any (``**kw``)."""
+    from uniffield import plugins
+
+    try:
+        spec = plugins.registries()[kind].get(str(cfg.get("name")))
+        params = inspect.signature(spec.factory).parameters.values()
+    except Exception:
+        return set(), True
+    named = {
+        p.name
+        for p in params
+        if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    }
+    return named, any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
+
+
+def _trainer_keys() -> set[str]:
+    import lightning as L
+
+    return set(inspect.signature(L.Trainer.__init__).parameters) - {"self"}
+
+
+def _check_added(key: str, base: Any) -> None:
+    """An appended ``+key``: refused unless something reads it (see the module docstring)."""
+    from omegaconf import DictConfig, OmegaConf
+
+    parent, _, leaf = key.rpartition(".")
+    node = OmegaConf.select(base, parent) if parent else base
+    if node is None:
+        top = key.split(".")[0]
+        keys = [k for k in base if k != "hydra"]
+        raise _unknown_key(top, keys)
+    if not isinstance(node, DictConfig) or leaf in node:
+        return  # not ours to judge (Hydra reports an existing key itself)
+    known = [str(k) for k in node]
+    group = key.split(".")[0]
+    if parent == group and group in KINDS:
+        named, takes_any = _factory_keys(group, node)
+        if leaf in named:
+            return
+        accepted = sorted(set(known) | named)
+        if not takes_any or _closest(leaf, accepted) is not None:
+            raise _unknown_key(key, accepted)
+        return  # a factory taking any keyword: it names what it refuses
+    if parent == "trainer" == group:
+        accepted = sorted(_trainer_keys())
+        if leaf in accepted:
+            return
+        raise _unknown_key(key, accepted, "; see lightning.Trainer's arguments")
+    raise _unknown_key(key, known)
+
+
+def check_overrides(name: str, args: Sequence[str], searchpath: Sequence[str] = ()) -> None:
+    """Refuse mistyped or unread keys of a command line before Hydra runs it.
+
+    Raises:
+        ConfigError: naming the key and the closest valid one.
+    """
+    from hydra.errors import ConfigCompositionException
+    from omegaconf import OmegaConf
+
+    overrides = plain_overrides(args)
+    if not overrides:
+        return
+    parsed = _first_values(overrides)
+    if parsed is None:
+        return
+    lines = [line for _, line in parsed]
+    try:
+        cfg = compose(name, lines, searchpath)
+    except ConfigCompositionException as e:
+        found = re.search(r"Could not override '([^']+)'", str(e))
+        if found is None:
+            return  # Hydra's own message (unknown group option, bad value...) says it well
+        key = found.group(1)
+        rest = [line for o, line in parsed if o.key_or_group != key]
+        try:
+            base = compose(name, rest, searchpath)
+        except ConfigCompositionException:
+            return
+        parent = key.rpartition(".")[0]
+        node = OmegaConf.select(base, parent) if parent else base
+        if node is None:
+            raise _unknown_key(key.split(".")[0], [k for k in base if k != "hydra"]) from None
+        known = [str(k) for k in node] if hasattr(node, "keys") else []
+        group = key.split(".")[0]
+        note = (
+            f"; a key that {group}={node.get('name')} takes but its config does not list is "
+            f"appended with +{key}=..."
+            if parent == group and group in KINDS and hasattr(node, "get")
+            else ""
+        )
+        raise _unknown_key(key, known, note) from None
+    choices = OmegaConf.select(cfg, "hydra.runtime.choices") or {}
+    added = [
+        o
+        for o, _ in parsed
+        if o.is_add() and not o.is_force_add() and o.key_or_group not in choices
+    ]
+    if not added:
+        return
+    keep = [line for o, line in parsed if o not in added]
+    try:
+        base = compose(name, keep, searchpath)
+    except ConfigCompositionException:
+        return
+    for o in added:
+        _check_added(o.key_or_group, base)
+
+
+# ----------------------------------------------------------------------------- help
+def _group_options(group: str, searchpath: Sequence[str]) -> Iterator[str]:
+    """The config files of ``group`` in our configs and the plugins' search path."""
+    import importlib.resources
+
+    roots: list[Any] = [importlib.resources.files("uniffield.conf")]
+    for entry in searchpath:
+        try:
+            if entry.startswith("pkg://"):
+                roots.append(importlib.resources.files(entry[len("pkg://") :].replace("/", ".")))
+            elif entry.startswith("file://"):
+                roots.append(Path(entry[len("file://") :]))
+        except (ModuleNotFoundError, TypeError):
+            continue
+    for root in roots:
+        d = root / group
+        if d.is_dir():
+            for f in d.iterdir():
+                if f.name.endswith(".yaml"):
+                    yield f.name[: -len(".yaml")]
+
+
+def help_text(name: str, description: str, args: Sequence[str], report: Any) -> str:
+    """``uniffield <name> --help``: the groups and every choosable component, then the config."""
+    from omegaconf import OmegaConf
+
+    overrides = [a for a in (plain_overrides(args) or []) if not a.startswith("hydra")]
+    cfg = compose(name, overrides, report.searchpath)
+    choices = OmegaConf.to_container(cfg.hydra.runtime.choices) or {}
+    regs = report.registries
+    lines = [
+        f"uniffield {name}: {description}",
+        "",
+        f"usage: uniffield {name} [group=option ...] [key=value ...] [-m key=a,b] [--cfg job]",
+        "",
+        "== Configuration groups ==",
+        "Choose a component with group=option (its keys follow as group.key=value);",
+        "components of installed plugins are included, with their distribution.",
+        "",
+    ]
+    for group in sorted(g for g in choices if not g.startswith("hydra")):
+        options = sorted(set(_group_options(group, report.searchpath)))
+        if group in KINDS:
+            labelled = []
+            for opt in options:
+                src = regs[group].get(opt).source if opt in regs[group] else None
+                labelled.append(opt if src in (None, "uniffield") else f"{opt} ({src})")
+            options = labelled
+        chosen = choices.get(group)
+        lines.append(f"{group}: {', '.join(options)}" + (f"   [now: {chosen}]" if chosen else ""))
+    job = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
+    lines += [
+        "",
+        "== Config ==",
+        "Override any key (foo.bar=value); `--cfg job` prints it resolved for a command line.",
+        "",
+        OmegaConf.to_yaml(job),
+        "Hydra's own options: uniffield " + name + " --hydra-help",
+    ]
+    return "\n".join(lines)
