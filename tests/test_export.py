@@ -1,4 +1,9 @@
-"""Tests of :mod:`uniffield.data.export`: exports read back with plain numpy/PIL and the readers."""
+"""Tests of what the exports share: the dispatcher :mod:`uniffield.data.export`, the atomic
+target folder, overwrite refusal and the writer machinery of :mod:`uniffield.data.writing`.
+
+Each layout's round trip (its writer read back by its reader) is tested with the reader, in
+``test_reader_<layout>.py``; :class:`TinyScene` and the read-back helpers here serve them too.
+"""
 
 from __future__ import annotations
 
@@ -15,8 +20,6 @@ from scipy.spatial.transform import Rotation
 from uniffield.data.base import Scene
 from uniffield.data.export import (
     LAYOUTS,
-    SCANNET_COLOR_SIZE,
-    TUM_DEPTH_SCALE,
     ExportExistsError,
     depth_to_uint16,
     export_scannet,
@@ -25,7 +28,6 @@ from uniffield.data.export import (
     export_tum,
     tum_timestamps,
 )
-from uniffield.data.sevenscenes import SevenScenes
 from uniffield.errors import InputError
 from uniffield.geometry.transforms import quaternion_to_rotation, rotation_to_quaternion
 from uniffield.types import Camera, Mesh, RGBDFrame
@@ -140,6 +142,12 @@ def no_leftovers(parent: Path) -> None:
     assert not left, left
 
 
+def parse_list(path: Path) -> list[tuple[str, str]]:
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    assert lines[0].startswith("#")
+    return [tuple(ln.split()) for ln in lines if not ln.startswith("#")]
+
+
 # ---------------------------------------------------------------------------------------------
 
 
@@ -156,182 +164,21 @@ def test_layouts_and_unknown_layout(tmp_path: Path) -> None:
     assert not (tmp_path / "x").exists()
 
 
-def test_scannet_roundtrip(tmp_path: Path) -> None:
-    scene = TinyScene()
-    out = export_scene(scene, tmp_path / "scan", "scannet")
-    assert out == tmp_path / "scan"
-    k4 = np.loadtxt(out / "intrinsic" / "intrinsic_depth.txt")
-    expect = np.eye(4)
-    expect[:3, :3] = K
-    np.testing.assert_array_equal(k4, expect)
-    np.testing.assert_array_equal(np.loadtxt(out / "intrinsic" / "intrinsic_color.txt"), expect)
-    for f in ("extrinsic_color.txt", "extrinsic_depth.txt"):
-        np.testing.assert_array_equal(np.loadtxt(out / "intrinsic" / f), np.eye(4))
-    for i in range(len(scene)):
-        np.testing.assert_allclose(np.loadtxt(out / "pose" / f"{i}.txt"), scene.pose(i), atol=1e-6)
-        raw = read_u16(out / "depth" / f"{i}.png")
-        np.testing.assert_array_equal(raw, expected_raw(scene.depth(i), 1000.0))
-        d = scene.depth(i)
-        ok = np.isfinite(d) & (d > 0)
-        assert np.abs(raw[ok] / 1000.0 - d[ok]).max() <= 0.5e-3 + 1e-6
-        assert (raw[~ok] == 0).all()
-        rgb = read_img(out / "color" / f"{i}.jpg")
-        assert rgb.shape == (H, W, 3)
-        assert np.abs(rgb.astype(int) - scene.rgb(i)).mean() < 4.0  # JPEG q95
-        np.testing.assert_array_equal(read_u16(out / "label" / f"{i}.png"), scene.labels(i) + 1)
-    classes = (out / "label" / "classes.txt").read_text().splitlines()
-    assert classes[1:] == ["1 floor", "2 wall", "3 chair", "4 table"]
-    info = dict(
-        line.split(" = ", 1) for line in (out / "tiny_scene_0.txt").read_text().splitlines()
-    )
-    assert (info["colorWidth"], info["depthHeight"], info["numDepthFrames"]) == ("64", "48", "5")
-    assert float(info["fx_depth"]) == K[0, 0] and float(info["my_color"]) == K[1, 2]
+def test_dispatcher_reexports_the_writers() -> None:
+    """Each writer lives with its reader; the dispatcher's names are the very same objects."""
+    from uniffield.data import export, folder, redwood, replica, scannet, sevenscenes, tum, writing
 
-    import open3d as o3d
-
-    m = o3d.io.read_triangle_mesh(str(out / "tiny_scene_0_vh_clean_2.ply"))
-    ref = scene.gt_mesh()
-    np.testing.assert_allclose(np.asarray(m.vertices), ref.vertices, atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(m.triangles), ref.faces)
-    np.testing.assert_allclose(np.asarray(m.vertex_colors), ref.vertex_colors, atol=1 / 255)
-    no_leftovers(tmp_path)
-
-
-def test_scannet_color_resize_and_registered_colour(tmp_path: Path) -> None:
-    scene = TinyScene(n=2, color_scale=2)
-    out = export_scannet(scene, tmp_path / "a")
-    kc = np.loadtxt(out / "intrinsic" / "intrinsic_color.txt")[:3, :3]
-    np.testing.assert_allclose(kc, Camera(K, W, H).scaled(2 * W, 2 * H).intrinsics, atol=0)
-    assert read_img(out / "color" / "0.jpg").shape == (2 * H, 2 * W, 3)
-    assert read_u16(out / "depth" / "0.png").shape == (H, W)
-
-    out = export_scannet(scene, tmp_path / "b", color_size=SCANNET_COLOR_SIZE)
-    cw, ch = SCANNET_COLOR_SIZE
-    assert read_img(out / "color" / "1.jpg").shape == (ch, cw, 3)
-    kc = np.loadtxt(out / "intrinsic" / "intrinsic_color.txt")[:3, :3]
-    np.testing.assert_allclose(kc, Camera(K, W, H).scaled(cw, ch).intrinsics, atol=1e-12)
-
-
-def test_scannet_invalid_poses(tmp_path: Path) -> None:
-    scene = TinyScene()
-    out = export_scannet(scene, tmp_path / "s", invalid_pose_frames=[1, 3])
-    for i in range(5):
-        p = np.loadtxt(out / "pose" / f"{i}.txt")
-        if i in (1, 3):
-            assert p.shape == (4, 4) and np.all(np.isneginf(p))
-        else:
-            np.testing.assert_allclose(p, scene.pose(i), atol=1e-6)
-    with pytest.raises(InputError, match=r"\[7\]"):
-        export_scannet(scene, tmp_path / "t", invalid_pose_frames=[7])
-
-
-def parse_list(path: Path) -> list[tuple[str, str]]:
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    assert lines[0].startswith("#")
-    return [tuple(ln.split()) for ln in lines if not ln.startswith("#")]
-
-
-def nearest(times: np.ndarray, t: float, tol: float = 0.02) -> int:
-    j = int(np.argmin(np.abs(times - t)))
-    assert abs(times[j] - t) < tol
-    return j
-
-
-def test_tum_roundtrip(tmp_path: Path) -> None:
-    scene = TinyScene()
-    out = export_scene(scene, tmp_path / "tum", "tum")
-    rgb = parse_list(out / "rgb.txt")
-    depth = parse_list(out / "depth.txt")
-    assert len(rgb) == len(depth) == 5
-    assert rgb[0][0] == "1305031102.175304"
-    gt_lines = [ln for ln in (out / "groundtruth.txt").read_text().splitlines()]
-    assert gt_lines[0].startswith("#") and "tx ty tz qx qy qz qw" in gt_lines[2]
-    gt = np.array([[float(v) for v in ln.split()] for ln in gt_lines if not ln.startswith("#")])
-    assert gt.shape == (5 + 4 * 2, 8)
-    assert np.all(np.diff(gt[:, 0]) > 0)
-    assert np.all(gt[:, 7] >= 0)
-    np.testing.assert_allclose(np.linalg.norm(gt[:, 4:], axis=1), 1.0, atol=1e-12)
-    rgb_t = np.array([float(t) for t, _ in rgb])
-    depth_t = np.array([float(t) for t, _ in depth])
-    intr = [ln for ln in (out / "intrinsics.txt").read_text().splitlines() if ln[:1] != "#"]
-    assert [float(v) for v in intr[0].split()] == [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
-    for i in range(5):
-        ts, name = rgb[i]
-        assert (ts, depth[i][0]) == tum_timestamps(i)
-        assert name == f"rgb/{ts}.png"
-        # association as TUM's tools do it: nearest timestamp within a tolerance
-        j = nearest(depth_t, rgb_t[i])
-        assert j == i and 0 < depth_t[j] - rgb_t[i] < 0.01
-        g = gt[nearest(gt[:, 0], rgb_t[i])]
-        assert g[0] != rgb_t[i]
-        assert nearest(gt[:, 0], depth_t[j]) == nearest(gt[:, 0], rgb_t[i])
-        pose = np.eye(4)
-        pose[:3, :3], pose[:3, 3] = quaternion_to_rotation(g[4:]), g[1:4]
-        np.testing.assert_allclose(pose, scene.pose(i), atol=1e-6)
-        np.testing.assert_array_equal(read_img(out / name), scene.rgb(i))
-        raw = read_u16(out / depth[i][1])
-        d = scene.depth(i)
-        ok = np.isfinite(d) & (d > 0)
-        assert np.abs(raw[ok] / TUM_DEPTH_SCALE - d[ok]).max() <= 0.2e-3
-        assert (raw[~ok] == 0).all()
-    no_leftovers(tmp_path)
-
-
-def test_tum_stride_interpolated_ground_truth(tmp_path: Path) -> None:
-    scene = TinyScene()
-    out = export_tum(scene, tmp_path / "tum", stride=2, gt_per_frame=4)
-    rgb = parse_list(out / "rgb.txt")
-    assert [t for t, _ in rgb] == [tum_timestamps(i)[0] for i in (0, 2, 4)]
-    gt = np.loadtxt(out / "groundtruth.txt", comments="#")
-    assert len(gt) == 3 + 2 * 3
-    # an in-between sample lies between its neighbours' rotations (slerp, shorter arc)
-    q0, qm, q1 = gt[0, 4:], gt[2, 4:], gt[4, 4:]
-    a0 = abs(np.dot(q0, qm))
-    a1 = abs(np.dot(qm, q1))
-    assert min(a0, a1) >= abs(np.dot(q0, q1)) - 1e-12
-
-
-def test_sevenscenes_png_files(tmp_path: Path) -> None:
-    scene = TinyScene()
-    out = export_scene(scene, tmp_path / "seq", "7scenes")
-    np.testing.assert_array_equal(np.loadtxt(out / "camera-intrinsics.txt"), K)
-    for i in range(5):
-        base = out / f"frame-{i:06d}"
-        np.testing.assert_allclose(np.loadtxt(f"{base}.pose.txt"), scene.pose(i), atol=1e-6)
-        np.testing.assert_array_equal(read_img(Path(f"{base}.color.png")), scene.rgb(i))
-        raw = read_u16(Path(f"{base}.depth.png"))
-        np.testing.assert_array_equal(raw, expected_raw(scene.depth(i), 1000.0))
-    reader = SevenScenes(out)
-    try:
-        frame = reader.get_frame(0)
-    except InputError as e:
-        if ".color.jpg" in str(e):
-            pytest.xfail("SevenScenes reads only frame-NNNNNN.color.jpg, not .color.png")
-        raise
-    np.testing.assert_array_equal(frame.rgb, scene.rgb(0))
-    no_leftovers(tmp_path)
-
-
-def test_sevenscenes_jpg_read_by_reader(tmp_path: Path) -> None:
-    scene = TinyScene(color_scale=2)
-    out = export_sevenscenes(scene, tmp_path / "seq", color_format="jpg", stride=2)
-    reader = SevenScenes(out)
-    assert len(reader) == 3
-    np.testing.assert_array_equal(reader.intrinsics, K)
-    for n, i in enumerate((0, 2, 4)):
-        f = reader.get_frame(n)
-        assert f.frame_id == f"frame-{i:06d}"
-        np.testing.assert_allclose(f.camera.pose, scene.pose(i), atol=1e-6)
-        np.testing.assert_array_equal(f.camera.intrinsics, K)
-        d = scene.depth(i)
-        ok = np.isfinite(d) & (d > 0)
-        np.testing.assert_array_equal(f.valid_depth, ok)
-        assert np.abs(f.depth[ok] - d[ok]).max() <= 0.5e-3 + 1e-6
-        assert f.rgb.shape == (2 * H, 2 * W, 3)
-        assert np.abs(f.rgb.astype(int) - scene.rgb(i)).mean() < 4.0
-        np.testing.assert_allclose(
-            f.color_camera.intrinsics, Camera(K, W, H).scaled(2 * W, 2 * H).intrinsics
-        )
+    for module in (folder, redwood, replica, scannet, sevenscenes, tum):
+        for name in dir(module):
+            if name.startswith("export_"):
+                assert getattr(export, name) is getattr(module, name), name
+                assert LAYOUTS[name.removeprefix("export_")] is getattr(module, name)
+    assert export.SCANNET_COLOR_SIZE is scannet.SCANNET_COLOR_SIZE
+    for name in ("TUM_DEPTH_SCALE", "TUM_START_TIME", "TUM_DEPTH_OFFSET", "TUM_GT_OFFSET"):
+        assert getattr(export, name) == getattr(tum, name), name
+    assert export.tum_timestamps is tum.tum_timestamps
+    assert export.ExportExistsError is writing.ExportExistsError
+    assert export.depth_to_uint16 is writing.depth_to_uint16
 
 
 def test_unrepresentable_calibrations(tmp_path: Path) -> None:
@@ -464,23 +311,3 @@ def test_quaternion_special_cases() -> None:
         rotation_to_quaternion(np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(InputError):
         quaternion_to_rotation([0, 0, 0, 0])
-
-
-def test_sevenscenes_scene_folder_with_splits(tmp_path: Path) -> None:
-    """A 7-Scenes scene folder of seq-NN folders: dataset.scene / dataset.split pick one."""
-    from uniffield.data.sevenscenes import SevenScenes
-
-    scene = TinyScene()
-    top = tmp_path / "chess"
-    for i in (1, 2, 3):
-        export_scene(scene, top / f"seq-{i:02d}", "sevenscenes")
-    (top / "TrainSplit.txt").write_text("sequence1\nsequence3\n")
-    (top / "TestSplit.txt").write_text("sequence2\n")
-    assert SevenScenes(top).root.name == "seq-01"
-    assert SevenScenes(top, scene=1, split="train").root.name == "seq-03"
-    assert SevenScenes(top, scene="seq-02").root.name == "seq-02"
-    assert SevenScenes(top, split="test").root.name == "seq-02"
-    with pytest.raises(InputError, match=r"dataset.scene=1 out of range"):
-        SevenScenes(top, scene=1, split="test")
-    with pytest.raises(InputError, match="one sequence folder.*leave them null"):
-        SevenScenes(top / "seq-01", split="train")

@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uniffield.data.export import export_folder
-from uniffield.data.folder import Folder
+from uniffield.data.folder import Folder, export_folder
 from uniffield.data.synthetic import SyntheticScene
 from uniffield.errors import InputError
 

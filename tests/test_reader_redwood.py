@@ -1,4 +1,4 @@
-"""The Redwood / Open3D reconstruction-system reader: round trips of synthetic exports, errors."""
+"""The Redwood / Open3D reconstruction-system reader and writer: round trips of exports, errors."""
 
 from __future__ import annotations
 
@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uniffield.data.export import export_redwood
-from uniffield.data.redwood import PRIMESENSE_DEFAULT, Redwood, read_log
+from uniffield.data.redwood import PRIMESENSE_DEFAULT, Redwood, export_redwood, read_log
 from uniffield.data.synthetic import SyntheticScene
 from uniffield.errors import InputError
 

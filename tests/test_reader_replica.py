@@ -1,4 +1,4 @@
-"""The NICE-SLAM Replica reader: round trips of synthetic exports, calibration sources, errors."""
+"""The NICE-SLAM Replica reader and writer: round trips of exports, calibration sources, errors."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uniffield.data.export import export_replica, export_scene
-from uniffield.data.replica import REPLICA_DEPTH_SCALE, Replica
+from uniffield.data.export import export_scene
+from uniffield.data.replica import REPLICA_DEPTH_SCALE, Replica, export_replica
 from uniffield.data.synthetic import SyntheticScene
 from uniffield.errors import InputError
 from uniffield.types import RGBDFrame

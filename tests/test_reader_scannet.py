@@ -1,4 +1,4 @@
-"""The ScanNet reader on exports of synthetic scenes (exact poses): round trips, lost poses."""
+"""The ScanNet reader and writer: round trips of synthetic exports (exact poses), lost poses."""
 
 from __future__ import annotations
 
@@ -11,13 +11,15 @@ import pytest
 from omegaconf import OmegaConf
 
 from uniffield import plugins
-from uniffield.data.export import SCANNET_COLOR_SIZE, export_scene
-from uniffield.data.scannet import ScanNet
+from uniffield.data.export import export_scene
+from uniffield.data.scannet import SCANNET_COLOR_SIZE, ScanNet, export_scannet
 from uniffield.data.synthetic import SyntheticScene
 from uniffield.errors import InputError
 from uniffield.pipeline import FrameStream
+from uniffield.types import Camera
 
 from .conftest import REPO
+from .test_export import H, K, TinyScene, W, expected_raw, no_leftovers, read_img, read_u16
 
 N = 8
 
@@ -148,3 +150,76 @@ def test_yaml_keys_are_the_constructor_keywords(export: Path) -> None:
     cfg.root = str(export)
     reader = plugins.registries().build("dataset", cfg)
     assert isinstance(reader, ScanNet) and len(reader) == N
+
+
+# --------------------------------------------------------------------------------------------
+# The writer, read back with plain numpy/PIL (exact expectations on a tiny scene)
+
+
+def test_scannet_roundtrip(tmp_path: Path) -> None:
+    scene = TinyScene()
+    out = export_scene(scene, tmp_path / "scan", "scannet")
+    assert out == tmp_path / "scan"
+    k4 = np.loadtxt(out / "intrinsic" / "intrinsic_depth.txt")
+    expect = np.eye(4)
+    expect[:3, :3] = K
+    np.testing.assert_array_equal(k4, expect)
+    np.testing.assert_array_equal(np.loadtxt(out / "intrinsic" / "intrinsic_color.txt"), expect)
+    for f in ("extrinsic_color.txt", "extrinsic_depth.txt"):
+        np.testing.assert_array_equal(np.loadtxt(out / "intrinsic" / f), np.eye(4))
+    for i in range(len(scene)):
+        np.testing.assert_allclose(np.loadtxt(out / "pose" / f"{i}.txt"), scene.pose(i), atol=1e-6)
+        raw = read_u16(out / "depth" / f"{i}.png")
+        np.testing.assert_array_equal(raw, expected_raw(scene.depth(i), 1000.0))
+        d = scene.depth(i)
+        ok = np.isfinite(d) & (d > 0)
+        assert np.abs(raw[ok] / 1000.0 - d[ok]).max() <= 0.5e-3 + 1e-6
+        assert (raw[~ok] == 0).all()
+        rgb = read_img(out / "color" / f"{i}.jpg")
+        assert rgb.shape == (H, W, 3)
+        assert np.abs(rgb.astype(int) - scene.rgb(i)).mean() < 4.0  # JPEG q95
+        np.testing.assert_array_equal(read_u16(out / "label" / f"{i}.png"), scene.labels(i) + 1)
+    classes = (out / "label" / "classes.txt").read_text().splitlines()
+    assert classes[1:] == ["1 floor", "2 wall", "3 chair", "4 table"]
+    info = dict(
+        line.split(" = ", 1) for line in (out / "tiny_scene_0.txt").read_text().splitlines()
+    )
+    assert (info["colorWidth"], info["depthHeight"], info["numDepthFrames"]) == ("64", "48", "5")
+    assert float(info["fx_depth"]) == K[0, 0] and float(info["my_color"]) == K[1, 2]
+
+    import open3d as o3d
+
+    m = o3d.io.read_triangle_mesh(str(out / "tiny_scene_0_vh_clean_2.ply"))
+    ref = scene.gt_mesh()
+    np.testing.assert_allclose(np.asarray(m.vertices), ref.vertices, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(m.triangles), ref.faces)
+    np.testing.assert_allclose(np.asarray(m.vertex_colors), ref.vertex_colors, atol=1 / 255)
+    no_leftovers(tmp_path)
+
+
+def test_scannet_color_resize_and_registered_colour(tmp_path: Path) -> None:
+    scene = TinyScene(n=2, color_scale=2)
+    out = export_scannet(scene, tmp_path / "a")
+    kc = np.loadtxt(out / "intrinsic" / "intrinsic_color.txt")[:3, :3]
+    np.testing.assert_allclose(kc, Camera(K, W, H).scaled(2 * W, 2 * H).intrinsics, atol=0)
+    assert read_img(out / "color" / "0.jpg").shape == (2 * H, 2 * W, 3)
+    assert read_u16(out / "depth" / "0.png").shape == (H, W)
+
+    out = export_scannet(scene, tmp_path / "b", color_size=SCANNET_COLOR_SIZE)
+    cw, ch = SCANNET_COLOR_SIZE
+    assert read_img(out / "color" / "1.jpg").shape == (ch, cw, 3)
+    kc = np.loadtxt(out / "intrinsic" / "intrinsic_color.txt")[:3, :3]
+    np.testing.assert_allclose(kc, Camera(K, W, H).scaled(cw, ch).intrinsics, atol=1e-12)
+
+
+def test_scannet_invalid_poses(tmp_path: Path) -> None:
+    scene = TinyScene()
+    out = export_scannet(scene, tmp_path / "s", invalid_pose_frames=[1, 3])
+    for i in range(5):
+        p = np.loadtxt(out / "pose" / f"{i}.txt")
+        if i in (1, 3):
+            assert p.shape == (4, 4) and np.all(np.isneginf(p))
+        else:
+            np.testing.assert_allclose(p, scene.pose(i), atol=1e-6)
+    with pytest.raises(InputError, match=r"\[7\]"):
+        export_scannet(scene, tmp_path / "t", invalid_pose_frames=[7])

@@ -1,4 +1,5 @@
-"""The TUM RGB-D reader on exports of synthetic scenes (exact poses) and on hand-made sequences."""
+"""The TUM RGB-D reader and writer: round trips of synthetic exports (exact poses), and the
+reader on hand-made sequences."""
 
 from __future__ import annotations
 
@@ -14,12 +15,21 @@ from omegaconf import OmegaConf
 from PIL import Image
 
 from uniffield import plugins
-from uniffield.data.export import TUM_DEPTH_SCALE, export_scene, tum_timestamps
+from uniffield.data.export import export_scene
 from uniffield.data.synthetic import SyntheticScene
-from uniffield.data.tum import CAMERAS, TUM, associate
+from uniffield.data.tum import (
+    CAMERAS,
+    TUM,
+    TUM_DEPTH_SCALE,
+    associate,
+    export_tum,
+    tum_timestamps,
+)
 from uniffield.errors import InputError
+from uniffield.geometry.transforms import quaternion_to_rotation
 
 from .conftest import REPO
+from .test_export import K, TinyScene, no_leftovers, parse_list, read_img, read_u16
 
 N = 8
 
@@ -222,3 +232,67 @@ def test_yaml_keys_are_the_constructor_keywords(export: Path) -> None:
     cfg.root = str(export)
     reader = plugins.registries().build("dataset", cfg)
     assert isinstance(reader, TUM) and len(reader) == N
+
+
+# --------------------------------------------------------------------------------------------
+# The writer, read back with plain numpy/PIL (exact expectations on a tiny scene)
+
+
+def nearest(times: np.ndarray, t: float, tol: float = 0.02) -> int:
+    j = int(np.argmin(np.abs(times - t)))
+    assert abs(times[j] - t) < tol
+    return j
+
+
+def test_tum_roundtrip(tmp_path: Path) -> None:
+    scene = TinyScene()
+    out = export_scene(scene, tmp_path / "tum", "tum")
+    rgb = parse_list(out / "rgb.txt")
+    depth = parse_list(out / "depth.txt")
+    assert len(rgb) == len(depth) == 5
+    assert rgb[0][0] == "1305031102.175304"
+    gt_lines = [ln for ln in (out / "groundtruth.txt").read_text().splitlines()]
+    assert gt_lines[0].startswith("#") and "tx ty tz qx qy qz qw" in gt_lines[2]
+    gt = np.array([[float(v) for v in ln.split()] for ln in gt_lines if not ln.startswith("#")])
+    assert gt.shape == (5 + 4 * 2, 8)
+    assert np.all(np.diff(gt[:, 0]) > 0)
+    assert np.all(gt[:, 7] >= 0)
+    np.testing.assert_allclose(np.linalg.norm(gt[:, 4:], axis=1), 1.0, atol=1e-12)
+    rgb_t = np.array([float(t) for t, _ in rgb])
+    depth_t = np.array([float(t) for t, _ in depth])
+    intr = [ln for ln in (out / "intrinsics.txt").read_text().splitlines() if ln[:1] != "#"]
+    assert [float(v) for v in intr[0].split()] == [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+    for i in range(5):
+        ts, name = rgb[i]
+        assert (ts, depth[i][0]) == tum_timestamps(i)
+        assert name == f"rgb/{ts}.png"
+        # association as TUM's tools do it: nearest timestamp within a tolerance
+        j = nearest(depth_t, rgb_t[i])
+        assert j == i and 0 < depth_t[j] - rgb_t[i] < 0.01
+        g = gt[nearest(gt[:, 0], rgb_t[i])]
+        assert g[0] != rgb_t[i]
+        assert nearest(gt[:, 0], depth_t[j]) == nearest(gt[:, 0], rgb_t[i])
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = quaternion_to_rotation(g[4:]), g[1:4]
+        np.testing.assert_allclose(pose, scene.pose(i), atol=1e-6)
+        np.testing.assert_array_equal(read_img(out / name), scene.rgb(i))
+        raw = read_u16(out / depth[i][1])
+        d = scene.depth(i)
+        ok = np.isfinite(d) & (d > 0)
+        assert np.abs(raw[ok] / TUM_DEPTH_SCALE - d[ok]).max() <= 0.2e-3
+        assert (raw[~ok] == 0).all()
+    no_leftovers(tmp_path)
+
+
+def test_tum_stride_interpolated_ground_truth(tmp_path: Path) -> None:
+    scene = TinyScene()
+    out = export_tum(scene, tmp_path / "tum", stride=2, gt_per_frame=4)
+    rgb = parse_list(out / "rgb.txt")
+    assert [t for t, _ in rgb] == [tum_timestamps(i)[0] for i in (0, 2, 4)]
+    gt = np.loadtxt(out / "groundtruth.txt", comments="#")
+    assert len(gt) == 3 + 2 * 3
+    # an in-between sample lies between its neighbours' rotations (slerp, shorter arc)
+    q0, qm, q1 = gt[0, 4:], gt[2, 4:], gt[4, 4:]
+    a0 = abs(np.dot(q0, qm))
+    a1 = abs(np.dot(qm, q1))
+    assert min(a0, a1) >= abs(np.dot(q0, q1)) - 1e-12

@@ -1,4 +1,4 @@
-"""Reader for UniFField's generic folder layout: the simplest layout to write from your own logs.
+"""Reader and writer of UniFField's generic folder layout: the simplest one to write yourself.
 
 Layout (documented for users in ``docs/data.md``)::
 
@@ -10,13 +10,13 @@ Layout (documented for users in ``docs/data.md``)::
       intrinsics.txt          "fx fy cx cy width height" of the depth images
       config.yaml             optional: depth_scale, pose_convention, pose_type
 
-Frames are the lines of ``poses.txt``, in that order; their images are found by ``<name>``. The
-module also holds the small helpers that the Redwood and Replica readers share (root and
-``scene`` checks, natural sort, image-size check).
+Frames are the lines of ``poses.txt``, in that order; their images are found by ``<name>``.
+:class:`Folder` reads the layout, :func:`export_folder` writes any scene in it.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from uniffield.data.base import Scene
 from uniffield.data.files import (
     FileScene,
     FrameRecord,
@@ -33,8 +34,18 @@ from uniffield.data.files import (
     require_root,
     select,
 )
+from uniffield.data.writing import (
+    FrameExport,
+    atomic_dir,
+    fmt,
+    fmt_values,
+    frame_indices,
+    image_ext,
+    save_rgb,
+    save_uint16,
+)
 from uniffield.errors import InputError
-from uniffield.geometry.transforms import quaternion_to_rotation
+from uniffield.geometry.transforms import quaternion_to_rotation, rotation_to_quaternion
 from uniffield.types import RGBDFrame, validate_pose
 
 #: Defaults of the keys ``config.yaml`` (and the dataset config) may set.
@@ -51,11 +62,6 @@ COLOR_EXTS = (".png", ".jpg", ".jpeg")
 DEPTH_EXTS = (".png", ".npy")
 _POSE_COUNTS = {7: "tx ty tz qx qy qz qw", 12: "3x4 row-major", 16: "4x4 row-major"}
 _NAME_EXTS = (*COLOR_EXTS, ".npy")
-
-
-# --------------------------------------------------------------------------------------------
-# Helpers shared by the Redwood, Replica and folder readers
-# --------------------------------------------------------------------------------------------
 
 
 # --------------------------------------------------------------------------------------------
@@ -215,10 +221,14 @@ def _setting(key: str, given: Any, config: dict[str, Any], config_path: Path) ->
         if not (np.isfinite(v) and v > 0):
             raise InputError(f"{src} must be a positive number, got {value!r}")
         return v
-    allowed = POSE_CONVENTIONS if key == "pose_convention" else POSE_TYPES
+    return _choice(src, value, POSE_CONVENTIONS if key == "pose_convention" else POSE_TYPES)
+
+
+def _choice(key: str, value: str, allowed: tuple[str, ...]) -> str:
+    """``value`` in lower case without surrounding blanks, checked to be one of ``allowed``."""
     v = str(value).strip().lower()
     if v not in allowed:
-        raise InputError(f"{src} must be one of {list(allowed)}, got {value!r}")
+        raise InputError(f"{key} must be one of {list(allowed)}, got {value!r}")
     return v
 
 
@@ -306,3 +316,117 @@ class Folder(FileScene):
             )
         validate_pose(rec.pose, where)
         return super().get_frame(index)
+
+
+# --------------------------------------------------------------------------------------------
+# The writer
+# --------------------------------------------------------------------------------------------
+
+
+def export_folder(
+    scene: Scene,
+    root: str | Path,
+    *,
+    stride: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    color_format: str = "png",
+    depth_format: str = "png",
+    depth_scale: float = 1000.0,
+    pose_format: str = "quaternion",
+    pose_convention: str = "opencv",
+    pose_type: str = "camera_to_world",
+) -> Path:
+    """Write ``scene`` in UniFField's documented generic folder layout (``docs/data.md``).
+
+    Layout (``NNNNNN`` is the scene's frame index, zero-padded to 6 digits)::
+
+        root/
+          rgb/NNNNNN.png     colour, lossless PNG (``color_format="jpg"``: .jpg, quality 95)
+          depth/NNNNNN.png   uint16, ``depth_scale`` units per metre, 0 = no measurement
+                             (``depth_format="npy"``: depth/NNNNNN.npy, float32 metres, 0 = none)
+          poses.txt          "# ..." header, then per frame "NNNNNN tx ty tz qx qy qz qw"
+                             (``pose_format="matrix"``: "NNNNNN" and 16 numbers row-major)
+          intrinsics.txt     "# ..." header, then "fx fy cx cy width height" of the depth images
+          config.yaml        depth_scale, pose_convention, pose_type
+
+    Args:
+        scene: the scene to export.
+        root: target folder.
+        stride: export every ``stride``-th frame.
+        overwrite: replace an existing non-empty ``root``.
+        progress: show a ``rich`` progress bar.
+        color_format: ``"png"`` or ``"jpg"``.
+        depth_format: ``"png"`` (uint16) or ``"npy"`` (float32 metres).
+        depth_scale: raw units per metre of the uint16 PNGs (1000: millimetres).
+        pose_format: ``"quaternion"`` (translation + Hamilton ``qx qy qz qw``) or ``"matrix"``.
+        pose_convention: camera axes of the written poses: ``"opencv"`` (x right, y down,
+            z forward) or ``"opengl"`` (x right, y up, z backward; ARKit, Blender).
+        pose_type: ``"camera_to_world"`` or ``"world_to_camera"``.
+
+    Returns:
+        The target folder.
+
+    Raises:
+        InputError: bad arguments or frames the layout cannot represent.
+        ExportExistsError: ``root`` is not empty and ``overwrite`` is false.
+    """
+    idx = frame_indices(scene, stride)
+    cext = image_ext(color_format)
+    dext = _choice("depth_format", depth_format, ("png", "npy"))
+    pfmt = _choice("pose_format", pose_format, ("quaternion", "matrix"))
+    conv = _choice("pose_convention", pose_convention, POSE_CONVENTIONS)
+    ptype = _choice("pose_type", pose_type, POSE_TYPES)
+    if not (math.isfinite(float(depth_scale)) and float(depth_scale) > 0):
+        raise InputError(f"depth_scale must be a positive number, got {depth_scale!r}")
+    job = FrameExport("folder", scene, idx, float(depth_scale))
+    poses = [f"# {job.name} (exported by uniffield): {ptype}, {conv} camera axes, metres\n"]
+    poses.append(
+        "# name tx ty tz qx qy qz qw\n" if pfmt == "quaternion" else "# name m00 m01 ... m33\n"
+    )
+    with atomic_dir(root, overwrite) as tmp:
+        (tmp / "rgb").mkdir()
+        (tmp / "depth").mkdir()
+        for i, frame in job.frames(progress):
+            stem = f"{i:06d}"
+            save_rgb(tmp / "rgb" / f"{stem}.{cext}", frame.rgb)
+            if dext == "npy":
+                metres = np.where(frame.valid_depth, frame.depth, 0).astype(np.float32)
+                np.save(tmp / "depth" / f"{stem}.npy", metres)
+            else:
+                save_uint16(tmp / "depth" / f"{stem}.png", job.raw_depth(frame))
+            pose = _folder_pose(frame.camera.pose, conv, ptype)
+            poses.append(f"{stem} {_folder_pose_values(pose, pfmt)}\n")
+        (tmp / "poses.txt").write_text("".join(poses))
+        d = job.calibration.depth
+        (tmp / "intrinsics.txt").write_text(
+            "# fx fy cx cy width height of depth/ (pixels); rgb/ is registered to depth\n"
+            f"{fmt_values((d.fx, d.fy, d.cx, d.cy))} {d.width} {d.height}\n"
+        )
+        (tmp / "config.yaml").write_text(
+            f"depth_scale: {fmt(depth_scale)}  # raw depth PNG units per metre\n"
+            f"pose_convention: {conv}  # camera axes of poses.txt: opencv or opengl\n"
+            f"pose_type: {ptype}  # camera_to_world or world_to_camera\n"
+        )
+    job.finish()
+    return Path(root)
+
+
+def _folder_pose(pose: np.ndarray, convention: str, pose_type: str) -> np.ndarray:
+    """A camera-to-world OpenCV pose in the folder layout's ``convention`` and ``pose_type``."""
+    p = np.asarray(pose, dtype=np.float64)
+    if convention == "opengl":
+        p = p @ OPENGL_TO_OPENCV  # flip the camera's y and z axes (the matrix is its own inverse)
+    if pose_type == "world_to_camera":
+        inv = np.eye(4)
+        inv[:3, :3] = p[:3, :3].T
+        inv[:3, 3] = -p[:3, :3].T @ p[:3, 3]
+        p = inv
+    return p
+
+
+def _folder_pose_values(pose: np.ndarray, pose_format: str) -> str:
+    if pose_format == "matrix":
+        return fmt_values(pose.reshape(-1))
+    quat = rotation_to_quaternion(pose[:3, :3])
+    return fmt_values((*pose[:3, 3], *quat))

@@ -1,4 +1,4 @@
-"""Reader for the layout of Open3D's reconstruction system (Redwood data sets, recordings).
+"""Reader and writer of the layout of Open3D's reconstruction system (Redwood data sets).
 
 Layout::
 
@@ -9,7 +9,8 @@ Layout::
       camera_intrinsic.json   optional Open3D PinholeCameraIntrinsic JSON
 
 Images are sorted numerically by the digits in their names and paired with the ``.log`` blocks by
-position, as Open3D's reconstruction system does.
+position, as Open3D's reconstruction system does. :class:`Redwood` reads the layout,
+:func:`export_redwood` writes any scene in it.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from uniffield.data.base import Scene
 from uniffield.data.files import (
     FileScene,
     FrameRecord,
@@ -30,6 +32,16 @@ from uniffield.data.files import (
     require_root,
     resolve_in_root,
     select,
+)
+from uniffield.data.writing import (
+    MM_PER_M,
+    FrameExport,
+    atomic_dir,
+    fmt_values,
+    frame_indices,
+    image_ext,
+    save_rgb,
+    save_uint16,
 )
 from uniffield.errors import InputError
 
@@ -250,3 +262,72 @@ class Redwood(FileScene):
             )
         k, size = read_intrinsic_json(path)
         return k, size, str(path)
+
+
+# --------------------------------------------------------------------------------------------
+# The writer
+# --------------------------------------------------------------------------------------------
+
+
+def export_redwood(
+    scene: Scene,
+    root: str | Path,
+    *,
+    stride: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    color_format: str = "png",
+) -> Path:
+    """Write ``scene`` in the layout of Open3D's reconstruction system (Redwood data sets).
+
+    Layout (``NNNNNN`` is the scene's frame index, zero-padded to 6 digits)::
+
+        root/
+          image/NNNNNN.png        colour, lossless PNG (``color_format="jpg"``: .jpg, quality 95)
+          depth/NNNNNN.png        uint16 millimetres, 0 = no measurement
+          trajectory.log          Redwood/Open3D .log: per frame a line "k k k+1" (k counts the
+                                  exported frames from 0) and 4 rows of the 4x4 camera-to-world
+          camera_intrinsic.json   Open3D PinholeCameraIntrinsic JSON of the depth camera:
+                                  {"width", "height", "intrinsic_matrix": 9 values column-major}
+
+    The ``.log`` file is what ``open3d.io.write_pinhole_camera_trajectory`` writes (it stores
+    ``extrinsic^-1``, the camera-to-world pose, OpenCV camera axes). Colour is registered to depth;
+    if its resolution differs, its intrinsics are the depth intrinsics scaled to its size.
+
+    Args:
+        scene: the scene to export.
+        root: target folder.
+        stride: export every ``stride``-th frame.
+        overwrite: replace an existing non-empty ``root``.
+        progress: show a ``rich`` progress bar.
+        color_format: ``"png"`` (lossless) or ``"jpg"`` (as the Redwood data sets ship).
+
+    Returns:
+        The target folder.
+
+    Raises:
+        InputError: bad arguments or frames the layout cannot represent.
+        ExportExistsError: ``root`` is not empty and ``overwrite`` is false.
+    """
+    idx = frame_indices(scene, stride)
+    ext = image_ext(color_format)
+    job = FrameExport("redwood", scene, idx, MM_PER_M)
+    log: list[str] = []
+    with atomic_dir(root, overwrite) as tmp:
+        (tmp / "image").mkdir()
+        (tmp / "depth").mkdir()
+        for k, (i, frame) in enumerate(job.frames(progress)):
+            save_rgb(tmp / "image" / f"{i:06d}.{ext}", frame.rgb)
+            save_uint16(tmp / "depth" / f"{i:06d}.png", job.raw_depth(frame))
+            log.append(f"{k} {k} {k + 1}\n")
+            log.extend(fmt_values(row) + "\n" for row in frame.camera.pose)
+        (tmp / "trajectory.log").write_text("".join(log))
+        d = job.calibration.depth
+        intrinsic = {
+            "width": d.width,
+            "height": d.height,
+            "intrinsic_matrix": [float(v) for v in d.intrinsics.flatten(order="F")],
+        }
+        (tmp / INTRINSIC_FILE).write_text(json.dumps(intrinsic, indent=4) + "\n")
+    job.finish()
+    return Path(root)

@@ -1,4 +1,4 @@
-"""Reader for the Replica renders distributed with NICE-SLAM (``Datasets/Replica/<scene>/``).
+"""Reader and writer of the Replica renders of NICE-SLAM (``Datasets/Replica/<scene>/``).
 
 Layout::
 
@@ -10,7 +10,8 @@ Layout::
         traj.txt                 per frame one line: 4x4 camera-to-world, 16 numbers row-major
 
 Frames are sorted by number and paired with the lines of ``traj.txt`` by position (as NICE-SLAM
-does).
+does). :class:`Replica` reads the layout, :func:`export_replica` writes any scene as a scene
+folder.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from uniffield.data.base import Scene
 from uniffield.data.files import (
     FileScene,
     FrameRecord,
@@ -28,6 +30,15 @@ from uniffield.data.files import (
     choose_sequence,
     require_root,
     select,
+)
+from uniffield.data.writing import (
+    FrameExport,
+    atomic_dir,
+    fmt_values,
+    frame_indices,
+    image_ext,
+    save_rgb,
+    save_uint16,
 )
 from uniffield.errors import InputError
 
@@ -221,3 +232,66 @@ class Replica(FileScene):
             FrameRecord(f"frame{n:06d}", colors[n], depths[n], pose)
             for n, pose in zip(sorted(colors), poses, strict=True)
         ]
+
+
+# --------------------------------------------------------------------------------------------
+# The writer
+# --------------------------------------------------------------------------------------------
+
+
+def export_replica(
+    scene: Scene,
+    root: str | Path,
+    *,
+    stride: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    color_format: str = "jpg",
+) -> Path:
+    """Write ``scene`` as a NICE-SLAM Replica scene folder.
+
+    Layout (``NNNNNN`` is the scene's frame index, zero-padded to 6 digits)::
+
+        root/
+          results/frameNNNNNN.jpg   colour, JPEG quality 95 (``color_format="png"``: .png)
+          results/depthNNNNNN.png   uint16, 6553.5 units per metre (max 10 m), 0 = no measurement
+          traj.txt                  one line per exported frame, in order: the 4x4
+                                    camera-to-world, 16 numbers row-major
+          cam_params.json           {"camera": {"w", "h", "fx", "fy", "cx", "cy", "scale"}}: the
+                                    depth camera of the scene (not NICE-SLAM's fixed 1200x680 one)
+
+    Colour is registered to depth (one calibration for both, as in Replica).
+
+    Args:
+        scene: the scene to export.
+        root: target folder.
+        stride: export every ``stride``-th frame.
+        overwrite: replace an existing non-empty ``root``.
+        progress: show a ``rich`` progress bar.
+        color_format: ``"jpg"`` (as NICE-SLAM's renders, lossy) or ``"png"`` (lossless).
+
+    Returns:
+        The target folder.
+
+    Raises:
+        InputError: bad arguments or frames the layout cannot represent.
+        ExportExistsError: ``root`` is not empty and ``overwrite`` is false.
+    """
+    idx = frame_indices(scene, stride)
+    ext = image_ext(color_format)
+    job = FrameExport("replica", scene, idx, REPLICA_DEPTH_SCALE)
+    traj: list[str] = []
+    with atomic_dir(root, overwrite) as tmp:
+        res = tmp / "results"
+        res.mkdir()
+        for i, frame in job.frames(progress):
+            save_rgb(res / f"frame{i:06d}.{ext}", frame.rgb)
+            save_uint16(res / f"depth{i:06d}.png", job.raw_depth(frame))
+            traj.append(fmt_values(frame.camera.pose.reshape(-1)) + "\n")
+        (tmp / "traj.txt").write_text("".join(traj))
+        d = job.calibration.depth
+        cam = {"w": d.width, "h": d.height, "fx": d.fx, "fy": d.fy, "cx": d.cx, "cy": d.cy}
+        cam["scale"] = REPLICA_DEPTH_SCALE
+        (tmp / CAM_PARAMS).write_text(json.dumps({"camera": cam}, indent=4) + "\n")
+    job.finish()
+    return Path(root)

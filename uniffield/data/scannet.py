@@ -1,4 +1,4 @@
-"""Reader for the ScanNet export layout (what ScanNet's ``SensReader`` writes from a ``.sens``).
+"""Reader and writer of the ScanNet export layout (what ScanNet's ``SensReader`` writes).
 
 Layout of one scene folder (``N`` is the frame number, not zero-padded)::
 
@@ -9,6 +9,8 @@ Layout of one scene folder (``N`` is the frame number, not zero-padded)::
       intrinsic/intrinsic_color.txt    4x4, the colour camera's 3x3 pinhole in the top-left
       intrinsic/intrinsic_depth.txt    4x4, the depth camera's 3x3 pinhole in the top-left
       scene0000_00_vh_clean_2.ply      optional: the reconstructed mesh (ground truth)
+
+:class:`ScanNet` reads the layout, :func:`export_scannet` writes any scene in it.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uniffield.data.base import Scene
 from uniffield.data.files import (
     FileScene,
     FrameRecord,
@@ -29,8 +32,20 @@ from uniffield.data.files import (
     select,
 )
 from uniffield.data.io import read_matrix
+from uniffield.data.writing import (
+    MM_PER_M,
+    UINT16_MAX,
+    FrameExport,
+    atomic_dir,
+    fmt,
+    fmt_values,
+    frame_indices,
+    save_rgb,
+    save_uint16,
+    write_matrix,
+)
 from uniffield.errors import InputError
-from uniffield.types import RGBDFrame
+from uniffield.types import Camera, RGBDFrame
 
 #: Sub-folders that make a folder a ScanNet scene export.
 SCENE_SUBFOLDERS = ("color", "depth", "pose")
@@ -38,6 +53,8 @@ SCENE_SUBFOLDERS = ("color", "depth", "pose")
 SCENE_NAME_RE = re.compile(r"^scene\d{4}_\d{2}$")
 #: Splits and their list files (ScanNet's ``Tasks/Benchmark/scannetv2_<split>.txt``).
 SPLITS = ("train", "val", "test")
+#: Colour resolution of ScanNet's sensor (width, height), for ``export_scannet(color_size=...)``.
+SCANNET_COLOR_SIZE = (1296, 968)
 _COLOR_EXT = (".jpg", ".jpeg", ".png")
 _LOST_POSE = "pose is -inf/NaN (ScanNet marks frames the tracker lost this way)"
 
@@ -237,3 +254,151 @@ class ScanNet(FileScene):
         if rec.frame_id in self._lost:
             raise InputError(f"{rec.pose}: {_LOST_POSE}")
         return super().get_frame(index)
+
+
+# --------------------------------------------------------------------------------------------
+# The writer
+# --------------------------------------------------------------------------------------------
+
+
+def export_scannet(
+    scene: Scene,
+    root: str | Path,
+    *,
+    stride: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    color_size: tuple[int, int] | None = None,
+    invalid_pose_frames: Sequence[int] = (),
+    write_labels: bool = True,
+) -> Path:
+    """Write ``scene`` in the layout of ScanNet's ``SensReader`` export.
+
+    Layout (``N`` is the scene's frame index, not renumbered by ``stride``)::
+
+        root/
+          color/N.jpg             colour, JPEG quality 95, the frame's resolution (or color_size)
+          depth/N.png             uint16 millimetres, 0 = no measurement
+          pose/N.txt              4x4 camera-to-world (all -inf for invalid_pose_frames)
+          label/N.png             uint16 class id + 1 (0 = unlabelled), depth resolution;
+                                  only when frames have labels
+          intrinsic/intrinsic_color.txt, intrinsic_depth.txt   4x4, 3x3 pinhole top-left
+          intrinsic/extrinsic_color.txt, extrinsic_depth.txt   4x4 identity
+          <name>.txt              ScanNet scene metadata (sizes, intrinsics, frame counts)
+          <name>_vh_clean_2.ply   ground-truth mesh with vertex colours (if scene.gt_mesh())
+
+    Args:
+        scene: the scene to export.
+        root: target folder (created; its parent too).
+        stride: export every ``stride``-th frame.
+        overwrite: replace an existing non-empty ``root``.
+        progress: show a ``rich`` progress bar.
+        color_size: ``(width, height)`` to resize colour to (e.g. :data:`SCANNET_COLOR_SIZE`);
+            ``None`` keeps each frame's colour resolution. ``intrinsic_color.txt`` is scaled to
+            match.
+        invalid_pose_frames: scene frame indices whose pose file is written as sixteen ``-inf``
+            (as ScanNet does for frames its tracking lost).
+        write_labels: write ``label/`` when frames carry class labels.
+
+    Returns:
+        The target folder.
+
+    Raises:
+        InputError: bad arguments, frames whose calibration differs from the first frame's,
+            labels out of the uint16 range.
+        ExportExistsError: ``root`` is not empty and ``overwrite`` is false.
+    """
+    idx = frame_indices(scene, stride)
+    invalid = {int(i) for i in invalid_pose_frames}
+    bad = sorted(i for i in invalid if not 0 <= i < len(scene))
+    if bad:
+        raise InputError(
+            f"invalid_pose_frames: indices {bad} are outside the scene's {len(scene)} frames"
+        )
+    if color_size is not None:
+        cw, ch = (int(v) for v in color_size)
+        if cw < 1 or ch < 1:
+            raise InputError(f"color_size must be two positive integers, got {color_size}")
+        color_size = (cw, ch)
+    job = FrameExport("scannet", scene, idx, MM_PER_M, registered=False)
+    with atomic_dir(root, overwrite) as tmp:
+        for sub in ("color", "depth", "pose", "intrinsic"):
+            (tmp / sub).mkdir()
+        has_labels = False
+        for i, frame in job.frames(progress):
+            save_rgb(tmp / "color" / f"{i}.jpg", frame.rgb, color_size)
+            save_uint16(tmp / "depth" / f"{i}.png", job.raw_depth(frame))
+            pose = np.full((4, 4), -np.inf) if i in invalid else frame.camera.pose
+            write_matrix(tmp / "pose" / f"{i}.txt", pose)
+            if write_labels and frame.labels is not None:
+                _save_labels(tmp / "label", i, frame.labels)
+                has_labels = True
+        calib = job.calibration
+        color_cam = calib.color
+        if color_size is not None:
+            color_cam = color_cam.scaled(*color_size)
+        intr = tmp / "intrinsic"
+        write_matrix(intr / "intrinsic_color.txt", _pad4(color_cam.intrinsics))
+        write_matrix(intr / "intrinsic_depth.txt", _pad4(calib.depth.intrinsics))
+        write_matrix(intr / "extrinsic_color.txt", np.eye(4))
+        write_matrix(intr / "extrinsic_depth.txt", np.eye(4))
+        _write_scannet_info(tmp / f"{job.name}.txt", color_cam, calib.depth, len(scene))
+        names = scene.class_names()
+        if has_labels and names:
+            (tmp / "label" / "classes.txt").write_text(
+                "# value name (label/N.png holds class id + 1; 0 = unlabelled)\n"
+                + "".join(f"{k + 1} {n}\n" for k, n in enumerate(names))
+            )
+        mesh = scene.gt_mesh()
+        if mesh is not None and not mesh.is_empty:
+            import open3d as o3d
+
+            ply = tmp / f"{job.name}_vh_clean_2.ply"
+            if not o3d.io.write_triangle_mesh(str(ply), mesh.to_open3d(), write_ascii=False):
+                raise InputError(f"{ply}: open3d could not write the ground-truth mesh")
+    job.finish()
+    return Path(root)
+
+
+def _save_labels(folder: Path, index: int, labels: np.ndarray) -> None:
+    """``folder/<index>.png``: uint16 class id + 1 (0 = unlabelled, from id -1)."""
+    lab = np.asarray(labels).astype(np.int64)
+    if lab.min(initial=0) < -1 or lab.max(initial=0) >= UINT16_MAX:
+        raise InputError(
+            f"scannet export, frame {index}: class ids must lie in [-1, "
+            f"{UINT16_MAX - 1}) to be written as uint16 id + 1"
+        )
+    folder.mkdir(exist_ok=True)
+    save_uint16(folder / f"{index}.png", np.maximum(lab + 1, 0))
+
+
+def _pad4(k: np.ndarray) -> np.ndarray:
+    """A 3x3 intrinsics matrix in the top-left of a 4x4 identity (ScanNet's format)."""
+    out = np.eye(4)
+    out[:3, :3] = k
+    return out
+
+
+def _write_scannet_info(path: Path, color: Camera, depth: Camera, n_frames: int) -> None:
+    """ScanNet's ``<scene>.txt`` ("key = value" lines), with an identity axis alignment."""
+    rows = {
+        "axisAlignment": fmt_values(np.eye(4).reshape(-1)),
+        "colorHeight": str(color.height),
+        "colorToDepthExtrinsics": fmt_values(np.eye(4).reshape(-1)),
+        "colorWidth": str(color.width),
+        "depthHeight": str(depth.height),
+        "depthWidth": str(depth.width),
+        "fx_color": fmt(color.fx),
+        "fx_depth": fmt(depth.fx),
+        "fy_color": fmt(color.fy),
+        "fy_depth": fmt(depth.fy),
+        "mx_color": fmt(color.cx),
+        "mx_depth": fmt(depth.cx),
+        "my_color": fmt(color.cy),
+        "my_depth": fmt(depth.cy),
+        "numColorFrames": str(n_frames),
+        "numDepthFrames": str(n_frames),
+        "numIMUmeasurements": "0",
+        "sceneType": "Synthetic",
+    }
+    path.write_text("".join(f"{k} = {v}\n" for k, v in rows.items()))

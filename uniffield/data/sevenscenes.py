@@ -1,4 +1,8 @@
-"""Reader for the Microsoft 7-Scenes layout (``frame-NNNNNN.{color.png,depth.png,pose.txt}``)."""
+"""Reader and writer of the Microsoft 7-Scenes layout (``frame-NNNNNN.{color,depth,pose}.*``).
+
+:class:`SevenScenes` reads a sequence folder (or a scene folder of ``seq-NN`` sequences),
+:func:`export_sevenscenes` writes any scene as a sequence folder.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uniffield.data.base import Scene
 from uniffield.data.files import (
     FileScene,
     FrameRecord,
@@ -16,11 +21,23 @@ from uniffield.data.files import (
     select,
 )
 from uniffield.data.io import read_matrix
+from uniffield.data.writing import (
+    MM_PER_M,
+    FrameExport,
+    atomic_dir,
+    frame_indices,
+    image_format,
+    save_rgb,
+    save_uint16,
+    write_matrix,
+)
 from uniffield.errors import InputError
 
 #: The Kinect depth camera of 7-Scenes (the data set's documented calibration).
 DEFAULT_INTRINSICS = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
 _FRAME_RE = re.compile(r"^frame-(\d+)\.pose\.txt$")
+#: The raw depth that means "no measurement" in 7-Scenes, besides 0.
+_NO_DEPTH = 65535
 
 
 def _is_sequence(folder: Path) -> bool:
@@ -97,7 +114,7 @@ class SevenScenes(FileScene):
             first_readable_size([r.depth for r in records], "depth"),
             depth_scale,
             name=stem if stem.lower().startswith("7scenes") else f"7scenes-{stem}",
-            invalid_depth=(0, 65535),
+            invalid_depth=(0, _NO_DEPTH),
             gt_mesh=gt_mesh,
         )
 
@@ -109,3 +126,65 @@ class SevenScenes(FileScene):
         return FrameRecord(
             f"frame-{fid}", color, Path(f"{base}.depth.png"), Path(f"{base}.pose.txt")
         )
+
+
+# --------------------------------------------------------------------------------------------
+# The writer
+# --------------------------------------------------------------------------------------------
+
+
+def export_sevenscenes(
+    scene: Scene,
+    root: str | Path,
+    *,
+    stride: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    color_format: str = "png",
+) -> Path:
+    """Write ``scene`` as a Microsoft 7-Scenes sequence folder.
+
+    Layout (``NNNNNN`` is the scene's frame index, zero-padded to 6 digits)::
+
+        root/
+          frame-NNNNNN.color.png   colour, lossless PNG (``color_format="jpg"``: .color.jpg, q 95)
+          frame-NNNNNN.depth.png   uint16 millimetres, 0 = no measurement (never 65535)
+          frame-NNNNNN.pose.txt    4x4 camera-to-world, metres
+          camera-intrinsics.txt    3x3 pinhole matrix of the depth camera
+
+    Colour may have another resolution than depth; it must then be the depth camera scaled, as
+    :class:`SevenScenes` assumes.
+
+    Args:
+        scene: the scene to export.
+        root: target folder.
+        stride: export every ``stride``-th frame.
+        overwrite: replace an existing non-empty ``root``.
+        progress: show a ``rich`` progress bar.
+        color_format: ``"png"`` (the original data set's ``.color.png``, lossless) or ``"jpg"``
+            (the ``.color.jpg`` of the tsdf-fusion redistribution in ``../shared/data``).
+
+    Returns:
+        The target folder.
+
+    Raises:
+        InputError: bad arguments or frames the layout cannot represent.
+        ExportExistsError: ``root`` is not empty and ``overwrite`` is false.
+    """
+    idx = frame_indices(scene, stride)
+    ext = image_format(color_format)
+    if ext not in ("png", "jpg"):
+        raise InputError(f"color_format must be 'png' or 'jpg', got {color_format!r}")
+    if idx[-1] > 999_999:
+        raise InputError("7-Scenes names frames with 6 digits; the scene has too many frames")
+    # 65535 means "no measurement" in 7-Scenes, so the largest depth written is 65534 mm.
+    job = FrameExport("sevenscenes", scene, idx, MM_PER_M, _NO_DEPTH - 1, title="7-scenes")
+    with atomic_dir(root, overwrite) as tmp:
+        for i, frame in job.frames(progress):
+            base = f"frame-{i:06d}"
+            save_rgb(tmp / f"{base}.color.{ext}", frame.rgb)
+            save_uint16(tmp / f"{base}.depth.png", job.raw_depth(frame))
+            write_matrix(tmp / f"{base}.pose.txt", frame.camera.pose, sci=True)
+        write_matrix(tmp / "camera-intrinsics.txt", job.calibration.depth.intrinsics, sci=True)
+    job.finish()
+    return Path(root)

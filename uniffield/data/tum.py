@@ -1,4 +1,4 @@
-"""Reader for TUM RGB-D sequences (``rgb.txt``, ``depth.txt``, ``groundtruth.txt``).
+"""Reader and writer of TUM RGB-D sequences (``rgb.txt``, ``depth.txt``, ``groundtruth.txt``).
 
 Layout of one sequence folder (``rgbd_dataset_freiburg1_xyz/`` in the data set)::
 
@@ -10,7 +10,8 @@ Layout of one sequence folder (``rgbd_dataset_freiburg1_xyz/`` in the data set):
 
 The streams are not synchronous: colour and depth are paired by timestamp as TUM's
 ``associate.py`` does (greedy nearest pairs closer than ``max_time_diff``, each used once), and
-each pair gets the ground-truth pose at its depth timestamp.
+each pair gets the ground-truth pose at its depth timestamp. :class:`TUM` reads the layout,
+:func:`export_tum` writes any scene in it.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uniffield.data.base import Scene
 from uniffield.data.files import (
     FileScene,
     FrameRecord,
@@ -30,8 +32,16 @@ from uniffield.data.files import (
     first_readable_size,
     select,
 )
+from uniffield.data.writing import (
+    FrameExport,
+    atomic_dir,
+    fmt_values,
+    frame_indices,
+    save_rgb,
+    save_uint16,
+)
 from uniffield.errors import InputError
-from uniffield.geometry.transforms import pose_matrix, slerp
+from uniffield.geometry.transforms import pose_matrix, rotation_to_quaternion, slerp
 
 #: The documented calibrations of TUM's Kinects (``fx fy cx cy`` for 640x480), and ROS' default.
 CAMERAS: dict[str, tuple[float, float, float, float]] = {
@@ -53,6 +63,14 @@ _CAMERA_ALIASES = {
 }
 _FREIBURG_RE = re.compile(r"freiburg([123])")
 _LISTS = ("rgb.txt", "depth.txt", "groundtruth.txt")
+#: Raw TUM depth units per metre (a value of 5000 is 1 m).
+TUM_DEPTH_SCALE = 5000.0
+#: First rgb timestamp of TUM exports (that of ``rgbd_dataset_freiburg1_xyz``), seconds.
+TUM_START_TIME = 1305031102.175304
+#: Depth timestamps are rgb timestamps plus this many seconds (TUM's streams are not synchronous).
+TUM_DEPTH_OFFSET = 0.0040
+#: The ground-truth sample holding frame ``i``'s exact pose is at rgb time plus this many seconds.
+TUM_GT_OFFSET = 0.0015
 
 
 @dataclass(frozen=True)
@@ -366,7 +384,7 @@ class TUM(FileScene):
         pose_interpolation: str = "nearest",
         stride: int = 1,
         max_frames: int | None = None,
-        depth_scale: float = 5000.0,
+        depth_scale: float = TUM_DEPTH_SCALE,
         gt_mesh: str | Path | None = None,
     ) -> None:
         if root is None:
@@ -433,3 +451,130 @@ class TUM(FileScene):
                 stacklevel=3,
             )
         return records
+
+
+# --------------------------------------------------------------------------------------------
+# The writer
+# --------------------------------------------------------------------------------------------
+
+
+def tum_timestamps(index: int, fps: float = 30.0, start: float = TUM_START_TIME) -> tuple[str, str]:
+    """The rgb and depth timestamps of scene frame ``index`` in a TUM export, as written.
+
+    Args:
+        index: the scene's frame index.
+        fps: the export's frame rate.
+        start: the export's ``start_time``.
+
+    Returns:
+        ``(rgb, depth)`` timestamps formatted ``%.6f`` (also the image file stems).
+    """
+    t = start + index / fps
+    return f"{t:.6f}", f"{t + TUM_DEPTH_OFFSET:.6f}"
+
+
+def export_tum(
+    scene: Scene,
+    root: str | Path,
+    *,
+    stride: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+    fps: float = 30.0,
+    start_time: float = TUM_START_TIME,
+    gt_per_frame: int = 3,
+) -> Path:
+    """Write ``scene`` as a TUM RGB-D sequence.
+
+    Layout::
+
+        root/
+          rgb/<t>.png        colour, lossless PNG, the frame's colour resolution
+          depth/<t'>.png     uint16, 5000 units per metre (0.2 mm), 0 = no measurement
+          rgb.txt            "# ..." header lines, then "timestamp rgb/<t>.png"
+          depth.txt          "# ..." header lines, then "timestamp depth/<t'>.png"
+          groundtruth.txt    "# ..." header lines, then "timestamp tx ty tz qx qy qz qw"
+          intrinsics.txt     "# ..." header lines, then "fx fy cx cy" of the depth camera
+
+    Timing: frame ``i`` (the scene's index) has rgb time ``start_time + i / fps`` and depth time
+    ``TUM_DEPTH_OFFSET`` (4 ms) later, both written ``%.6f``. ``groundtruth.txt`` holds, per
+    exported frame, one sample with the frame's exact pose at rgb time + ``TUM_GT_OFFSET``
+    (1.5 ms), and between consecutive exported frames ``gt_per_frame - 1`` samples interpolated
+    (slerp, linear translation) at evenly spaced times, so the ground truth runs at
+    ``gt_per_frame`` times the frame rate. The exact sample is the nearest ground truth to both
+    the rgb and the depth timestamp (with the default rate and offsets), so a reader that
+    associates by nearest timestamp within a tolerance recovers the pose exactly.
+
+    Poses are camera-to-world (OpenCV camera axes, as every UniFField pose), quaternions Hamilton
+    ``qx qy qz qw`` with ``qw >= 0``. Colour may have another resolution than depth; it must then
+    be the depth camera scaled (the layout has one intrinsics file, for the depth images).
+
+    Args:
+        scene: the scene to export.
+        root: target folder.
+        stride: export every ``stride``-th frame (timestamps keep the scene's timing).
+        overwrite: replace an existing non-empty ``root``.
+        progress: show a ``rich`` progress bar.
+        fps: frame rate of the rgb stream.
+        start_time: rgb timestamp of scene frame 0, seconds.
+        gt_per_frame: ground-truth samples per exported frame interval (>= 1).
+
+    Returns:
+        The target folder.
+
+    Raises:
+        InputError: bad arguments or frames the layout cannot represent.
+        ExportExistsError: ``root`` is not empty and ``overwrite`` is false.
+    """
+    idx = frame_indices(scene, stride)
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"fps must be a positive number, got {fps}")
+    if not isinstance(gt_per_frame, int) or gt_per_frame < 1:
+        raise InputError(f"gt_per_frame must be an integer >= 1, got {gt_per_frame!r}")
+    job = FrameExport("tum", scene, idx, TUM_DEPTH_SCALE)
+    header = f"# file: '{job.name}' (exported by uniffield)\n# timestamp filename\n"
+    rgb_lines = [f"# color images\n{header}"]
+    depth_lines = [f"# depth maps\n{header}"]
+    gt_lines = [
+        f"# ground truth trajectory\n# file: '{job.name}' (exported by uniffield)\n"
+        "# timestamp tx ty tz qx qy qz qw\n"
+    ]
+    with atomic_dir(root, overwrite) as tmp:
+        (tmp / "rgb").mkdir()
+        (tmp / "depth").mkdir()
+        prev: tuple[float, np.ndarray, np.ndarray] | None = None  # time, t, q
+        for i, frame in job.frames(progress):
+            ts_rgb, ts_depth = tum_timestamps(i, fps, start_time)
+            save_rgb(tmp / "rgb" / f"{ts_rgb}.png", frame.rgb)
+            save_uint16(tmp / "depth" / f"{ts_depth}.png", job.raw_depth(frame))
+            rgb_lines.append(f"{ts_rgb} rgb/{ts_rgb}.png\n")
+            depth_lines.append(f"{ts_depth} depth/{ts_depth}.png\n")
+            t_gt = start_time + i / fps + TUM_GT_OFFSET
+            trans = frame.camera.pose[:3, 3].copy()
+            quat = rotation_to_quaternion(frame.camera.pose[:3, :3])
+            if prev is not None:
+                t0, tr0, q0 = prev
+                for k in range(1, gt_per_frame):
+                    a = k / gt_per_frame
+                    gt_lines.append(
+                        _gt_line(
+                            t0 + a * (t_gt - t0), (1 - a) * tr0 + a * trans, slerp(q0, quat, a)
+                        )
+                    )
+            gt_lines.append(_gt_line(t_gt, trans, quat))
+            prev = (t_gt, trans, quat)
+        (tmp / "rgb.txt").write_text("".join(rgb_lines))
+        (tmp / "depth.txt").write_text("".join(depth_lines))
+        (tmp / "groundtruth.txt").write_text("".join(gt_lines))
+        d, c = job.calibration.depth, job.calibration.color
+        (tmp / "intrinsics.txt").write_text(
+            f"# pinhole intrinsics of depth/*.png ({d.width}x{d.height}), pixels; rgb/*.png is "
+            f"registered to depth ({c.width}x{c.height}, intrinsics scaled)\n"
+            f"# fx fy cx cy\n{fmt_values((d.fx, d.fy, d.cx, d.cy))}\n"
+        )
+    job.finish()
+    return Path(root)
+
+
+def _gt_line(t: float, trans: np.ndarray, quat: np.ndarray) -> str:
+    return f"{t:.6f} {fmt_values((*trans, *quat))}\n"
