@@ -129,7 +129,7 @@ def _hydra_command(name: str, args: list[str]) -> int:
             logging.captureWarnings(False)
 
     argv = sys.argv
-    sys.argv = [f"uniffield-{name}", *extra, *args]  # overrides before options
+    sys.argv = [f"uniffield-{name}", *config.with_extra_overrides(args, extra)]
     try:
         hydra.main(version_base="1.3", config_path="conf", config_name=name)(task)()
     except SystemExit as e:  # Hydra exits on --help, --cfg and config errors

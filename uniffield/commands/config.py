@@ -63,6 +63,22 @@ def plain_overrides(args: Sequence[str]) -> list[str] | None:
     return out
 
 
+def with_extra_overrides(args: Sequence[str], extra: Sequence[str]) -> list[str]:
+    """``args`` with ``extra`` overrides placed next to the user's own: Hydra's parser takes the
+    overrides as one run of positional arguments, so they must not be split by an option."""
+    skip = False
+    for i, a in enumerate(args):
+        if skip:
+            skip = False
+            continue
+        if a.split("=", 1)[0] in _WITH_VALUE and "=" not in a:
+            skip = True
+            continue
+        if not a.startswith("-"):
+            return [*args[:i], *extra, *args[i:]]
+    return [*args, *extra]
+
+
 def _searchpath_override(searchpath: Sequence[str]) -> list[str]:
     return ["hydra.searchpath=[" + ",".join(searchpath) + "]"] if searchpath else []
 
