@@ -1,0 +1,703 @@
+""":class:`FeatureField`: the incremental field, a facade over its parts.
+
+It composes :class:`~uniffield.field.statistics.InputStatistics` (the input volumes),
+:class:`~uniffield.field.scheduler.ChunkPlan` and
+:class:`~uniffield.field.scheduler.RefinedVolume` (the refinement windows and ``V_psi``),
+:class:`~uniffield.field.decoding.Decoder` and
+:class:`~uniffield.field.decoding.DecodedTsdfCache` (queries, the decoded TSDF) and
+:mod:`uniffield.field.fileformat` (save, load); rendering and meshing are delegated to
+:mod:`uniffield.rendering` and :mod:`uniffield.geometry.mesh`.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from uniffield.errors import InputError
+from uniffield.eval.images import colormap
+from uniffield.field import fileformat
+from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, DecodedTsdfCache, Decoder
+from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, MODES, ChunkPlan, RefinedVolume
+from uniffield.field.statistics import InputStatistics, feature_groups
+from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
+
+#: The layers :meth:`FeatureField.render` returns by default.
+RENDER_LAYERS = ("rgb", "depth", "feature", "u_rgb", "u_feature", "u_tsdf")
+#: Mesh colourings by a field output: name -> query output.
+MESH_COLORS = {
+    "rgb": "rgb",
+    "u_rgb": "rgb_logvar",
+    "u_feature": "feature_logvar",
+    "u_tsdf": "tsdf_logvar",
+}
+#: The head a render layer needs (the fast renderer decodes only those; the TSDF always runs).
+HEAD_OF_LAYER = {"rgb": "rgb", "u_rgb": "rgb", "feature": "feature", "u_feature": "feature"}
+
+
+def _check_mesh_color(color: object) -> None:
+    """Refuse an unknown colouring name (:meth:`FeatureField.mesh`, before marching cubes)."""
+    if isinstance(color, str) and color not in MESH_COLORS:
+        raise InputError(
+            f"FeatureField.mesh: color must be one of {sorted(MESH_COLORS)}, an array or a "
+            f"callable; got {color!r}"
+        )
+
+
+class FeatureField:
+    """An uncertainty-aware feature field built incrementally from posed RGB-D frames.
+
+    Args:
+        model: a trained :class:`~uniffield.model.UniFFieldModel`; it is moved to ``device`` and
+            put in eval mode (dropout off, batch-norm running statistics).
+        grid: the voxel grid of the field.
+        mode: ``"lazy"`` (exact, default) or ``"average"`` (the paper's per-batch average); see
+            :mod:`uniffield.field.scheduler`.
+        chunk: output chunk edge of the lazy refinement, voxels (an int or ``(X, Y, Z)``; rounded
+            up to the refiner's ``multiple_of``); ``"auto"`` (default): the edges that refine the
+            whole grid with the fewest window voxels while a window, halo included, holds at
+            most ``max_window_voxels`` (:func:`auto_chunk`; the whole grid when it fits);
+            ``None``: the whole grid in one window. Along an axis where every window would
+            span the whole axis anyway, one chunk spans it.
+        dtype: storage dtype of the feature mean, TSDF and colour volumes (float32 default;
+            float16 halves them). Counts, weights and ``M2`` are always float32.
+        refined_dtype: storage dtype of ``V_psi`` (default ``dtype``).
+        device: torch device of the volumes and the model.
+        config: the training config of the model (:attr:`UniFFieldModule.config`), needed by
+            :meth:`save`; :meth:`from_checkpoint` sets it.
+        block_size: edge of the blocks of frustum culling and change tracking, voxels.
+        max_window_voxels: bound on a refinement window, voxels (bounds the refiner's memory;
+            see :data:`DEFAULT_MAX_WINDOW_VOXELS`). A single chunk's window may exceed it when
+            even the smallest chunk's does (the halo alone).
+        query_chunk: points per batch in :meth:`query`.
+        average_batch: frames per refined batch in ``"average"`` mode.
+
+    The parts, for methods that reuse them (e.g. T refinements with dropout on, or K ensemble
+    members): :attr:`statistics` (the input volumes), :attr:`plan` (the refinement windows:
+    :meth:`ChunkPlan.refine_into`), :attr:`decoder` (queries of any ``V_psi``).
+
+    >>> box = ([0, 0, 0], [4, 4, 2.5])
+    >>> field = FeatureField.from_checkpoint("model.ckpt", bounds=box)  # doctest: +SKIP
+    >>> field.integrate(frame)  # doctest: +SKIP
+    >>> field.query(np.zeros((5, 3)))["tsdf"].shape  # doctest: +SKIP
+    (5, 1)
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        grid: VoxelGrid,
+        *,
+        mode: str = "lazy",
+        chunk: int | Sequence[int] | str | None = "auto",
+        dtype: torch.dtype = torch.float32,
+        refined_dtype: torch.dtype | None = None,
+        device: str | torch.device = "cpu",
+        config: dict[str, Any] | None = None,
+        block_size: int = 8,
+        max_window_voxels: int = DEFAULT_MAX_WINDOW_VOXELS,
+        query_chunk: int = DEFAULT_QUERY_CHUNK,
+        average_batch: int = 1,
+    ) -> None:
+        from uniffield.model import UniFFieldModel
+
+        if not isinstance(model, UniFFieldModel):
+            raise InputError(f"FeatureField: model must be a UniFFieldModel, got {type(model)}")
+        if not isinstance(grid, VoxelGrid):
+            raise InputError(f"FeatureField: grid must be a VoxelGrid, got {type(grid).__name__}")
+        if mode not in MODES:
+            raise InputError(f"FeatureField: mode must be one of {list(MODES)}, got {mode!r}")
+        for name, v in (
+            ("block_size", block_size),
+            ("max_window_voxels", max_window_voxels),
+            ("query_chunk", query_chunk),
+            ("average_batch", average_batch),
+        ):
+            if int(v) < 1:
+                raise InputError(f"FeatureField: {name} must be >= 1, got {v}")
+        for name, dt in (("dtype", dtype), ("refined_dtype", refined_dtype or dtype)):
+            if not (isinstance(dt, torch.dtype) and dt.is_floating_point):
+                raise InputError(f"FeatureField: {name} must be a float torch dtype, got {dt}")
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.grid = grid
+        self.mode = mode
+        self.dtype = dtype
+        self.refined_dtype = refined_dtype or dtype
+        self.config = config
+        self.block_size = int(block_size)
+        self.max_window_voxels = int(max_window_voxels)
+        self.query_chunk = int(query_chunk)
+        self.average_batch = int(average_batch)
+
+        m, dev = self.model, self.device
+        channels, groups = feature_groups(m)  # checked before the plan and the volumes
+        self._plan = ChunkPlan.for_refiner(
+            m.refiner,
+            grid.dims,
+            chunk,
+            block_size=self.block_size,
+            max_window_voxels=self.max_window_voxels,
+        )
+        self._stats = InputStatistics(m, grid, dtype=dtype, device=dev, block_size=self.block_size)
+        self._decoder = Decoder(m, grid, dev)
+        #: the decoded TSDF at the voxel centres (mesh, fast rendering), and its stale chunks
+        self._cache = DecodedTsdfCache(self._decoder, self._plan)
+        self._volume = RefinedVolume(
+            m,
+            grid,
+            self._plan,
+            mode=mode,
+            dtype=self.refined_dtype,
+            device=dev,
+            channels=channels,
+            groups=groups,
+            average_batch=self.average_batch,
+        )
+        #: frames integrated so far
+        self.frames_integrated = 0
+
+    def __copy__(self) -> FeatureField:
+        """A shallow copy: the volumes are shared, the settings and counters are its own (as
+        for a plain object whose attributes are the parts' attributes)."""
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        for k in ("_stats", "_volume", "_cache"):
+            setattr(new, k, copy.copy(getattr(self, k)))
+        return new
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        grid: VoxelGrid | None = None,
+        bounds: tuple[Any, Any] | None = None,
+        voxel_size: float | None = None,
+        **kw: Any,
+    ) -> FeatureField:
+        """A field of a trained checkpoint (``uniffield train``'s ``.ckpt``).
+
+        Args:
+            path: the checkpoint (:func:`uniffield.training.checkpoint.load_module`).
+            grid: the grid; or
+            bounds: ``(lower, upper)`` world corners, metres: the grid covers them at
+                ``voxel_size`` (default the checkpoint's ``data.voxel_size``), dims rounded up to
+                the refiner's ``multiple_of``, voxel centres on the ``voxel_size`` lattice.
+            voxel_size: metres, with ``bounds``.
+            kw: :class:`FeatureField` keyword arguments (``mode``, ``chunk``, ``dtype``...).
+
+        Raises:
+            InputError: an unreadable checkpoint, or not exactly one of ``grid`` and ``bounds``.
+        """
+        from uniffield.training.checkpoint import load_module
+
+        if (grid is None) == (bounds is None):
+            raise InputError("FeatureField.from_checkpoint: give either grid or bounds")
+        module = load_module(path)
+        model = module.model
+        if grid is None:
+            assert bounds is not None
+            if voxel_size is None:
+                try:
+                    voxel_size = float(module.config["data"]["voxel_size"])
+                except (KeyError, TypeError):
+                    raise InputError(
+                        f"{path}: the checkpoint's config has no data.voxel_size; pass voxel_size"
+                    ) from None
+            mo = int(getattr(model.refiner, "multiple_of", 1))
+            grid = VoxelGrid.from_bounds(bounds[0], bounds[1], float(voxel_size), mo, align=True)
+        kw.setdefault("config", module.config)
+        return cls(model, grid, **kw)
+
+    # ------------------------------------------------------------------ the parts
+    @property
+    def statistics(self) -> InputStatistics:
+        """The input volumes and their running statistics (the field's own: read them)."""
+        return self._stats
+
+    @property
+    def plan(self) -> ChunkPlan:
+        """The output chunks and refinement windows (:meth:`ChunkPlan.refine_into` runs any
+        refiner over them)."""
+        return self._plan
+
+    @property
+    def decoder(self) -> Decoder:
+        """The decoder of ``V_psi`` volumes of this field's model and grid."""
+        return self._decoder
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def channels(self) -> int:
+        """Encoder feature channels ``C``."""
+        return self._stats.channels
+
+    @property
+    def groups(self) -> int:
+        """Indicator groups ``G``."""
+        return self._stats.groups
+
+    @property
+    def multiple_of(self) -> int:
+        """The refiner's ``multiple_of`` (window origins are multiples of it)."""
+        return self._plan.multiple_of
+
+    @property
+    def receptive_radius(self) -> int | None:
+        """Receptive radius of the refiner, voxels (``None``: not local, refined as a whole)."""
+        return self._plan.receptive_radius
+
+    @property
+    def halo(self) -> int:
+        """The refinement windows' halo: ``receptive_radius`` rounded up to ``multiple_of``."""
+        return self._plan.halo
+
+    @property
+    def chunk(self) -> tuple[int, int, int]:
+        """Output chunk edges of the lazy refinement, voxels."""
+        return self._plan.chunk
+
+    @property
+    def last_refined_chunks(self) -> int:
+        """Output chunks recomputed by the last refinement."""
+        return self._volume.last_refined_chunks
+
+    @last_refined_chunks.setter
+    def last_refined_chunks(self, value: int) -> None:
+        self._volume.last_refined_chunks = value
+
+    @property
+    def total_refined_chunks(self) -> int:
+        """Output chunks recomputed in total."""
+        return self._volume.total_refined_chunks
+
+    @total_refined_chunks.setter
+    def total_refined_chunks(self, value: int) -> None:
+        self._volume.total_refined_chunks = value
+
+    @property
+    def last_refined_windows(self) -> int:
+        """Refinement windows run by the last refinement."""
+        return self._volume.last_refined_windows
+
+    @last_refined_windows.setter
+    def last_refined_windows(self, value: int) -> None:
+        self._volume.last_refined_windows = value
+
+    @property
+    def truncation(self) -> float:
+        """TSDF truncation distance, metres (what the renderer needs)."""
+        return float(self.model.truncation) * self.grid.voxel_size
+
+    @property
+    def observed_fraction(self) -> float:
+        """Fraction of the grid's voxels seen by at least one frame."""
+        return float((self._count > 0).float().mean())
+
+    @property
+    def num_chunks(self) -> int:
+        """Output chunks of the lazy refinement."""
+        return self._plan.num_chunks
+
+    # the parts' storage under the names it had before the split (tests and benches read it)
+    @property
+    def _count(self) -> Tensor:
+        return self._stats.count
+
+    @property
+    def _dirty(self) -> Tensor:
+        return self._stats.dirty
+
+    @property
+    def _refined(self) -> Tensor | None:
+        return self._volume.volume
+
+    @_refined.setter
+    def _refined(self, value: Tensor | None) -> None:
+        self._volume.volume = value
+
+    @property
+    def _avg_weight(self) -> Tensor | None:
+        return self._volume.avg_weight
+
+    @property
+    def _pending(self) -> list:
+        return self._volume.pending
+
+    @property
+    def _tsdf_cache(self) -> Tensor | None:
+        return self._cache.volume
+
+    @_tsdf_cache.setter
+    def _tsdf_cache(self, value: Tensor | None) -> None:
+        self._cache.volume = value
+
+    def _tensors(self) -> dict[str, Tensor]:
+        t = self._stats.tensors()
+        for k, v in (
+            ("refined", self._refined),
+            ("avg_weight", self._avg_weight),
+            ("tsdf_cache", self._tsdf_cache),
+        ):
+            if v is not None:
+                t[k] = v
+        return t
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the field's volumes (the model's weights not included)."""
+        return sum(v.numel() * v.element_size() for v in self._tensors().values())
+
+    @property
+    def bytes_per_voxel(self) -> float:
+        return self.memory_bytes / self.grid.num_voxels
+
+    def stats(self) -> dict[str, Any]:
+        """A summary: frames, observed fraction, memory, refinement counters."""
+        lazy = self.mode == "lazy"
+        return {
+            "frames_integrated": self.frames_integrated,
+            "observed_fraction": self.observed_fraction,
+            "memory_bytes": self.memory_bytes,
+            "bytes_per_voxel": self.bytes_per_voxel,
+            "grid_dims": list(self.grid.dims),
+            "voxel_size": self.grid.voxel_size,
+            "mode": self.mode,
+            "dtype": str(self.dtype).replace("torch.", ""),
+            "chunks": self.num_chunks,
+            "dirty_chunks": len(self._volume.stale_chunks(self._dirty).nonzero()) if lazy else 0,
+            "pending_frames": len(self._pending),
+            "last_refined_chunks": self.last_refined_chunks,
+            "total_refined_chunks": self.total_refined_chunks,
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"FeatureField(grid={self.grid.dims} @ {self.grid.voxel_size} m, mode={self.mode!r}, "
+            f"frames={self.frames_integrated}, {self.memory_bytes / 1e6:.1f} MB)"
+        )
+
+    # ------------------------------------------------------------------ integration
+    @torch.no_grad()
+    def integrate(self, frame: RGBDFrame) -> None:
+        """Fuse one frame: its encoder features into the feature statistics, its depth (and colour)
+        into the TSDF; mark what changed for the lazy refinement.
+
+        Args:
+            frame: an :class:`RGBDFrame` (rgb ``(H, W, 3)`` uint8, depth ``(H_d, W_d)`` metres).
+
+        Raises:
+            InputError: naming the frame, for a malformed frame (shapes, dtypes, negative depth,
+                a pose or intrinsics that are not finite or not rigid); the field is unchanged.
+        """
+        prep = self._stats.prepare(frame, self.frames_integrated)
+        self._stats.fuse(prep)
+        self.frames_integrated += 1
+        if self.mode == "average":
+            self._refreshed(self._volume.add(prep))
+
+    def input_volumes(
+        self, lo: Sequence[int] | None = None, hi: Sequence[int] | None = None
+    ) -> Tensor:
+        """``[V_c, V_d, V_u]`` ``(1, in_channels, x, y, z)`` float32 of the box ``[lo, hi)``
+        (default the whole grid), as :meth:`UniFFieldModel.input_volumes` lays them out."""
+        return self._stats.input_volumes(lo, hi)
+
+    def observed(self) -> Tensor:
+        """``(X, Y, Z)`` bool: voxels with a TSDF observation (or, without depth guidance, a
+        feature observation)."""
+        return self._stats.observed()
+
+    # ------------------------------------------------------------------ refinement
+    def _refreshed(self, chunks: Tensor | None) -> None:
+        """The chunks of ``V_psi`` a refinement wrote: their decoded TSDF is stale."""
+        if chunks is not None:
+            self._cache.mark_stale(chunks)
+
+    def _flush_average(self) -> None:
+        """Refine the pending batch from its own input volumes and average it into ``V_psi``."""
+        self._refreshed(self._volume.flush())
+
+    def invalidate(self) -> None:
+        """Mark every input block as changed: the next query refines (and decodes) the whole grid
+        (e.g. after swapping the model's weights, or to time a full refinement)."""
+        self._dirty.fill_(True)
+        self._tsdf_cache = None
+
+    @torch.no_grad()
+    def refined(self) -> Tensor:
+        """``V_psi`` ``(1, field_channels, X, Y, Z)``, brought up to date first.
+
+        Lazy mode re-runs the refiner over the chunks whose inputs changed
+        (:mod:`uniffield.field.scheduler`); average mode refines the pending frames. The tensor
+        is the field's own storage (in ``refined_dtype``): read it, do not write it.
+        """
+        self.model.eval()
+        if self.mode == "average":
+            self._flush_average()
+        else:
+            chunks = self._volume.refresh(self._dirty, self._stats.input_volumes)
+            if chunks is not None:
+                self._dirty.zero_()
+                self._refreshed(chunks)
+        assert self._refined is not None
+        return self._refined[None]
+
+    # ------------------------------------------------------------------ decoding
+    @torch.no_grad()
+    def decoded_tsdf(self) -> Tensor:
+        """The TSDF head at every voxel centre, ``(X, Y, Z)`` float32, kept up to date per chunk:
+        only the chunks refined since the last call are decoded again (what :meth:`mesh` and
+        the fast renderer use). The field's own storage: read it, do not write it."""
+        v = self.refined()[0]
+        return self._cache.update(v, self.query_chunk)
+
+    @torch.no_grad()
+    def _decoded_tsdf_at(self, mask: Tensor) -> Tensor:
+        """The TSDF head at the voxel centres of ``mask`` ``(X, Y, Z)`` bool, +1 elsewhere: the
+        values of :meth:`decoded_tsdf` where the mesh needs them. Read from the cache when it
+        is up to date; otherwise only the masked voxels are decoded (the cache is left as is),
+        so a mesh after new frames decodes what was observed, not the whole grid."""
+        v = self.refined()[0]
+        return self._cache.at(v, mask, self.query_chunk)
+
+    def split_field(self, outputs: Sequence[str] | None = None) -> Any:
+        """The field as a :class:`uniffield.rendering.fast.SplitField` (trilinear features,
+        decoders, the decoded-TSDF cache) on the up-to-date ``V_psi``; ``outputs``: decode only
+        these heads (``"rgb"``, ``"feature"``; the TSDF always)."""
+        v = self.refined()
+        return self._decoder.split_field(v, self.decoded_tsdf(), self.truncation, outputs)
+
+    @property
+    def field_fn(self) -> Callable[[Tensor], dict[str, Tensor]]:
+        """The field as a function ``(P, 3)`` world points to the heads' outputs (``(P, C)``
+        tensors), on the up-to-date ``V_psi``; what :meth:`VolSDFRenderer.render` calls."""
+        return self._decoder.field_fn(self.refined())
+
+    @torch.no_grad()
+    def query(self, points: np.ndarray | Tensor) -> dict[str, Any]:
+        """The field at world points.
+
+        Args:
+            points: ``(N, 3)`` world points, metres (numpy or torch).
+
+        Returns:
+            ``rgb`` (N, 3) in ``[0, 1]``, ``rgb_logvar`` (N, 1), ``feature`` (N, D) and
+            ``feature_logvar`` (N, 1) when the model has a feature head, ``tsdf`` (N, 1) in
+            ``[-1, 1]`` (+1 outside the grid) and ``tsdf_logvar`` (N, 1): float32 numpy arrays
+            for numpy input, tensors on the field's device for tensor input.
+
+        Raises:
+            InputError: when ``points`` is not ``(N, 3)`` or holds non-finite values.
+        """
+        p, as_numpy = self._decoder.check_points(points)  # before refining
+        return self._decoder.evaluate(self.field_fn, p, as_numpy, self.query_chunk)
+
+    # ------------------------------------------------------------------ rendering
+    def _render_maps(
+        self,
+        camera: Camera,
+        fast: bool,
+        options: dict[str, Any],
+        heads: Sequence[str] | None = None,
+    ) -> dict:
+        """The one place that picks the renderer: the model's reference renderer, or the
+        surface-guided one of :mod:`uniffield.rendering.fast`."""
+        if not fast:
+            if options:
+                raise InputError(f"FeatureField.render: options {sorted(options)} need fast=True")
+            renderer: Any = self.model.renderer
+            return renderer.render(self, camera)
+        from uniffield.rendering.fast import render_surface_guided
+
+        return render_surface_guided(
+            self.split_field(heads), camera, renderer=self.model.renderer, **options
+        )
+
+    @torch.no_grad()
+    def render(
+        self,
+        camera: Camera,
+        layers: Sequence[str] = RENDER_LAYERS,
+        *,
+        fast: bool = False,
+        **options: Any,
+    ) -> dict[str, np.ndarray]:
+        """Volume-render the field at a camera.
+
+        Args:
+            camera: the camera (one ray per pixel).
+            layers: maps to return: ``rgb`` (3), ``depth`` (1, z-depth, metres), ``feature``
+                (D; only with a feature head), ``u_rgb``, ``u_feature``, ``u_tsdf`` (1, rendered
+                log-variances), ``opacity``, ``depth_variance``.
+            fast: render surface-guided (:func:`uniffield.rendering.fast.render_surface_guided`,
+                a few samples around the surface of the decoded-TSDF cache) instead of with the
+                model's reference renderer (``n_stratified + n_surface`` samples per ray).
+            options: keyword arguments of ``render_surface_guided`` (``mode``, ``n_samples``...).
+
+        Returns:
+            ``{layer: (H, W, C) float32}``.
+
+        Raises:
+            InputError: an unknown layer (or ``feature`` of a model without a feature head).
+        """
+        if not isinstance(camera, Camera):
+            raise InputError(f"FeatureField.render: expected a Camera, got {type(camera).__name__}")
+        layers = [layers] if isinstance(layers, str) else list(layers)
+        heads = sorted({HEAD_OF_LAYER[k] for k in layers if k in HEAD_OF_LAYER})
+        maps = self._render_maps(camera, fast, options, heads)
+        missing = [k for k in layers if k not in maps]
+        if missing:
+            raise InputError(
+                f"FeatureField.render: no layer(s) {missing}; this field renders {sorted(maps)}"
+            )
+        out = {}
+        for k in layers:
+            v = np.asarray(maps[k], dtype=np.float32)
+            out[k] = v[..., None] if v.ndim == 2 else v
+        return out
+
+    # ------------------------------------------------------------------ meshing
+    @torch.no_grad()
+    def mesh(
+        self,
+        color: str | np.ndarray | Callable[[np.ndarray], np.ndarray] | None = "rgb",
+        level: float = 0.0,
+        extend: int = 0,
+    ) -> Mesh:
+        """Marching-cubes mesh of the decoded TSDF over the observed voxels, with vertex colours.
+
+        Args:
+            color: ``"rgb"`` (the field's colour at the vertices), ``"u_tsdf"``, ``"u_rgb"`` or
+                ``"u_feature"`` (that log-variance at the vertices through a viridis colormap),
+                a ``(V,)`` array (colormapped) or ``(V, 3)`` array of colours in ``[0, 1]`` for the
+                ``V`` vertices, a callable ``vertices (V, 3) -> (V,) or (V, 3)``, or ``None``.
+            level: iso-value, TSDF units.
+            extend: also mesh up to this many voxels (6-connected steps) beyond the observed
+                ones, into voxels outside every frame's view, where the learned prior completes
+                the surface at the edges of the views
+                (:func:`~uniffield.geometry.mesh.completion_mask`); 0: the observed voxels only,
+                like classical fusion.
+
+        Returns:
+            A :class:`~uniffield.types.Mesh` in world coordinates (empty when there is no
+            surface).
+
+        Raises:
+            InputError: an unknown colouring, colours of the wrong length, or a negative
+                ``extend``.
+        """
+        from uniffield.geometry.mesh import completion_mask, extract_mesh
+
+        _check_mesh_color(color)
+        obs = self.observed()
+        if extend:
+            obs = torch.from_numpy(completion_mask(obs, extend, self._count > 0))
+        # decode where the mesh may go; the one place to switch to a narrow-band extraction
+        # (geometry.mesh.narrow_band_mesh)
+        tsdf = self._decoded_tsdf_at(obs)
+        mesh = extract_mesh(tsdf, obs.float(), self.grid, level=level)
+        return mesh if color is None else self.colorize(mesh, color)
+
+    @torch.no_grad()
+    def colorize(
+        self, mesh: Mesh, color: str | np.ndarray | Callable[[np.ndarray], np.ndarray]
+    ) -> Mesh:
+        """``mesh`` with vertex colours from the field (see :meth:`mesh`'s ``color``): several
+        colourings of one extracted mesh need only one marching cubes.
+
+        Raises:
+            InputError: an unknown colouring, or colours of the wrong length.
+        """
+        _check_mesh_color(color)
+        v = mesh.vertices
+        if isinstance(color, str):
+            key = MESH_COLORS[color]
+            if len(v) == 0:
+                vals = np.zeros((0, 3 if key == "rgb" else 1), np.float32)
+            else:
+                out = self.query(v)
+                if key not in out:
+                    raise InputError(f"FeatureField.mesh: the model has no {key!r} output")
+                vals = out[key]
+            cols = np.clip(vals, 0, 1) if key == "rgb" else vals
+        else:
+            cols = np.asarray(color(v) if callable(color) else color, dtype=np.float32)
+        cols = np.asarray(cols, dtype=np.float32)
+        if cols.ndim == 2 and cols.shape[1] == 1:
+            cols = cols[:, 0]
+        if (
+            cols.shape[0] != len(v)
+            or cols.ndim not in (1, 2)
+            or (cols.ndim == 2 and cols.shape[1] != 3)
+        ):
+            raise InputError(
+                f"FeatureField.mesh: colours must be ({len(v)},) or ({len(v)}, 3), got {cols.shape}"
+            )
+        rgb = colormap(cols) if cols.ndim == 1 else np.clip(cols, 0.0, 1.0)
+        return Mesh(mesh.vertices, mesh.faces, rgb)
+
+    # ------------------------------------------------------------------ files
+    def state_tensors(self, include_refined: bool = False) -> dict[str, Tensor]:
+        """The field's state as named tensors (the model's weights as ``model.*``)."""
+        with_refined = include_refined or self.mode == "average"
+        return fileformat.field_state(self.model, self._tensors(), with_refined)
+
+    def save(self, path: str | Path, include_refined: bool = False) -> Path:
+        """Write the field to one self-contained file (:mod:`uniffield.field.fileformat`).
+
+        The file holds the model's config and weights, the running statistics, the grid and the
+        frame count, not ``V_psi`` (recomputed on load) unless ``include_refined`` or in average
+        mode (where it is the state). Pending average-mode frames are refined first.
+
+        Raises:
+            InputError: when the field has no model config (build it with
+                :meth:`from_checkpoint` or pass ``config=``).
+        """
+        if self.config is None:
+            raise InputError(
+                "FeatureField.save: the field has no model config; build it with "
+                "FeatureField.from_checkpoint or pass config=<the training config>"
+            )
+        self._flush_average()
+        meta = fileformat.field_metadata(self, include_refined or self.mode == "average")
+        tensors = {
+            k: v.detach().cpu().contiguous() for k, v in self.state_tensors(include_refined).items()
+        }
+        fileformat.save_field_file(path, tensors, meta)
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | torch.device = "cpu", **kw: Any) -> FeatureField:
+        """A field written by :meth:`save` (no checkpoint needed).
+
+        Args:
+            path: the file.
+            device: torch device.
+            kw: overrides of :class:`FeatureField` keyword arguments (``chunk``, ``query_chunk``).
+
+        Raises:
+            InputError: a file that is not a field, or whose tensors do not fit its config.
+        """
+        tensors, meta = fileformat.read_field(path)
+        model, grid, args = fileformat.field_arguments(path, tensors, meta)
+        rdtype = args["refined_dtype"]  # what a stored V_psi is kept in, whatever kw says
+        field = cls(model, grid, **{**args, "device": device, **kw})
+        own = field._tensors()
+        vols = fileformat.field_volumes(path, tensors, own)
+        for name, v in vols.items():
+            if name == "refined":
+                field._refined = v.to(device, rdtype).clone()
+                continue
+            own[name].copy_(v.to(device))
+        if field._refined is not None and field.mode == "lazy":
+            field._dirty.zero_()
+        field.frames_integrated = int(meta.get("frames_integrated", 0))
+        return field

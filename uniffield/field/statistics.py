@@ -1,0 +1,375 @@
+"""The input volumes of the incremental field: running statistics of the frames, and what changed.
+
+:class:`InputStatistics` holds, over one :class:`~uniffield.types.VoxelGrid`, the running
+statistics the model's input volumes are made of:
+
+- ``V_c``: the per-voxel running mean of the encoder features back-projected from every frame
+  (Atlas, no occlusion test), with the observation count;
+- ``V_u``: ``log1p(count)`` and the per-group mean of the per-channel feature variance. The
+  field keeps the per-group sum of the channels' ``M2`` (``sum_c sum_i (x_ic - mean_c)^2``) rather
+  than one ``M2`` per channel: Welford's update summed over a group's channels is exact
+  (``m2_g += sum_c (x_c - mean_old_c)(x_c - mean_new_c)``) and the model only reads the group mean
+  of the variance (``indicator_groups``), so this costs ``G`` instead of ``C`` channels;
+- ``V_d``: the fused TSDF (and, for a model with ``guidance_prior``, the fused colour) of the
+  input depth, every voxel in view (:func:`~uniffield.fusion.tsdf.integrate_reference`'s maths,
+  visited over the frustum's blocks only); where no depth reached, the model's
+  ``unobserved_tsdf`` / ``occluded_tsdf`` (:func:`uniffield.model.guidance_tsdf`), applied when
+  the input volumes are assembled (:meth:`InputStatistics.input_volumes`).
+
+It also marks the ``block_size``:sup:`3` input blocks whose statistics a frame changed (voxels in
+the frame's view; :attr:`InputStatistics.dirty`), which the lazy refinement
+(:mod:`uniffield.field.scheduler`) reads.
+
+Exactness: the statistics equal what :meth:`UniFFieldModel.input_volumes` computes from the same
+frames in one batch, to float32 rounding (the TSDF bit for bit). The field builds its cameras as the
+training pipeline does (:func:`uniffield.training.data.frames_tensors` rounds intrinsics and poses
+to float32, :func:`uniffield.model.frame_cameras` turns them back into cameras; the depth camera is
+the colour camera scaled to the depth image, as in :func:`uniffield.model.fuse_depth`), so every
+voxel centre projects to the same pixel in both paths.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from uniffield.errors import InputError
+from uniffield.fusion import tsdf as tsdf_fusion
+from uniffield.fusion.features import (
+    block_voxels,
+    feature_intrinsics,
+    project_camera_points,
+    sample_features,
+    visible_blocks,
+    voxel_coords,
+    voxel_points_camera,
+)
+from uniffield.types import Camera, RGBDFrame, VoxelGrid, validate_intrinsics, validate_pose
+
+#: Voxels per step of the frame fusion (bounds temporary memory).
+FUSE_CHUNK = 1 << 18
+#: ``depth_min`` of the TSDF fusion: :func:`uniffield.model.fuse_depth` uses the backend default.
+TSDF_DEPTH_MIN = 0.1
+#: Block edge of the TSDF fusion's voxel-centre decomposition (as in ``integrate_reference``).
+TSDF_BLOCK = 8
+#: Slack of the frustum culling, in voxels: blocks this close outside a frustum plane are still
+#: visited (the per-voxel test decides), so float32 rounding never drops an observation.
+CULL_SLACK = 0.01
+
+
+# ----------------------------------------------------------------------------- pure helpers
+def model_cameras(frame: RGBDFrame) -> tuple[Camera, Camera]:
+    """The colour and depth cameras the model's batch path uses for ``frame``.
+
+    :func:`uniffield.training.data.frames_tensors` stores the colour intrinsics and the pose as
+    float32 and :func:`uniffield.model.frame_cameras` makes cameras of them again; the depth is
+    fused with the colour camera scaled to the depth image (:func:`uniffield.model.fuse_depth`).
+    When the frame has its own colour calibration (``color_intrinsics``), the depth camera is the
+    frame's depth camera instead (the batch path assumes registered images).
+
+    Returns:
+        ``(color_camera, depth_camera)``.
+    """
+    ccam = frame.color_camera
+    pose = np.asarray(frame.camera.pose).astype(np.float32).astype(np.float64)
+    k = np.asarray(ccam.intrinsics).astype(np.float32).astype(np.float64)
+    ccam = Camera(k, ccam.width, ccam.height, pose)
+    hd, wd = frame.depth.shape
+    if frame.color_intrinsics is not None:
+        kd = np.asarray(frame.camera.intrinsics).astype(np.float32).astype(np.float64)
+        return ccam, Camera(kd, wd, hd, pose)
+    dcam = ccam if (ccam.width, ccam.height) == (wd, hd) else ccam.scaled(wd, hd)
+    return ccam, dcam
+
+
+def frustum_blocks(
+    grid: VoxelGrid,
+    camera: Camera,
+    feat_hw: tuple[int, int],
+    depth_min: float,
+    depth_max: float | None,
+    block_size: int,
+    device: torch.device,
+) -> Tensor:
+    """``(B, 3)`` int64 coordinates of the blocks that may hold a voxel centre in the view:
+    :func:`uniffield.fusion.features.visible_blocks` with a slack of :data:`CULL_SLACK` voxels
+    on every frustum plane, so that a voxel the per-voxel float32 test accepts is never culled."""
+    return visible_blocks(
+        grid, camera, feat_hw, depth_min, depth_max, block_size, device, slack=CULL_SLACK
+    )
+
+
+def welford_group_update(
+    count: Tensor, mean: Tensor, m2: Tensor, index: Tensor, values: Tensor
+) -> None:
+    """One observation per indexed voxel into flat running statistics with per-group ``M2``.
+
+    ``n <- n + 1``, ``delta = x - mean``, ``mean <- mean + delta / n`` and, per group ``g`` of
+    contiguous channels, ``m2_g <- m2_g + sum_{c in g} delta_c (x_c - mean_new_c)`` (Welford's
+    update summed over the group: exact). Float32 arithmetic, stored in the volumes' dtypes.
+
+    Args:
+        count: ``(N,)`` float32 counts.
+        mean: ``(C, N)`` running means.
+        m2: ``(G, N)`` float32 per-group sums of squared deviations (``C % G == 0``).
+        index: ``(K,)`` int64 distinct voxel indices.
+        values: ``(K, C)`` the observations.
+    """
+    if index.numel() == 0:
+        return
+    c, g = mean.shape[0], m2.shape[0]
+    n = count[index] + 1.0  # [K]
+    mu = mean[:, index].float()  # [C, K]
+    x = values.T.float()
+    delta = x - mu
+    mu_new = mu + delta / n
+    inc = (delta * (x - mu_new)).view(g, c // g, -1).sum(dim=1)  # [G, K]
+    m2[:, index] = m2[:, index] + inc
+    mean[:, index] = mu_new.to(mean.dtype)
+    count[index] = n
+
+
+def group_variance(count: Tensor, m2: Tensor, channels_per_group: int) -> Tensor:
+    """Per-group mean of the per-channel population variance, ``m2_g / count / (C / G)``.
+
+    Args:
+        count: ``(...)`` counts.
+        m2: ``(G, ...)`` per-group ``M2``.
+        channels_per_group: ``C / G``.
+
+    Returns:
+        ``(G, ...)`` float32, 0 where the count is 0.
+    """
+    c = count.float()[None]
+    v = m2.float() / (c.clamp(min=1) * channels_per_group)
+    return torch.where(c > 0, v, torch.zeros((), dtype=v.dtype, device=v.device))
+
+
+def feature_groups(model: Any) -> tuple[int, int]:
+    """``(C, G)``: the encoder's feature channels and the model's indicator groups.
+
+    Raises:
+        InputError: when ``G`` does not divide ``C``.
+    """
+    channels = int(model.encoder.out_channels)
+    groups = int(model.indicator_groups)
+    if channels % groups:
+        raise InputError(
+            f"FeatureField: indicator_groups={groups} must divide the encoder's {channels} channels"
+        )
+    return channels, groups
+
+
+@dataclass(frozen=True)
+class PreparedFrame:
+    """A validated frame with its encoder features (what both refinement modes need)."""
+
+    frame_id: str
+    features: Tensor  # [C, h, w] float32
+    rgb: Tensor  # [3, H, W] float32 in [0, 1]
+    depth: Tensor  # [H_d, W_d] float32 metres
+    color_camera: Camera
+    depth_camera: Camera
+    tsdf_frame: RGBDFrame
+
+
+# ----------------------------------------------------------------------------- the statistics
+class InputStatistics:
+    """The running statistics of the integrated frames, and the input blocks they changed.
+
+    Args:
+        model: the :class:`~uniffield.model.UniFFieldModel` (its encoder, depth range, guidance
+            settings), already on ``device``.
+        grid: the voxel grid.
+        dtype: storage dtype of the feature mean, TSDF and colour volumes. Counts, weights and
+            ``M2`` are always float32.
+        device: torch device of the volumes.
+        block_size: edge of the blocks of frustum culling and change tracking, voxels.
+
+    Attributes:
+        mean: ``(C, X, Y, Z)`` running feature mean (``dtype``).
+        m2: ``(G, X, Y, Z)`` float32 per-group ``M2``.
+        count: ``(X, Y, Z)`` float32 observation counts.
+        tsdf, weight, color: the fused TSDF (``dtype``), its float32 weight and the fused colour
+            ``(3, X, Y, Z)`` (``dtype``); ``None`` without depth guidance (colour: without
+            ``guidance_prior``).
+        dirty: ``(bx, by, bz)`` bool, the input blocks changed since the consumer (the lazy
+            refinement) last cleared it; all set at first.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        grid: VoxelGrid,
+        *,
+        dtype: torch.dtype,
+        device: torch.device,
+        block_size: int,
+    ) -> None:
+        self.model = model
+        self.grid = grid
+        self.device = device
+        self.block_size = int(block_size)
+        self.channels, self.groups = feature_groups(model)
+        dims, dev = grid.dims, device
+        f32 = torch.float32
+        self.mean = torch.zeros((self.channels, *dims), dtype=dtype, device=dev)
+        self.m2 = torch.zeros((self.groups, *dims), dtype=f32, device=dev)
+        self.count = torch.zeros(dims, dtype=f32, device=dev)
+        self.tsdf: Tensor | None = None
+        self.weight: Tensor | None = None
+        self.color: Tensor | None = None
+        if model.depth_guidance:
+            self.tsdf = torch.ones(dims, dtype=dtype, device=dev)
+            self.weight = torch.zeros(dims, dtype=f32, device=dev)
+            if model.guidance_prior:
+                self.color = torch.zeros((3, *dims), dtype=dtype, device=dev)
+        nb = tuple(math.ceil(s / self.block_size) for s in dims)
+        self.dirty = torch.ones(nb, dtype=torch.bool, device=dev)
+
+    @property
+    def truncation(self) -> float:
+        """TSDF truncation distance, metres."""
+        return float(self.model.truncation) * self.grid.voxel_size
+
+    def tensors(self) -> dict[str, Tensor]:
+        """The volumes by name (``mean``, ``m2``, ``count``, ``dirty``, then those that exist of
+        ``tsdf``, ``weight``, ``color``): the field's own storage."""
+        t = {"mean": self.mean, "m2": self.m2, "count": self.count, "dirty": self.dirty}
+        for k, v in (("tsdf", self.tsdf), ("weight", self.weight), ("color", self.color)):
+            if v is not None:
+                t[k] = v
+        return t
+
+    def observed(self) -> Tensor:
+        """``(X, Y, Z)`` bool: voxels with a TSDF observation (or, without depth guidance, a
+        feature observation)."""
+        return (self.weight > 0) if self.weight is not None else (self.count > 0)
+
+    # ------------------------------------------------------------------ integration
+    def prepare(self, frame: RGBDFrame, number: int = 0) -> PreparedFrame:
+        """Validate a frame completely and run the encoder; nothing is written.
+
+        Args:
+            frame: the frame.
+            number: its position in the stream (names a frame without ``frame_id`` in errors).
+        """
+        if not isinstance(frame, RGBDFrame):
+            raise InputError(
+                f"FeatureField.integrate: expected an RGBDFrame, got {type(frame).__name__}"
+            )
+        who = f"frame {frame.frame_id!r}" if frame.frame_id else (f"frame #{number}")
+        try:
+            tsdf_fusion.check_frame(frame)
+            cam = frame.camera
+            validate_pose(cam.pose, "camera pose")
+            validate_intrinsics(cam.intrinsics, cam.width, cam.height, "camera intrinsics")
+            ccam, dcam = model_cameras(frame)
+        except InputError as e:
+            msg = str(e)
+            raise InputError(msg if msg.startswith(who) else f"{who}: {msg}") from None
+        rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb).astype(np.float32) / 255.0)
+        rgb = rgb.permute(2, 0, 1).contiguous().to(self.device)
+        feats = self.model.encoder(rgb[None])[0].float()
+        if feats.ndim != 3 or feats.shape[0] != self.channels:
+            raise InputError(f"{who}: the encoder gave features {tuple(feats.shape)}")
+        if not torch.isfinite(feats).all():
+            raise InputError(f"{who}: the encoder gave non-finite features")
+        depth = torch.from_numpy(np.array(frame.depth, dtype=np.float32))
+        tframe = RGBDFrame(
+            frame.rgb,
+            depth.numpy(),
+            dcam,
+            frame.frame_id,
+            color_intrinsics=ccam.intrinsics if frame.color_intrinsics is not None else None,
+        )
+        return PreparedFrame(frame.frame_id or who, feats, rgb, depth, ccam, dcam, tframe)
+
+    def fuse(self, prep: PreparedFrame) -> None:
+        """Fuse a prepared frame: its features, then (with depth guidance) its depth and colour;
+        mark the blocks that changed."""
+        self.fuse_features(prep)
+        if self.tsdf is not None:
+            self.fuse_depth(prep)
+
+    def mark_dirty(self, index: Tensor) -> None:
+        """Mark the blocks of the ``(K,)`` flat voxel indices as changed."""
+        if index.numel():
+            bc = voxel_coords(index, self.grid.dims) // self.block_size
+            self.dirty[bc[:, 0], bc[:, 1], bc[:, 2]] = True
+
+    def fuse_features(self, prep: PreparedFrame) -> None:
+        """The frame's encoder features into ``V_c`` and ``V_u`` (Welford, per group)."""
+        m, grid, dev = self.model, self.grid, self.device
+        feats = prep.features
+        feat_hw = (int(feats.shape[1]), int(feats.shape[2]))
+        cam = prep.color_camera
+        bs = self.block_size
+        blocks = frustum_blocks(grid, cam, feat_hw, m.depth_min, m.depth_max, bs, dev)
+        k = feature_intrinsics(cam, feat_hw, dev).float()
+        count, mean = self.count.view(-1), self.mean.view(self.channels, -1)
+        m2 = self.m2.view(self.groups, -1)
+        per = max(1, FUSE_CHUNK // bs**3)
+        for start in range(0, blocks.shape[0], per):
+            index = block_voxels(blocks[start : start + per], bs, grid.dims)
+            pts = voxel_points_camera(grid, cam, index, dev)
+            proj = project_camera_points(pts, k, feat_hw, m.depth_min, m.depth_max)
+            sel = proj.valid.nonzero().squeeze(1)
+            idx = index[sel]
+            welford_group_update(count, mean, m2, idx, sample_features(feats, proj.uv[sel]))
+            self.mark_dirty(idx)
+
+    def fuse_depth(self, prep: PreparedFrame) -> None:
+        """The frame's depth (and colour) into ``V_d``."""
+        assert self.tsdf is not None and self.weight is not None
+        m, grid, dev = self.model, self.grid, self.device
+        ff = tsdf_fusion.prepare_frame(prep.tsdf_frame, dev, TSDF_DEPTH_MIN, m.depth_max)
+        trunc_m = self.truncation
+        dcam = prep.depth_camera
+        hw = (dcam.height, dcam.width)
+        bs = TSDF_BLOCK
+        blocks = frustum_blocks(grid, dcam, hw, 0.0, m.depth_max + trunc_m, bs, dev)
+        a, b = tsdf_fusion.index_to_camera(grid, ff.world_to_camera)
+        tsdf, weight = self.tsdf.view(-1), self.weight.view(-1)
+        color = None if self.color is None else self.color.view(3, -1)
+        per = max(1, FUSE_CHUNK // bs**3)
+        for start in range(0, blocks.shape[0], per):
+            index = block_voxels(blocks[start : start + per], bs, grid.dims)
+            coords = voxel_coords(index, grid.dims)
+            base = torch.div(coords, bs, rounding_mode="floor") * bs
+            pts = tsdf_fusion.voxel_camera_points(base.float(), (coords - base).float(), a, b)
+            before = weight[index].clone()
+            tsdf_fusion.integrate_voxels(tsdf, weight, color, index, pts, ff, trunc_m, math.inf)
+            self.mark_dirty(index[weight[index] != before])
+
+    # ------------------------------------------------------------------ the input volumes
+    def input_volumes(
+        self, lo: Sequence[int] | None = None, hi: Sequence[int] | None = None
+    ) -> Tensor:
+        """``[V_c, V_d, V_u]`` ``(1, in_channels, x, y, z)`` float32 of the box ``[lo, hi)``
+        (default the whole grid), as :meth:`UniFFieldModel.input_volumes` lays them out."""
+        lo = (0, 0, 0) if lo is None else tuple(int(v) for v in lo)
+        hi = self.grid.dims if hi is None else tuple(int(v) for v in hi)
+        sl = tuple(slice(a, b) for a, b in zip(lo, hi))
+        count = self.count[sl]
+        parts = [self.mean[(slice(None), *sl)].float()]
+        if self.tsdf is not None:
+            from uniffield.model import guidance_tsdf
+
+            assert self.weight is not None
+            seen = (self.weight[sl] > 0)[None]
+            m = self.model
+            tsdf = self.tsdf[sl].float()[None]
+            parts.append(guidance_tsdf(tsdf, seen, count > 0, m.unobserved_tsdf, m.occluded_tsdf))
+            if self.color is not None:
+                col = self.color[(slice(None), *sl)].float()
+                parts.append(torch.where(seen, col, torch.full_like(col, 0.5)))
+        var = group_variance(count, self.m2[(slice(None), *sl)], self.channels // self.groups)
+        parts += [torch.log1p(count)[None], var]
+        return torch.cat(parts, dim=0)[None]
