@@ -145,6 +145,7 @@ def test_bad_frames_are_skipped_and_counted_or_fatal_when_strict(tmp_path: Path)
     )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "frame-000003.depth.png" in r.stderr and "expected 16 values" in r.stderr
+    assert "frame-000003.depth.png" in (out / "fuse.log").read_text()  # the log keeps warnings
     m = metrics_of(out)
     assert m["fuse/frames"] == 8 and m["fuse/skipped_frames"] == 2
     r = run(

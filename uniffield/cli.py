@@ -169,11 +169,8 @@ def _remove_if_empty() -> None:
         return
     if any(p.name != ".hydra" and p.suffix != ".log" for p in out.iterdir()):
         return
-    for lg in (
-        logging.getLogger(),
-        logging.getLogger("uniffield.out"),
-        logging.getLogger("uniffield.file"),
-    ):
+    names = ("", "uniffield.out", "uniffield.file", "py.warnings")
+    for lg in map(logging.getLogger, names):
         for h in list(lg.handlers):
             if isinstance(h, logging.FileHandler) and Path(h.baseFilename).parent == out:
                 lg.removeHandler(h)

@@ -12,7 +12,7 @@ UNIFFIELD_API_VERSION = 1
 
 def _make_keyframe_backend(**kwargs: Any) -> Any:
     """Fuses only key frames: frames whose camera moved or turned enough since the last one."""
-    from uniffield.builtin import torch_dtype
+    from uniffield.backends.base import torch_dtype
     from uniffield_example.keyframe import KeyframeBackend  # heavy imports only when selected
 
     if "dtype" in kwargs:

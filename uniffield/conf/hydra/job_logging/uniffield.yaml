@@ -1,6 +1,8 @@
 # Logging of a uniffield run: Hydra's console and <run dir>/<subcommand>.log, plus
 # - uniffield.out: what a subcommand reports (its summary, where its outputs are), printed plain
 #   on the console and kept in the log file;
+# - py.warnings: Python warnings (a skipped frame...) on stderr as Python prints them, and in the
+#   log file;
 # - uniffield.file: the log file only (the error that stopped a run; the console shows it on stderr);
 # - libraries' chatter below WARNING is kept out (sentence-transformers' model-loading line).
 version: 1
@@ -18,6 +20,10 @@ handlers:
     class: logging.StreamHandler
     formatter: plain
     stream: ext://sys.stdout
+  warnings:
+    class: logging.StreamHandler
+    formatter: plain
+    stream: ext://sys.stderr
   file:
     class: logging.FileHandler
     formatter: simple
@@ -33,6 +39,10 @@ loggers:
   uniffield.file:
     level: INFO
     handlers: [file]
+    propagate: false
+  py.warnings:
+    level: WARNING
+    handlers: [warnings, file]
     propagate: false
   sentence_transformers:
     level: WARNING
