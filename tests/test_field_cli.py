@@ -92,6 +92,61 @@ def test_render_and_mesh_work_from_the_field_file_alone(fused: Path, tmp_path: P
     assert r.returncode != 0 and "extend must be an integer >= 0" in r.stderr, r.stderr[-2000:]
 
 
+def test_render_writes_the_feature_pca_picture_and_the_raw_features_only_when_asked(
+    fused: Path, tmp_path: Path
+) -> None:
+    """The default render: every layer's PNG, the small layers' raw arrays, no raw feature map
+    (H x W x D: 472 MB at 640x480 with the shipped checkpoint); raw=[feature] writes it in
+    feature_dtype (float16 by default), of shape (H, W, D)."""
+    field, cams = f"field={fused / 'field.uff'}", f"camera={fused / 'cameras.json'}:1"
+    out = tmp_path / "default"
+    r = run(["render", field, cams, "width=32", "height=24", f"out={out}", "progress=false"])
+    assert r.returncode == 0, r.stderr[-4000:]
+    for layer in ("rgb", "depth", "feature", "u_rgb", "u_feature", "u_tsdf"):
+        assert (out / f"{layer}_00.png").is_file(), layer
+    for layer in ("rgb", "depth", "u_rgb", "u_feature", "u_tsdf"):
+        assert (out / f"{layer}_00.npy").is_file(), layer
+    assert not (out / "feature_00.npy").exists()
+    assert sum(p.stat().st_size for p in out.iterdir()) < 200_000
+    assert "npy: rgb, depth, u_rgb, u_feature, u_tsdf" in r.stdout
+    from PIL import Image
+
+    pca = np.asarray(Image.open(out / "feature_00.png"))
+    assert pca.shape == (24, 32, 3) and pca.std() > 0  # a picture, not a blank
+
+    out = tmp_path / "raw"
+    r = run(["render", field, cams, "width=32", "height=24", "raw=[feature]", f"out={out}"])
+    assert r.returncode == 0, r.stderr[-4000:]
+    feat = np.load(out / "feature_00.npy")
+    d = feat.shape[-1]
+    assert feat.dtype == np.float16 and feat.shape == (24, 32, d) and d > 3
+    assert not (out / "rgb_00.npy").exists() and (out / "rgb_00.png").is_file()
+    out32 = tmp_path / "raw32"
+    r = run(
+        [
+            "render",
+            field,
+            cams,
+            "width=32",
+            "height=24",
+            "layers=[depth,feature]",
+            "raw=all",
+            "feature_dtype=float32",
+            f"out={out32}",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    f32 = np.load(out32 / "feature_00.npy")
+    assert f32.dtype == np.float32 and f32.shape == (24, 32, d)
+    assert np.load(out32 / "depth_00.npy").shape == (24, 32, 1)
+    np.testing.assert_allclose(feat.astype(np.float32), f32, rtol=1e-3, atol=1e-4)
+    # a mistyped layer or dtype is refused by name, before anything renders
+    r = run(["render", field, cams, "raw=[featur]", f"out={tmp_path / 'bad'}"])
+    assert r.returncode != 0 and "featur" in r.stderr and "raw" in r.stderr, r.stderr[-2000:]
+    r = run(["render", field, cams, "feature_dtype=int8", f"out={tmp_path / 'bad2'}"])
+    assert r.returncode != 0 and "feature_dtype" in r.stderr, r.stderr[-2000:]
+
+
 def test_a_damaged_field_file_is_refused_by_name(fused: Path, tmp_path: Path) -> None:
     bad = tmp_path / "bad.uff"
     data = bytearray((fused / "field.uff").read_bytes())

@@ -5,6 +5,7 @@ Spearman correlation of each uncertainty with its error)."""
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -13,21 +14,74 @@ import numpy as np
 from uniffield.types import Camera
 
 
-def feature_pca(*maps: np.ndarray, valid: list[np.ndarray] | None = None) -> list[np.ndarray]:
-    """Project ``(H, W, D)`` feature maps on the first three principal components of all of them
-    together (so that the colours compare), scaled to ``[0, 1]`` by the 1st/99th percentiles."""
-    flat = [m.reshape(-1, m.shape[-1]).astype(np.float64) for m in maps]
-    masks = [v.reshape(-1) for v in valid] if valid else [np.ones(len(f), bool) for f in flat]
-    stack = np.concatenate([f[k] for f, k in zip(flat, masks, strict=True)])
-    if len(stack) < 4:
+def feature_pca(
+    *maps: np.ndarray,
+    valid: list[np.ndarray] | None = None,
+    normalize: bool = True,
+    reference: int | None = None,
+    max_fit: int = 20000,
+) -> list[np.ndarray]:
+    """Project ``(H, W, D)`` feature maps on one basis, the first three principal components of
+    all of them together (or of one reference map), with one scaling, so that the colours
+    compare across the maps: equal features get equal colours in every map.
+
+    Args:
+        valid: per map, an ``(H, W)`` mask of the pixels that count (the others are black).
+        normalize: L2-normalise every feature first (default), the cosine geometry the feature
+            distance and the teachers use: a map and any positive multiple of it get the same
+            colours, as do unit-norm teacher features and rendered ones of smaller norm (a
+            volume-rendered feature is a weighted sum). Zero features are then left out (black).
+        reference: fit the mean and the principal axes on this map's features only (e.g. the
+            teacher's, so that the colours are its axes and the other maps are seen on them);
+            ``None``: on all maps' features together.
+        max_fit: the basis and mean are fitted on at most about this many features (an even
+            stride through the valid ones of all maps).
+
+    Returns:
+        ``(H, W, 3)`` float32 images in ``[0, 1]``: the projections scaled by their 1st/99th
+        percentiles over all the maps' valid pixels, one scaling for all.
+    """
+    flat = [np.asarray(m, np.float32).reshape(-1, m.shape[-1]) for m in maps]
+    masks = [np.asarray(v).reshape(-1) for v in valid] if valid else [None] * len(flat)
+    norms, keep = [], []
+    for f, k in zip(flat, masks, strict=True):
+        n = np.sqrt(np.einsum("ij,ij->i", f, f)) if normalize else None
+        ok = np.ones(len(f), bool) if k is None else k.astype(bool)
+        if n is not None:
+            ok = ok & (n > 1e-12)
+        norms.append(n)
+        keep.append(ok)
+    idx = [np.flatnonzero(k) for k in keep]
+    fit_on = range(len(flat)) if reference is None else [reference]
+    total = sum(len(idx[j]) for j in fit_on)
+    if total < 4:
         return [np.zeros((*m.shape[:2], 3), np.float32) for m in maps]
-    mu = stack.mean(0)
-    _, _, vt = np.linalg.svd(stack[:: max(1, len(stack) // 20000)] - mu, full_matrices=False)
-    proj = [(f - mu) @ vt[:3].T for f in flat]
-    allp = np.concatenate([p[k] for p, k in zip(proj, masks, strict=True)])
+    # the basis: an even stride through the valid features of the fitted maps in turn
+    step, off, fit = max(1, total // max_fit), 0, []
+    for j in fit_on:
+        f, i, n = flat[j], idx[j], norms[j]
+        pick = i[(-off) % step :: step]
+        rows = f[pick].astype(np.float64)
+        fit.append(rows / n[pick, None] if n is not None else rows)
+        off += len(i)
+    x = np.concatenate(fit)
+    mu = x.mean(0)
+    _, vecs = np.linalg.eigh((x - mu).T @ (x - mu))
+    basis = vecs[:, ::-1][:, :3]
+    basis *= np.sign(basis[np.abs(basis).argmax(0), range(basis.shape[1])])  # a fixed sign
+    if basis.shape[1] < 3:
+        basis = np.pad(basis, ((0, 0), (0, 3 - basis.shape[1])))
+    b32, shift = basis.astype(np.float32), mu @ basis
+    proj = []
+    for f, n in zip(flat, norms, strict=True):
+        p = (f @ b32).astype(np.float64)  # (f / |f|) @ B = (f @ B) / |f|: no normalised copy
+        if n is not None:
+            p /= np.maximum(n, 1e-12)[:, None]
+        proj.append(p - shift)
+    allp = np.concatenate([p[k] for p, k in zip(proj, keep, strict=True)])
     lo, hi = np.percentile(allp, 1, axis=0), np.percentile(allp, 99, axis=0)
     out = []
-    for p, k, m in zip(proj, masks, maps, strict=True):
+    for p, k, m in zip(proj, keep, maps, strict=True):
         img = np.clip((p - lo) / np.maximum(hi - lo, 1e-9), 0, 1)
         img[~k] = 0.0
         out.append(img.reshape(*m.shape[:2], 3).astype(np.float32))
@@ -50,6 +104,86 @@ def colormap_image(
     return colormap(values.reshape(-1), lo, hi).reshape(*values.shape[:2], 3)
 
 
+def _depth_top(depth: np.ndarray) -> float:
+    """The top of :func:`uniffield.eval.images.depth_to_rgb`'s default scale of ``depth``."""
+    d = np.asarray(depth, np.float64)
+    ok = np.isfinite(d) & (d > 0)
+    return float(np.percentile(d[ok], 99)) if ok.any() else 1.0
+
+
+@dataclass
+class Tile:
+    """One tile of a panel: an ``(H, W, 3)`` image in ``[0, 1]`` (``None``: a dark tile saying
+    :data:`NO_GT`), its title, and below it either a colour bar (``bar``: ``(lo, hi, unit,
+    colors)``, see :func:`uniffield.eval.images.colorbar`) or a one-line ``caption`` (or
+    nothing)."""
+
+    image: np.ndarray | None
+    title: str
+    bar: tuple[float, float, str, Any] | None = None
+    caption: str = ""
+
+
+#: What a tile without ground truth says.
+NO_GT = "no ground truth"
+
+#: Tiles less than this many pixels high are scaled up (nearest neighbour) by an integer factor
+#: before labelling, so that their titles fit.
+MIN_TILE_HEIGHT = 96
+
+
+def tile_scale(height: int) -> int:
+    """The integer factor tiles ``height`` pixels high are scaled up by in a panel."""
+    return max(1, -(-MIN_TILE_HEIGHT // max(1, int(height))))
+
+
+def compose_panel(rows: list[list[Tile]], gap: int = 2) -> np.ndarray:
+    """Lay out rows of equally sized tiles, each with its title strip above and its colour bar
+    (or caption, or a blank strip of the same height) below, ``gap`` white pixels apart.
+
+    Tiles less than :data:`MIN_TILE_HEIGHT` pixels high are first scaled up by the integer
+    factor :func:`tile_scale` (nearest neighbour: every rendered pixel stays a square block).
+    """
+    from uniffield.eval.images import colorbar, label_size, text_tile, title_strip
+
+    h, w = next(t.image for r in rows for t in r if t.image is not None).shape[:2]
+    f = tile_scale(h)
+    size = label_size(h * f)
+    bar_size = max(10, size - 1)
+    below_h = colorbar(w * f, 0.0, 1.0, size=bar_size).shape[0]
+    cells = []
+    for row in rows:
+        line = []
+        for t in row:
+            if t.image is None:
+                img = text_tile(NO_GT, h * f, w * f, size)
+            else:
+                img = np.asarray(t.image, np.float32)
+            if f > 1 and t.image is not None:
+                img = img.repeat(f, axis=0).repeat(f, axis=1)
+            if t.bar is not None:
+                lo, hi, unit, colors = t.bar
+                below = colorbar(w * f, lo, hi, unit=unit, colors=colors, size=bar_size)
+            elif t.caption:
+                below = title_strip(t.caption, w * f, size=bar_size)
+                below = np.pad(below, ((0, below_h - len(below)), (0, 0), (0, 0)), "edge")
+            else:
+                below = np.ones((below_h, w * f, 3), np.float32)
+            line.append(np.concatenate([title_strip(t.title, w * f, size), img, below[:below_h]]))
+        cells.append(line)
+    cell_h, cell_w = cells[0][0].shape[:2]
+    ncol = max(len(r) for r in cells)
+    panel = np.ones(
+        (len(cells) * cell_h + (len(cells) - 1) * gap, ncol * cell_w + (ncol - 1) * gap, 3),
+        np.float32,
+    )
+    for i, line in enumerate(cells):
+        for j, c in enumerate(line):
+            y, x = i * (cell_h + gap), j * (cell_w + gap)
+            panel[y : y + cell_h, x : x + cell_w] = c
+    return panel
+
+
 def render_panels(
     field: Any,
     scene: Any,
@@ -58,17 +192,31 @@ def render_panels(
     teacher: Any = None,
     fast: bool = True,
 ) -> dict[str, Any]:
-    """Render ``cameras`` and write one PNG panel per view:
+    """Render ``cameras`` and write one PNG panel per view (:func:`compose_panel`):
 
     - row 1: ground-truth rgb | rendered rgb | rgb error | ``u_rgb``;
     - row 2: ground-truth depth | rendered depth | depth error | ``u_tsdf``;
     - row 3: teacher feature PCA | rendered feature PCA | feature cosine distance | ``u_feature``
 
-    (rows without ground truth show black). Returns the metrics: PSNR, depth L1, feature cosine
-    distance and, per uncertainty, the Spearman correlation of the rendered log-variance with
-    the error over the pixels that have ground truth.
+    each tile titled, each colour-mapped one with a colour bar of its range (metres for depth and
+    depth error; log-variances for the uncertainties, scaled by their 2nd/98th percentiles); the
+    two feature tiles share one projection and scaling of the L2-normalised features on the
+    teacher's principal axes (:func:`feature_pca`), so equal colours mean equal feature
+    directions. Tiles without ground
+    truth say so. Returns the metrics: PSNR, depth L1, feature cosine distance and, per
+    uncertainty, the Spearman correlation of the rendered log-variance with the error over the
+    pixels that have ground truth.
     """
-    from uniffield.eval.images import depth_to_rgb, psnr, save_png
+    from uniffield.eval.images import colormap_range, depth_colors, depth_to_rgb, psnr, save_png
+
+    def mapped(
+        values: np.ndarray, title: str, lo: Any = None, hi: Any = None, unit: str = ""
+    ) -> Tile:
+        a, b = colormap_range(values, lo, hi)
+        return Tile(colormap_image(values, lo, hi), title, (a, b, unit, None))
+
+    def depth_tile(d: np.ndarray, vmax: float, title: str) -> Tile:
+        return Tile(depth_to_rgb(d, vmax), title, (0.0, vmax, "m", depth_colors))
 
     has_feat = int(field.model.feature_dim) > 0
     layers = ["rgb", "depth", "u_rgb", "u_tsdf", "opacity"] + (
@@ -82,11 +230,10 @@ def render_panels(
         maps = field.render(cam, layers, fast=fast)
         t_render.append(time.perf_counter() - t0)
         h, w = cam.height, cam.width
-        black = np.zeros((h, w, 3), np.float32)
         rgb = np.clip(maps["rgb"], 0, 1)
         depth = maps["depth"][..., 0]
         gt = scene.render_view(cam) if scene is not None else None
-        rows = []
+        rows: list[list[Tile]] = []
         if gt is not None:
             valid = (gt["depth"] > 0) & (depth > 0)
             rgb_err = np.abs(rgb - gt["rgb"]).mean(-1)
@@ -101,20 +248,40 @@ def render_panels(
                     np.stack([maps["u_tsdf"][..., 0][valid], d_err[valid]])
                 )
             vmax = float(np.percentile(gt["depth"][gt["depth"] > 0], 99)) if valid.any() else None
-            rows.append([gt["rgb"], rgb, colormap_image(np.where(valid, rgb_err, 0), 0, 0.5)])
+            if vmax is None:  # what depth_to_rgb falls back to: the 99th percentile of each
+                vmax = _depth_top(gt["depth"])
             rows.append(
                 [
-                    depth_to_rgb(gt["depth"], vmax),
-                    depth_to_rgb(depth, vmax),
-                    colormap_image(np.where(valid, d_err, 0), 0, 0.2),
+                    Tile(gt["rgb"], "ground truth"),
+                    Tile(rgb, "rendered rgb"),
+                    mapped(np.where(valid, rgb_err, 0), "|rgb error|", 0, 0.5),
+                ]
+            )
+            rows.append(
+                [
+                    depth_tile(gt["depth"], vmax, "depth (gt)"),
+                    depth_tile(depth, vmax, "rendered depth"),
+                    mapped(np.where(valid, d_err, 0), "|depth error|", 0, 0.2, "m"),
                 ]
             )
         else:
             valid = depth > 0
-            rows.append([black, rgb, black])
-            rows.append([black, depth_to_rgb(depth), black])
-        rows[0].append(colormap_image(maps["u_rgb"][..., 0]))
-        rows[1].append(colormap_image(maps["u_tsdf"][..., 0]))
+            rows.append(
+                [
+                    Tile(None, "ground truth"),
+                    Tile(rgb, "rendered rgb"),
+                    Tile(None, "|rgb error|"),
+                ]
+            )
+            rows.append(
+                [
+                    Tile(None, "depth (gt)"),
+                    depth_tile(depth, _depth_top(depth), "rendered depth"),
+                    Tile(None, "|depth error|"),
+                ]
+            )
+        rows[0].append(mapped(maps["u_rgb"][..., 0], "u_rgb (log-var)"))
+        rows[1].append(mapped(maps["u_tsdf"][..., 0], "u_tsdf (log-var)"))
         if has_feat:
             feat = maps["feature"]
             labels = gt.get("labels") if gt is not None else None
@@ -130,14 +297,25 @@ def render_panels(
                     pooled.setdefault("u_feature", []).append(
                         np.stack([maps["u_feature"][..., 0][tvalid], cos_d[tvalid]])
                     )
-                pca_t, pca_o = feature_pca(tf, feat, valid=[tvalid, valid])
-                rows.append([pca_t, pca_o, colormap_image(np.where(tvalid, cos_d, 0), 0, 1)])
+                pca_t, pca_o = feature_pca(tf, feat, valid=[tvalid, valid], reference=0)
+                rows.append(
+                    [
+                        Tile(pca_t, "teacher PCA", caption="teacher's PCA axes"),
+                        Tile(pca_o, "rendered PCA", caption="teacher's PCA axes"),
+                        mapped(np.where(tvalid, cos_d, 0), "cosine distance", 0, 1),
+                    ]
+                )
             else:
                 (pca_o,) = feature_pca(feat, valid=[valid])
-                rows.append([black, pca_o, black])
-            rows[2].append(colormap_image(maps["u_feature"][..., 0]))
-        panel = np.concatenate([np.concatenate(r, axis=1) for r in rows], axis=0)
-        save_png(out / f"view_{k:02d}.png", panel)
+                rows.append(
+                    [
+                        Tile(None, "teacher PCA"),
+                        Tile(pca_o, "rendered PCA"),
+                        Tile(None, "cosine distance"),
+                    ]
+                )
+            rows[2].append(mapped(maps["u_feature"][..., 0], "u_feature (log-var)"))
+        save_png(out / f"view_{k:02d}.png", compose_panel(rows))
     metrics: dict[str, Any] = {f"render/{k}": float(np.mean(v)) for k, v in acc.items()}
     for name, parts in pooled.items():
         both = np.concatenate(parts, axis=1)

@@ -1,5 +1,12 @@
 """``uniffield render field=<file.uff> camera=<cameras.json[:index]>``: render a saved learned
-field at one or more cameras (``rgb``, ``depth``, ``feature``, the uncertainties)."""
+field at one or more cameras (``rgb``, ``depth``, ``feature``, the uncertainties).
+
+Every rendered layer is written as a picture, ``<layer>_<k>.png`` (the feature layer as its
+PCA); the layers in ``raw`` also as arrays, ``<layer>_<k>.npy``. By default ``raw`` holds the
+small layers only: the raw feature map is ``H x W x D`` (384 floats a pixel with the shipped
+checkpoint, 472 MB at 640x480 in float32), written only when asked (``raw=[feature]`` or
+``raw=all``), in ``feature_dtype`` (float16 by default: half the size).
+"""
 
 from __future__ import annotations
 
@@ -13,12 +20,57 @@ from uniffield.commands.common import load_cameras, load_field, run_dir, say
 from uniffield.commands.panels import colormap_image, feature_pca
 from uniffield.errors import ConfigError
 
+#: The layers ``FeatureField.render`` gives (``raw`` entries are checked against them).
+KNOWN_LAYERS = (
+    "rgb",
+    "depth",
+    "feature",
+    "u_rgb",
+    "u_feature",
+    "u_tsdf",
+    "opacity",
+    "depth_variance",
+)
+FEATURE_DTYPES = ("float16", "float32")
+
+
+def raw_layers(value: Any) -> set[str] | None:
+    """The ``raw`` setting as a set of layer names (``None``: every rendered layer, ``raw=all``).
+
+    Raises:
+        ConfigError: an unknown layer name.
+    """
+    if value is None:
+        return set()
+    if isinstance(value, str):
+        if value == "all":
+            return None
+        value = [] if value in ("none", "") else [value]
+    names = {str(x) for x in value}
+    bad = sorted(names - set(KNOWN_LAYERS))
+    if bad:
+        import difflib
+
+        guess = difflib.get_close_matches(bad[0], KNOWN_LAYERS, n=1)
+        hint = f"did you mean {guess[0]}? " if guess else ""
+        raise ConfigError(
+            f"raw: unknown layer(s) {bad}; {hint}choose among {list(KNOWN_LAYERS)}, or raw=all"
+        )
+    return names
+
 
 def run(cfg: DictConfig) -> dict[str, Any]:
     """``uniffield render field=<file> camera=<json>``: render layers of a saved field at one or
-    more cameras; writes ``<layer>_<k>.png`` (colour-mapped) and ``<layer>_<k>.npy`` (raw)."""
+    more cameras; writes ``<layer>_<k>.png`` (colour-mapped; the feature layer as its PCA) and,
+    for the layers in ``raw``, ``<layer>_<k>.npy`` (float32; the feature in ``feature_dtype``)."""
     from uniffield.eval.images import depth_to_rgb, save_png
 
+    raw = raw_layers(cfg.get("raw"))
+    feature_dtype = str(cfg.get("feature_dtype", "float16"))
+    if feature_dtype not in FEATURE_DTYPES:
+        raise ConfigError(
+            f"feature_dtype must be one of {list(FEATURE_DTYPES)}, got {feature_dtype!r}"
+        )
     out = run_dir(cfg)
     field = load_field(cfg, "render")
     if cfg.camera is None:
@@ -27,7 +79,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     layers = [str(x) for x in cfg.layers]
     if not field.model.feature_dim:
         layers = [x for x in layers if x not in ("feature", "u_feature")]
-    times = []
+    times, written = [], set()
     for k, cam in enumerate(cameras):
         if cfg.width is not None and cfg.height is not None:
             cam = cam.scaled(int(cfg.width), int(cfg.height))
@@ -35,7 +87,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         maps = field.render(cam, layers, fast=bool(cfg.fast))
         times.append(time.perf_counter() - t0)
         for name, m in maps.items():
-            np.save(out / f"{name}_{k:02d}.npy", m)
+            if raw is None or name in raw:
+                np.save(
+                    out / f"{name}_{k:02d}.npy", m.astype(feature_dtype) if name == "feature" else m
+                )
+                written.add(name)
             if name == "rgb":
                 img = np.clip(m, 0, 1)
             elif name == "depth":
@@ -53,6 +109,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     write_metrics(out / "metrics.json", metrics)
     say(
         f"uniffield render: {len(cameras)} view(s) of {cfg.field} ({', '.join(layers)}), "
-        f"{metrics['render/s_per_view']:.3g} s per view; outputs in {out.resolve()}"
+        f"{metrics['render/s_per_view']:.3g} s per view; outputs in {out.resolve()} (png: "
+        f"{', '.join(maps)}; npy: {', '.join(x for x in maps if x in written) or 'none, see raw='})"
     )
     return metrics
