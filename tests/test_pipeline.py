@@ -201,6 +201,8 @@ def test_demo_writes_everything(tmp_path: Path) -> None:
     assert q["rgb"].shape == (100, 3) and q["feature"].shape == (100, 384)
     assert "━" in r.stdout or "integrating" in r.stdout  # the progress bar
     assert str(out.resolve()) in r.stdout  # where the outputs are
+    assert "sentence_transformers" not in r.stdout + r.stderr  # no library chatter
+    assert "integrated into the learned field" in (out / "demo.log").read_text()
 
 
 @pytest.mark.slow

@@ -352,13 +352,17 @@ class UniFFieldModel(nn.Module):
         return out
 
 
-def build_model(cfg: Any, feature_dim: int) -> UniFFieldModel:
+def build_model(cfg: Any, feature_dim: int, registries: Any = None) -> UniFFieldModel:
     """The model a training config describes (``encoder``, ``refiner``, ``head``, ``renderer``
-    groups and the ``model`` keys)."""
-    from uniffield import plugins
+    groups and the ``model`` keys), its components built by ``registries`` (default: the
+    process-wide ones of :func:`uniffield.plugins.registries`, first-party and plugins)."""
     from uniffield.errors import ConfigError
 
-    regs = plugins.registries()
+    if registries is None:
+        from uniffield import plugins
+
+        registries = plugins.registries()
+    regs = registries
     encoder = regs.build("encoder", cfg["encoder"])
     renderer = regs.build("renderer", cfg["renderer"])
     if encoder is None or renderer is None:
