@@ -203,9 +203,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"uniffield: unknown subcommand {sub!r}\n", file=sys.stderr)
         print(_usage(), file=sys.stderr)
         return 2
-    if sub == "plugins":
-        return _plugins_command(rest)
-    return _hydra_command(sub, rest)
+    try:
+        if sub == "plugins":
+            return _plugins_command(rest)
+        return _hydra_command(sub, rest)
+    except BrokenPipeError:  # the output went to `head` or similar, which stopped reading
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -274,7 +274,10 @@ def help_text(name: str, description: str, args: Sequence[str], report: Any) -> 
     from omegaconf import OmegaConf
 
     overrides = [a for a in (plain_overrides(args) or []) if not a.startswith("hydra")]
-    cfg = compose(name, overrides, report.searchpath)
+    try:
+        cfg = compose(name, overrides, report.searchpath)
+    except Exception:  # overrides that do not compose: the help of the defaults
+        cfg = compose(name, [], report.searchpath)
     choices = OmegaConf.to_container(cfg.hydra.runtime.choices) or {}
     regs = report.registries
     lines = [
