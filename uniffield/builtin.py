@@ -136,24 +136,6 @@ def _minilm(device: str = "cpu", batch_size: int = 64, prompt: str = "{}") -> An
     return MiniLMTextEncoder(device=device, batch_size=batch_size, prompt=prompt)
 
 
-def _text_encoder(registry: Registries, spec: Any) -> Any:
-    """A teacher's text encoder: a registered name or a config mapping, built with the same
-    registries the teacher was registered in (so no component imports the plugin loader)."""
-    from collections.abc import Mapping
-
-    from uniffield.errors import ConfigError
-
-    if isinstance(spec, str | Mapping):
-        cfg = {"name": spec} if isinstance(spec, str) else dict(spec)
-        built = registry.build("text_encoder", cfg)
-        if built is None:
-            raise ConfigError(
-                "teacher=label_embedding needs a text encoder; text_encoder=none switches it off"
-            )
-        return built
-    return spec  # a ready encoder (or a mistake the teacher names)
-
-
 def _label_embedding(registry: Registries) -> Any:
     """The ``label_embedding`` factory, building its text encoder through ``registry``."""
 
@@ -166,10 +148,13 @@ def _label_embedding(registry: Registries) -> Any:
         normalize: bool = True,
     ) -> Any:
         """Synthetic teacher: class-name text embeddings pooled to patches, like MaskCLIP's."""
-        from uniffield.teachers.label_embedding import LabelEmbeddingTeacher
+        from uniffield.teachers.label_embedding import (
+            LabelEmbeddingTeacher,
+            resolve_text_encoder,
+        )
 
         return LabelEmbeddingTeacher(
-            _text_encoder(registry, text_encoder),
+            resolve_text_encoder(text_encoder, registry),
             class_names,
             patch=patch,
             smoothing=smoothing,

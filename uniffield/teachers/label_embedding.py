@@ -179,6 +179,33 @@ def check_text_encoder(text_encoder: Any) -> TextEncoder:
     )
 
 
+def resolve_text_encoder(text_encoder: Any, registries: Any = None) -> TextEncoder:
+    """A text encoder from a registered name, a config mapping, or a ready object.
+
+    Args:
+        text_encoder: ``"minilm"`` / ``"hashing"`` (a registered ``text_encoder`` name), a
+            mapping with a ``name`` key and the encoder's keys, or an object with ``dim`` and
+            ``encode``.
+        registries: the :class:`~uniffield.registry.Registries` that build a name or mapping
+            (``uniffield.plugins.registries()``; the teacher's factory passes its own). This
+            module does not import the plugin loader, so it is needed for names and mappings.
+    """
+    if isinstance(text_encoder, str | Mapping):
+        if registries is None:
+            raise ConfigError(
+                f"resolve_text_encoder: building {text_encoder!r} needs registries= "
+                "(e.g. uniffield.plugins.registries())"
+            )
+        cfg = {"name": text_encoder} if isinstance(text_encoder, str) else dict(text_encoder)
+        built = registries.build("text_encoder", cfg)
+        if built is None:
+            raise ConfigError(
+                "teacher=label_embedding needs a text encoder; text_encoder=none switches it off"
+            )
+        return built
+    return check_text_encoder(text_encoder)
+
+
 class LabelEmbeddingTeacher:
     """Class-name text embeddings of a frame's labels, pooled to patches and L2-normalised.
 
