@@ -93,7 +93,7 @@ def test_one_line_errors_for_device_checkpoint_and_render(tmp_path: Path) -> Non
     torch.save({"a": Path("x")}, fake)  # a pickle with a Python object in it
     r = run(["fuse", f"model.checkpoint={fake}", *TINY, f"out={tmp_path / 'ck'}"])
     assert r.returncode == 1
-    assert f"{fake}: not a UniFField checkpoint" in r.stderr
+    assert f"{fake}: not a loadable UniFField checkpoint" in r.stderr
     assert "weights_only=False" not in r.stderr and "weights_only` set to `False" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     r = run(["render", f"out={tmp_path / 'r'}"])

@@ -39,7 +39,7 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated files, pickles with code, other formats
-        raise InputError(f"{p}: not a UniFField checkpoint ({_load_failure(e)})") from None
+        raise InputError(f"{p}: not a loadable UniFField checkpoint ({_load_failure(e)})") from None
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "hyper_parameters" not in ckpt:
         raise InputError(
             f"{p}: not a UniFField training checkpoint (no state_dict/hyper_parameters)"
