@@ -131,3 +131,37 @@ def test_train_prints_lightning_once_without_adverts(tmp_path: Path) -> None:
     assert len(gpu) == 1, text
     log = (out / "train.log").read_text()
     assert "GPU available" in log and "uniffield train: 2 steps" in log
+
+
+def test_free_form_mappings_and_hints(tmp_path: Path) -> None:
+    """Keys of free-form mappings may be appended; a key only missing its ``+`` is told so; a
+    nested key names the first part that is missing."""
+    r = run(["train", "+data.scene_overrides.stride=10", "--cfg", "job"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "stride: 10" in r.stdout
+    r = run(["export", "+options.color_format=jpg", "--cfg", "job"])
+    assert r.returncode == 0 and "color_format: jpg" in r.stdout, r.stderr[-2000:]
+    r = run(["train", "trainer.gradient_clip_val=1"])
+    assert r.returncode == 2 and "append it with +trainer.gradient_clip_val=" in r.stderr
+    r = run(["fuse", "+model.foo.bar=1"])
+    assert r.returncode == 2 and r.stderr.startswith("uniffield fuse: error: model.foo: no such")
+    r = run(["train", "+trainer.callbacks=[]"])
+    assert r.returncode == 2 and "uniffield train sets it itself" in r.stderr
+
+
+def test_hydra_options_keep_working_with_plugins() -> None:
+    """The plugins' search path is placed so that options with values still parse."""
+    r = run(["fuse", "--info", "searchpath"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "uniffield_example" in r.stdout
+    r = run(["fuse", "grid.voxel_size=0.2", "--cfg", "job"])
+    assert r.returncode == 0 and "voxel_size: 0.2" in r.stdout, r.stderr[-2000:]
+
+
+def test_a_failed_run_never_removes_what_it_did_not_write(tmp_path: Path) -> None:
+    out = tmp_path / "logs"
+    out.mkdir()
+    (out / "mine.log").write_text("the user's own log\n")
+    r = run(["fuse", "+backend.zzz=1", *TINY, f"out={out}"])
+    assert r.returncode == 1
+    assert (out / "mine.log").read_text() == "the user's own log\n"

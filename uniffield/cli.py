@@ -153,21 +153,25 @@ def _error(name: str, e: BaseException) -> None:
 
 
 def _remove_if_empty() -> None:
-    """Remove the run directory of a failed run when it holds nothing but Hydra's bookkeeping
-    (``.hydra/`` and the log): a failed run leaves no empty folders behind."""
+    """Remove what a failed run wrote when it wrote no output: Hydra's ``.hydra/config.yaml``,
+    ``hydra.yaml``, ``overrides.yaml`` and the run's ``<job>.log``, then the folders if that
+    left them empty. Nothing else is touched (a folder holding anything else stays as it is)."""
     import logging
-    import shutil
     from pathlib import Path
 
     from hydra.core.hydra_config import HydraConfig
 
     try:
-        out = Path(HydraConfig.get().runtime.output_dir)
+        hc = HydraConfig.get()
     except ValueError:
         return
-    if not out.is_dir():
+    out, job_name = Path(hc.runtime.output_dir), str(hc.job.name)
+    meta = out / ".hydra"
+    ours = {meta, out / f"{job_name}.log"}
+    bookkeeping = {meta / n for n in ("config.yaml", "hydra.yaml", "overrides.yaml")}
+    if not out.is_dir() or any(p not in ours for p in out.iterdir()):
         return
-    if any(p.name != ".hydra" and p.suffix != ".log" for p in out.iterdir()):
+    if meta.exists() and (not meta.is_dir() or any(p not in bookkeeping for p in meta.iterdir())):
         return
     names = ("", "uniffield.out", "uniffield.file", "py.warnings")
     for lg in map(logging.getLogger, names):
@@ -175,7 +179,14 @@ def _remove_if_empty() -> None:
             if isinstance(h, logging.FileHandler) and Path(h.baseFilename).parent == out:
                 lg.removeHandler(h)
                 h.close()
-    shutil.rmtree(out, ignore_errors=True)
+    for p in [*bookkeeping, out / f"{job_name}.log"]:
+        if p.is_file():
+            p.unlink()
+    for d in (meta, out):
+        try:
+            d.rmdir()
+        except OSError:
+            return
 
 
 def _explain_missing_config(rep: Any) -> None:

@@ -63,19 +63,39 @@ def plain_overrides(args: Sequence[str]) -> list[str] | None:
     return out
 
 
+#: Options whose value follows as the next argument (for placing overrides beside the user's).
+_OPTION_VALUES = _WITH_VALUE | {
+    "--config-path",
+    "-cp",
+    "--config-name",
+    "-cn",
+    "--config-dir",
+    "-cd",
+    "--experimental-rerun",
+}
+#: ``--info``'s optional value.
+_INFO_CHOICES = {"all", "config", "defaults", "defaults-tree", "plugins", "searchpath"}
+
+
 def with_extra_overrides(args: Sequence[str], extra: Sequence[str]) -> list[str]:
-    """``args`` with ``extra`` overrides placed next to the user's own: Hydra's parser takes the
-    overrides as one run of positional arguments, so they must not be split by an option."""
-    skip = False
-    for i, a in enumerate(args):
-        if skip:
-            skip = False
+    """``args`` with ``extra`` overrides placed right before the user's first override (Hydra's
+    parser takes the overrides as one run of positional arguments, so an option must not split
+    them), or at the end when there is none."""
+    i = 0
+    while i < len(args):
+        a = args[i]
+        name = a.split("=", 1)[0]
+        if name in _OPTION_VALUES and "=" not in a:
+            i += 2
             continue
-        if a.split("=", 1)[0] in _WITH_VALUE and "=" not in a:
-            skip = True
+        if name in ("--info", "-i") and "=" not in a:
+            i += 2 if i + 1 < len(args) and args[i + 1] in _INFO_CHOICES else 1
             continue
+        if name in ("--shell-completion", "-sc"):
+            return [*args, *extra]  # its "install=bash" is not an override
         if not a.startswith("-"):
             return [*args[:i], *extra, *args[i:]]
+        i += 1
     return [*args, *extra]
 
 
@@ -153,40 +173,80 @@ def _factory_keys(kind: str, cfg: Any) -> tuple[set[str], bool]:
     return named, any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
 
 
+#: ``lightning.Trainer`` arguments ``uniffield train`` sets itself (``+trainer.<them>`` clashes).
+_TRAINER_OWN = {"callbacks", "logger", "default_root_dir", "enable_progress_bar"}
+#: Config mappings whose keys are free-form (passed on as they are): anything may be added there.
+OPEN_MAPPINGS = ("options", "data.scene_overrides")
+
+
 def _trainer_keys() -> set[str]:
     import lightning as L
 
-    return set(inspect.signature(L.Trainer.__init__).parameters) - {"self"}
+    return set(inspect.signature(L.Trainer.__init__).parameters) - {"self"} - _TRAINER_OWN
+
+
+def _top_keys(cfg: Any) -> list[str]:
+    return [str(k) for k in cfg if k != "hydra"]
+
+
+def _appendable(key: str, node: Any) -> bool | None:
+    """Whether a key absent from its parent's config is read anyway: ``True`` (the component's
+    factory or ``lightning.Trainer`` takes it, or its parent is free-form), ``False`` (nothing
+    reads it), ``None`` (a factory taking any keyword: it names what it refuses)."""
+    parent, _, leaf = key.rpartition(".")
+    group = key.split(".")[0]
+    if any(parent == m or parent.startswith(m + ".") for m in OPEN_MAPPINGS):
+        return True
+    if parent == group and group in KINDS:
+        named, takes_any = _factory_keys(group, node)
+        if leaf in named:
+            return True
+        return None if takes_any else False
+    if parent == "trainer" == group:
+        return leaf in _trainer_keys()
+    return False
+
+
+def _missing_part(key: str, base: Any) -> tuple[str, Any]:
+    """The first part of ``key`` that ``base`` lacks (``model.foo`` of ``model.foo.bar``) and the
+    node it is missing from."""
+    from omegaconf import DictConfig, OmegaConf
+
+    parts = key.split(".")
+    node = base
+    for i, part in enumerate(parts[:-1]):
+        child = node.get(part) if isinstance(node, DictConfig) else None
+        if child is None:
+            return ".".join(parts[: i + 1]), node
+        node = child
+    return key, OmegaConf.select(base, ".".join(parts[:-1])) if len(parts) > 1 else base
 
 
 def _check_added(key: str, base: Any) -> None:
     """An appended ``+key``: refused unless something reads it (see the module docstring)."""
-    from omegaconf import DictConfig, OmegaConf
+    from omegaconf import DictConfig
 
-    parent, _, leaf = key.rpartition(".")
-    node = OmegaConf.select(base, parent) if parent else base
-    if node is None:
-        top = key.split(".")[0]
-        keys = [k for k in base if k != "hydra"]
-        raise _unknown_key(top, keys)
-    if not isinstance(node, DictConfig) or leaf in node:
+    missing, node = _missing_part(key, base)
+    if missing != key:  # an intermediate mapping does not exist
+        if _appendable(key, None) is True:
+            return
+        keys = _top_keys(node) if node is base else [str(k) for k in node]
+        raise _unknown_key(missing, keys)
+    if not isinstance(node, DictConfig) or key.rpartition(".")[2] in node:
         return  # not ours to judge (Hydra reports an existing key itself)
-    known = [str(k) for k in node]
+    known = [str(k) for k in node] if node is not base else _top_keys(base)
+    ok = _appendable(key, node)
+    if ok is True:
+        return
     group = key.split(".")[0]
-    if parent == group and group in KINDS:
-        named, takes_any = _factory_keys(group, node)
-        if leaf in named:
-            return
-        accepted = sorted(set(known) | named)
-        if not takes_any or _closest(leaf, accepted) is not None:
-            raise _unknown_key(key, accepted)
-        return  # a factory taking any keyword: it names what it refuses
-    if parent == "trainer" == group:
-        accepted = sorted(_trainer_keys())
-        if leaf in accepted:
-            return
-        raise _unknown_key(key, accepted, "; see lightning.Trainer's arguments")
-    raise _unknown_key(key, known)
+    if key.rpartition(".")[0] == "trainer" and key.rpartition(".")[2] in _TRAINER_OWN:
+        raise ConfigError(f"{key}: uniffield train sets it itself (checkpoints, logs, progress)")
+    if key.rpartition(".")[0] == "trainer":
+        raise _unknown_key(key, sorted(_trainer_keys()), "; see lightning.Trainer's arguments")
+    accepted = sorted(set(known) | (_factory_keys(group, node)[0] if group in KINDS else set()))
+    if ok is None and _closest(key.rpartition(".")[2], accepted) is None:
+        return  # a factory taking any keyword, and no near miss: it names what it refuses
+    raise _unknown_key(key, accepted)
 
 
 def check_overrides(name: str, args: Sequence[str], searchpath: Sequence[str] = ()) -> None:
@@ -205,6 +265,12 @@ def check_overrides(name: str, args: Sequence[str], searchpath: Sequence[str] = 
     if parsed is None:
         return
     lines = [line for _, line in parsed]
+    sweeps = [o for o, _ in parsed if o.is_sweep_override()]
+    if sweeps:  # a sweep over a group choice: jobs compose differently; Hydra checks each one
+        defaults = compose(name, [], searchpath)
+        groups = set(OmegaConf.select(defaults, "hydra.runtime.choices") or {})
+        if any(o.key_or_group in groups or "/" in o.key_or_group for o in sweeps):
+            return
     try:
         cfg = compose(name, lines, searchpath)
     except ConfigCompositionException as e:
@@ -217,19 +283,17 @@ def check_overrides(name: str, args: Sequence[str], searchpath: Sequence[str] = 
             base = compose(name, rest, searchpath)
         except ConfigCompositionException:
             return
-        parent = key.rpartition(".")[0]
-        node = OmegaConf.select(base, parent) if parent else base
-        if node is None:
-            raise _unknown_key(key.split(".")[0], [k for k in base if k != "hydra"]) from None
-        known = [str(k) for k in node] if hasattr(node, "keys") else []
-        group = key.split(".")[0]
-        note = (
-            f"; a key that {group}={node.get('name')} takes but its config does not list is "
-            f"appended with +{key}=..."
-            if parent == group and group in KINDS and hasattr(node, "get")
-            else ""
-        )
-        raise _unknown_key(key, known, note) from None
+        missing, node = _missing_part(key, base)
+        if missing != key:
+            keys = _top_keys(node) if node is base else [str(k) for k in node]
+            raise _unknown_key(missing, keys) from None
+        if _appendable(key, node):
+            raise ConfigError(
+                f"{key}: not in the config, but {key.split('.')[0]} takes it: append it with "
+                f"+{key}=..."
+            ) from None
+        known = [str(k) for k in node] if node is not base else _top_keys(base)
+        raise _unknown_key(key, known) from None
     choices = OmegaConf.select(cfg, "hydra.runtime.choices") or {}
     added = [
         o

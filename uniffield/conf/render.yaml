@@ -13,7 +13,8 @@ camera: null          # a JSON camera or list of cameras (cameras.json of a fuse
 #   Raw .npy: rgb 3.7 MB (230 kB), each one-channel layer 1.2 MB (77 kB), the feature map
 #   472 MB float32 / 236 MB float16 (29 / 15 MB); a PNG is 90-180 kB (11-21 kB).
 layers: [rgb, depth, feature, u_rgb, u_feature, u_tsdf]
-# layers also written raw, as <layer>_<k>.npy (H x W x C float32): the small ones by default; add
+# layers also written raw, as <layer>_<k>.npy (H x W x C float32; the feature map in
+# feature_dtype): the small ones by default; add
 # `feature` (raw=[rgb,depth,feature], or raw=all) for the H x W x D feature map, [] for none
 raw: [rgb, depth, u_rgb, u_feature, u_tsdf]
 feature_dtype: float16  # dtype of feature_<k>.npy: float16 (half the size; <5e-4 relative error,
