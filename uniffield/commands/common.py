@@ -125,6 +125,21 @@ def frame_indices(scene: Scene, stride: int, max_frames: int | None) -> list[int
     return idx
 
 
+def open_frames(cfg: DictConfig) -> tuple[Scene, FrameStream]:
+    """The configured scene (``dataset``, built through the registries) and the stream of its
+    frames that ``stride``, ``max_frames`` and ``strict`` select."""
+    from uniffield import plugins
+
+    scene = plugins.registries().build("dataset", cfg.dataset)
+    indices = frame_indices(scene, int(cfg.stride), cfg.max_frames)
+    return scene, FrameStream(scene, indices, cfg.strict)
+
+
+def summary(metrics: dict[str, Any], keys: Sequence[str]) -> str:
+    """``key=value, ...`` of those ``keys`` that ``metrics`` has (4 significant digits)."""
+    return ", ".join(f"{k}={metrics[k]:.4g}" for k in keys if k in metrics)
+
+
 def resolve_grid(
     gcfg: DictConfig, scene: Scene, frames: FrameStream, depth_max: float = 5.0
 ) -> VoxelGrid:

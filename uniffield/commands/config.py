@@ -43,27 +43,7 @@ _HANDS_OFF = {
 }
 
 
-def plain_overrides(args: Sequence[str]) -> list[str] | None:
-    """The ``key=value`` overrides of a command line, or ``None`` when an option hands the
-    command line to Hydra alone (another config, ``--info``, shell completion)."""
-    out, skip = [], False
-    for a in args:
-        if skip:
-            skip = False
-            continue
-        name = a.split("=", 1)[0]
-        if name in _HANDS_OFF:
-            return None
-        if name in _WITH_VALUE and "=" not in a:
-            skip = True
-            continue
-        if a.startswith("-"):
-            continue
-        out.append(a)
-    return out
-
-
-#: Options whose value follows as the next argument (for placing overrides beside the user's).
+#: Options whose value follows as the next argument.
 _OPTION_VALUES = _WITH_VALUE | {
     "--config-path",
     "-cp",
@@ -77,26 +57,45 @@ _OPTION_VALUES = _WITH_VALUE | {
 _INFO_CHOICES = {"all", "config", "defaults", "defaults-tree", "plugins", "searchpath"}
 
 
-def with_extra_overrides(args: Sequence[str], extra: Sequence[str]) -> list[str]:
-    """``args`` with ``extra`` overrides placed right before the user's first override (Hydra's
-    parser takes the overrides as one run of positional arguments, so an option must not split
-    them), or at the end when there is none."""
+def _scan(args: Sequence[str]) -> tuple[list[int], bool]:
+    """The positions of the ``key=value`` overrides in a command line (options' values skipped),
+    and whether an option hands the command line to Hydra alone (another config, ``--info``,
+    shell completion, whose ``install=bash`` is not an override)."""
+    found: list[int] = []
+    hands_off = False
     i = 0
     while i < len(args):
         a = args[i]
         name = a.split("=", 1)[0]
+        hands_off |= name in _HANDS_OFF
+        if name in ("--shell-completion", "-sc"):
+            break
         if name in _OPTION_VALUES and "=" not in a:
             i += 2
             continue
         if name in ("--info", "-i") and "=" not in a:
             i += 2 if i + 1 < len(args) and args[i + 1] in _INFO_CHOICES else 1
             continue
-        if name in ("--shell-completion", "-sc"):
-            return [*args, *extra]  # its "install=bash" is not an override
         if not a.startswith("-"):
-            return [*args[:i], *extra, *args[i:]]
+            found.append(i)
         i += 1
-    return [*args, *extra]
+    return found, hands_off
+
+
+def plain_overrides(args: Sequence[str]) -> list[str] | None:
+    """The ``key=value`` overrides of a command line, or ``None`` when an option hands the
+    command line to Hydra alone (another config, ``--info``, shell completion)."""
+    found, hands_off = _scan(args)
+    return None if hands_off else [args[i] for i in found]
+
+
+def with_extra_overrides(args: Sequence[str], extra: Sequence[str]) -> list[str]:
+    """``args`` with ``extra`` overrides placed right before the user's first override (Hydra's
+    parser takes the overrides as one run of positional arguments, so an option must not split
+    them), or at the end when there is none."""
+    found, _ = _scan(args)
+    at = found[0] if found else len(args)
+    return [*args[:at], *extra, *args[at:]]
 
 
 def _searchpath_override(searchpath: Sequence[str]) -> list[str]:
@@ -207,6 +206,11 @@ def _appendable(key: str, node: Any) -> bool | None:
     return False
 
 
+def _keys_of(node: Any, base: Any) -> list[str]:
+    """The keys of a config node (the root's without ``hydra``)."""
+    return _top_keys(base) if node is base else [str(k) for k in node]
+
+
 def _missing_part(key: str, base: Any) -> tuple[str, Any]:
     """The first part of ``key`` that ``base`` lacks (``model.foo`` of ``model.foo.bar``) and the
     node it is missing from."""
@@ -226,25 +230,27 @@ def _check_added(key: str, base: Any) -> None:
     """An appended ``+key``: refused unless something reads it (see the module docstring)."""
     from omegaconf import DictConfig
 
+    parent, _, leaf = key.rpartition(".")
     missing, node = _missing_part(key, base)
     if missing != key:  # an intermediate mapping does not exist
         if _appendable(key, None) is True:
             return
-        keys = _top_keys(node) if node is base else [str(k) for k in node]
-        raise _unknown_key(missing, keys)
-    if not isinstance(node, DictConfig) or key.rpartition(".")[2] in node:
+        raise _unknown_key(missing, _keys_of(node, base))
+    if not isinstance(node, DictConfig) or leaf in node:
         return  # not ours to judge (Hydra reports an existing key itself)
-    known = [str(k) for k in node] if node is not base else _top_keys(base)
     ok = _appendable(key, node)
     if ok is True:
         return
-    group = key.split(".")[0]
-    if key.rpartition(".")[0] == "trainer" and key.rpartition(".")[2] in _TRAINER_OWN:
-        raise ConfigError(f"{key}: uniffield train sets it itself (checkpoints, logs, progress)")
-    if key.rpartition(".")[0] == "trainer":
+    if parent == "trainer":
+        if leaf in _TRAINER_OWN:
+            raise ConfigError(
+                f"{key}: uniffield train sets it itself (checkpoints, logs, progress)"
+            )
         raise _unknown_key(key, sorted(_trainer_keys()), "; see lightning.Trainer's arguments")
-    accepted = sorted(set(known) | (_factory_keys(group, node)[0] if group in KINDS else set()))
-    if ok is None and _closest(key.rpartition(".")[2], accepted) is None:
+    group = key.split(".")[0]
+    named = _factory_keys(group, node)[0] if group in KINDS else set()
+    accepted = sorted(set(_keys_of(node, base)) | named)
+    if ok is None and _closest(leaf, accepted) is None:
         return  # a factory taking any keyword, and no near miss: it names what it refuses
     raise _unknown_key(key, accepted)
 
@@ -285,15 +291,13 @@ def check_overrides(name: str, args: Sequence[str], searchpath: Sequence[str] = 
             return
         missing, node = _missing_part(key, base)
         if missing != key:
-            keys = _top_keys(node) if node is base else [str(k) for k in node]
-            raise _unknown_key(missing, keys) from None
+            raise _unknown_key(missing, _keys_of(node, base)) from None
         if _appendable(key, node):
             raise ConfigError(
                 f"{key}: not in the config, but {key.split('.')[0]} takes it: append it with "
                 f"+{key}=..."
             ) from None
-        known = [str(k) for k in node] if node is not base else _top_keys(base)
-        raise _unknown_key(key, known) from None
+        raise _unknown_key(key, _keys_of(node, base)) from None
     choices = OmegaConf.select(cfg, "hydra.runtime.choices") or {}
     added = [
         o

@@ -31,16 +31,17 @@ from uniffield.commands.common import (
     camera_to_dict,
     check_device,
     checkpoint_path,
-    frame_indices,
     learned,
     log,
     mesh_extend,
     novel_cameras,
+    open_frames,
     points_in_grid,
     resolve_grid,
     run_dir,
     say,
     stream_frames,
+    summary,
 )
 from uniffield.commands.panels import render_panels
 from uniffield.data.base import Scene
@@ -71,25 +72,21 @@ class FuseResult:
 def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
     """Stream the configured scene into the configured backend and extract the mesh."""
     from uniffield import plugins
-    from uniffield.backends.base import check_memory_budget
+    from uniffield.backends.base import check_memory_budget, torch_dtype
     from uniffield.geometry.mesh import write_ply
 
     device = check_device(cfg.device)
-    regs = plugins.registries()
-    scene = regs.build("dataset", cfg.dataset)
-    frames = FrameStream(scene, frame_indices(scene, int(cfg.stride), cfg.max_frames), cfg.strict)
+    scene, frames = open_frames(cfg)
     depth_max = float(cfg.backend.get("depth_max", 5.0))
     grid = resolve_grid(cfg.grid, scene, frames, depth_max)
     # The TSDF volumes: tsdf, weight and colour (3) channels in the storage dtype.
-    from uniffield.backends.base import torch_dtype
-
     check_memory_budget(
         grid,
         {"tsdf": 1, "weight": 1, "color": 3},
         torch_dtype(cfg.backend.get("dtype", "float32")).itemsize,
         float(cfg.grid.memory_budget_gb),
     )
-    backend = regs.build("backend", cfg.backend, grid=grid, device=device)
+    backend = plugins.registries().build("backend", cfg.backend, grid=grid, device=device)
     log.info("grid %s at %.3f m, origin %s", grid.dims, grid.voxel_size, grid.origin)
 
     coverage = np.zeros(2, dtype=np.int64)  # depth points inside the grid, all depth points
@@ -211,22 +208,18 @@ def _finish(cfg: DictConfig, res: FuseResult, name: str) -> dict[str, Any]:
     from uniffield.io_utils import write_metrics
 
     write_metrics(res.out / "metrics.json", res.metrics)
-    keys = [
-        k
-        for k in (
-            "mesh/fscore",
-            "mesh_uncropped/fscore",
-            "mesh/accuracy",
-            "mesh/completeness",
-            "render/psnr",
-            "fuse/ms_per_frame",
-        )
-        if k in res.metrics
-    ]
-    summary = ", ".join(f"{k}={res.metrics[k]:.4g}" for k in keys)
+    keys = (
+        "mesh/fscore",
+        "mesh_uncropped/fscore",
+        "mesh/accuracy",
+        "mesh/completeness",
+        "render/psnr",
+        "fuse/ms_per_frame",
+    )
     say(
         f"uniffield {name}: {res.metrics['fuse/frames']} frames fused "
-        f"({res.metrics['fuse/skipped_frames']} skipped) from {res.scene.name}. {summary}"
+        f"({res.metrics['fuse/skipped_frames']} skipped) from {res.scene.name}. "
+        + summary(res.metrics, keys)
     )
     say(f"uniffield {name}: outputs in {res.out.resolve()} (mesh.ply, metrics.json)")
     return res.metrics
@@ -273,8 +266,7 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     module = load_module(ckpt)
     model = module.model
     regs = plugins.registries()
-    scene = regs.build("dataset", cfg.dataset)
-    frames = FrameStream(scene, frame_indices(scene, int(cfg.stride), cfg.max_frames), cfg.strict)
+    scene, frames = open_frames(cfg)
     vs = mcfg.get("voxel_size")
     voxel_size = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
     gcfg = cfg.grid.copy()
@@ -349,23 +341,19 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
             )
         )
     write_metrics(out / "metrics.json", metrics)
-    keys = [
-        k
-        for k in (
-            "mesh/fscore",
-            "render/psnr",
-            "render/depth_l1",
-            "render/feature_cos_dist",
-            "uncertainty/spearman_u_rgb",
-            "uncertainty/spearman_u_tsdf",
-            "uncertainty/spearman_u_feature",
-            "field/integrate_s_per_frame",
-        )
-        if k in metrics
-    ]
+    keys = (
+        "mesh/fscore",
+        "render/psnr",
+        "render/depth_l1",
+        "render/feature_cos_dist",
+        "uncertainty/spearman_u_rgb",
+        "uncertainty/spearman_u_tsdf",
+        "uncertainty/spearman_u_feature",
+        "field/integrate_s_per_frame",
+    )
     say(
         f"uniffield {name}: {n} frames of {scene.name} integrated into the learned field "
-        f"({len(frames.skipped)} skipped). " + ", ".join(f"{k}={metrics[k]:.4g}" for k in keys)
+        f"({len(frames.skipped)} skipped). " + summary(metrics, keys)
     )
     files = ["field.uff", "mesh_rgb.ply", "mesh_u_*.ply", "cameras.json", "metrics.json"]
     if views > 0:

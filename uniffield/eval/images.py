@@ -44,6 +44,24 @@ _COLORS = np.array(
 _STOPS = np.linspace(0.0, 1.0, len(_COLORS))
 
 
+def _anchor_colors(t: np.ndarray) -> np.ndarray:
+    """``(..., 3)`` float64 colours of values ``t`` in ``[0, 1]``: the anchor colours above,
+    linearly interpolated (the depth colours, and viridis without matplotlib)."""
+    return np.stack([np.interp(t, _STOPS, _COLORS[:, c]) for c in range(3)], axis=-1)
+
+
+def colormap_range(
+    values: np.ndarray, lo: float | None = None, hi: float | None = None
+) -> tuple[float, float]:
+    """The ``(lo, hi)`` that :func:`colormap` maps ``values`` with (its default percentiles, or
+    the given bounds as it reads them), for labelling a colour bar."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    finite = v[np.isfinite(v)]
+    lo = float(np.percentile(finite, 2)) if lo is None and finite.size else (lo or 0.0)
+    hi = float(np.percentile(finite, 98)) if hi is None and finite.size else (hi or 1.0)
+    return float(lo), float(hi)
+
+
 def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
     """``(N,)`` values as ``(N, 3)`` float32 colours in ``[0, 1]`` (viridis).
 
@@ -53,18 +71,14 @@ def colormap(values: np.ndarray, lo: float | None = None, hi: float | None = Non
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     if v.size == 0:
         return np.zeros((0, 3), np.float32)
-    finite = v[np.isfinite(v)]
-    lo = float(np.percentile(finite, 2)) if lo is None and finite.size else (lo or 0.0)
-    hi = float(np.percentile(finite, 98)) if hi is None and finite.size else (hi or 1.0)
+    lo, hi = colormap_range(v, lo, hi)
     t = np.clip((np.nan_to_num(v, nan=lo) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
     try:
         from matplotlib import colormaps
 
         return np.asarray(colormaps["viridis"](t)[:, :3], dtype=np.float32)
     except ImportError:
-        return np.stack([np.interp(t, _STOPS, _COLORS[:, c]) for c in range(3)], 1).astype(
-            np.float32
-        )
+        return _anchor_colors(t).astype(np.float32)
 
 
 def depth_to_rgb(depth: np.ndarray, vmax: float | None = None) -> np.ndarray:
@@ -73,7 +87,7 @@ def depth_to_rgb(depth: np.ndarray, vmax: float | None = None) -> np.ndarray:
     valid = np.isfinite(d) & (d > 0)
     top = vmax if vmax is not None else (float(np.percentile(d[valid], 99)) if valid.any() else 1.0)
     t = np.clip(d / max(top, 1e-9), 0.0, 1.0)
-    rgb = np.stack([np.interp(t, _STOPS, _COLORS[:, c]) for c in range(3)], axis=-1)
+    rgb = _anchor_colors(t)
     rgb[~valid] = 0.0
     return rgb.astype(np.float32)
 
@@ -89,23 +103,11 @@ def save_png(path: str | Path, image: np.ndarray) -> Path:
 
 
 # ---------------------------------------------------------------------------- labels, colour bars
-def colormap_range(
-    values: np.ndarray, lo: float | None = None, hi: float | None = None
-) -> tuple[float, float]:
-    """The ``(lo, hi)`` that :func:`colormap` maps ``values`` with (its default percentiles, or
-    the given bounds as it reads them), for labelling a colour bar."""
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    finite = v[np.isfinite(v)]
-    lo = float(np.percentile(finite, 2)) if lo is None and finite.size else (lo or 0.0)
-    hi = float(np.percentile(finite, 98)) if hi is None and finite.size else (hi or 1.0)
-    return float(lo), float(hi)
-
-
 def depth_colors(t: np.ndarray) -> np.ndarray:
     """``(N,)`` values in ``[0, 1]`` as the ``(N, 3)`` colours :func:`depth_to_rgb` gives the
     depths ``t * vmax`` (the anchor colours, linearly interpolated)."""
     t = np.clip(np.asarray(t, dtype=np.float64).reshape(-1), 0.0, 1.0)
-    return np.stack([np.interp(t, _STOPS, _COLORS[:, c]) for c in range(3)], -1).astype(np.float32)
+    return _anchor_colors(t).astype(np.float32)
 
 
 def label_size(tile_height: int) -> int:
