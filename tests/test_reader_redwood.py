@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -106,10 +107,17 @@ def test_default_intrinsics_and_size_check(export: Path, tmp_path: Path) -> None
     root = copy_of(export, tmp_path)
     (root / "camera_intrinsic.json").unlink()
     with (
-        pytest.warns(UserWarning, match="PrimeSense default"),
+        pytest.warns(UserWarning, match="PrimeSense calibration") as rec,
         pytest.raises(InputError, match=r"160x120 but the calibration is 640x480"),
     ):
         Redwood(root)
+    text = str(rec[0].message)
+    assert f"searched {root / 'camera_intrinsic.json'})" in text, text
+    assert "640x480, fx=525 fy=525 cx=319.5 cy=239.5" in text
+    with pytest.raises(InputError, match="no camera_intrinsic.json file found") as err:
+        Redwood(root, strict=True)
+    assert str(root / "camera_intrinsic.json") in str(err.value)
+    assert "dataset.strict=true" in str(err.value)
     np.testing.assert_array_equal(PRIMESENSE_DEFAULT[0], [525.0, 0.0, 319.5])
 
 
@@ -136,9 +144,7 @@ def test_numeric_sort_folder_aliases_and_trajectory_choice(export: Path, tmp_pat
             shutil.copy(root / sub / f"{a}.png", root / sub / f"{b}.png")
     log = (root / "trajectory.log").read_text().splitlines()
     (root / "trajectory.log").write_text("\n".join(log + log[:10]) + "\n")
-    (root / "other.log").write_text("")
-    with pytest.raises(InputError, match="exactly one .log"):
-        Redwood(root)
+    (root / "other.log").write_text("")  # trajectory.log is chosen over it (test below)
     reader = Redwood(root, trajectory="trajectory.log")
     assert [r.frame_id for r in reader.records] == [f"f{i}" for i in (*range(8), 10, 11)]
 
@@ -152,3 +158,64 @@ def test_root_and_scene_errors(export: Path, tmp_path: Path) -> None:
         Redwood(export, scene=1)
     with pytest.raises(InputError, match="no colour folder"):
         Redwood(tmp_path)
+
+
+def _logs(root: Path, *names: str) -> str:
+    """Replace the folder's .log files by ``names``; the first holds the real trajectory."""
+    good = (root / "trajectory.log").read_text()
+    for p in root.glob("*.log"):
+        p.unlink()
+    for n, name in enumerate(names):
+        (root / name).write_text(good if n == 0 else "not a trajectory\n")
+    return good
+
+
+@pytest.mark.parametrize(
+    ("names", "others"),
+    [
+        # the first name is the one that must be chosen; the others are decoys
+        (("trajectory.log", "other.log"), ["other.log"]),
+        (("scan.log", "trajectory.log", "traj.log"), ["traj.log", "trajectory.log"]),
+        (("traj.log", "odometry.log", "scan-odometry.log"), ["odometry.log", "scan-odometry.log"]),
+        (("livingroom1-traj.log", "odometry.log"), ["odometry.log"]),
+        (("anything.log",), []),
+    ],
+)
+def test_trajectory_chosen_among_several_logs(
+    export: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture, names: tuple, others: list
+) -> None:
+    """Issue #12: <scene>.log, trajectory.log, traj.log, *-traj.log, then a lone .log."""
+    root = copy_of(export, tmp_path)
+    _logs(root, *names)
+    with caplog.at_level(logging.INFO, logger="uniffield"):
+        reader = Redwood(root)
+    assert reader.trajectory_path == root / names[0]
+    msg = [r.getMessage() for r in caplog.records if "Redwood: trajectory" in r.getMessage()]
+    assert len(msg) == 1 and str(root / names[0]) in msg[0], caplog.text
+    if others:
+        assert msg[0].endswith(f"also present, not used: {', '.join(others)}"), msg[0]
+    else:
+        assert "also present" not in msg[0]
+    assert len(reader) == 8
+
+
+@pytest.mark.parametrize(
+    ("names", "tied"),
+    [
+        (("a-traj.log", "b-traj.log", "odometry.log"), "['a-traj.log', 'b-traj.log'] all match"),
+        (("one.log", "two.log"), "['one.log', 'two.log'] all are .log files of no usual name"),
+    ],
+)
+def test_ambiguous_trajectory_is_an_error(
+    export: Path, tmp_path: Path, names: tuple, tied: str
+) -> None:
+    root = copy_of(export, tmp_path)
+    _logs(root, *names)
+    with pytest.raises(InputError, match="cannot choose the trajectory") as err:
+        Redwood(root)
+    assert tied in str(err.value) and "set dataset.trajectory=PATH" in str(err.value)
+    assert len(Redwood(root, trajectory=names[0])) == 8  # the key settles it
+    for p in root.glob("*.log"):
+        p.unlink()
+    with pytest.raises(InputError, match="no .log trajectory"):
+        Redwood(root)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import logging
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -81,11 +83,16 @@ def test_calibration_sources(scene: SyntheticScene, export: Path, tmp_path: Path
     root = copy_of(export, tmp_path)
     (root / "cam_params.json").unlink()
     # NICE-SLAM's fixed camera is 1200x680: the 160x120 export needs its own calibration
-    with pytest.raises(InputError, match=r"160x120 but the calibration is 1200x680 \(NICE-SLAM"):
+    with (
+        pytest.warns(UserWarning, match="no cam_params.json file found"),
+        pytest.raises(InputError, match=r"160x120 but the calibration is 1200x680 \(NICE-SLAM"),
+    ):
         Replica(root)
     k = scene.get_frame(0).camera.intrinsics
     keys = {"fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2], "cy": k[1, 2], "width": 160, "height": 120}
-    np.testing.assert_array_equal(Replica(root, **keys).intrinsics, k)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # all six keys given: no file needed, nothing to warn
+        np.testing.assert_array_equal(Replica(root, **keys).intrinsics, k)
     # explicit keys win over cam_params.json
     cam = json.loads((export / "cam_params.json").read_text())
     assert cam["camera"]["scale"] == REPLICA_DEPTH_SCALE and cam["camera"]["w"] == 160
@@ -116,8 +123,10 @@ def test_count_mismatches(export: Path, tmp_path: Path) -> None:
     root = copy_of(export, tmp_path)
     lines = (root / "traj.txt").read_text().splitlines()
     (root / "traj.txt").write_text("\n".join(lines[:-1]) + "\n")
-    with pytest.raises(InputError, match="8 colour images, 8 depth images and 7 poses"):
+    # more images than poses: refused, naming both counts and both places
+    with pytest.raises(InputError, match="8 frames .* but only 7 poses in") as err:
         Replica(root)
+    assert str(root / "traj.txt") in str(err.value) and str(root / "results") in str(err.value)
     (root / "traj.txt").write_text("\n".join(lines) + "\n")
     (root / "results" / "depth000004.png").rename(root / "results" / "depth000009.png")
     with pytest.raises(InputError, match=r"frame numbers differ \(e.g. \[4, 9\]\)"):
@@ -149,3 +158,57 @@ def test_root_errors(tmp_path: Path) -> None:
         Replica(tmp_path / "missing")
     with pytest.raises(InputError, match="neither a Replica scene folder"):
         Replica(tmp_path)
+
+
+def test_fewer_images_than_trajectory_lines(
+    scene: SyntheticScene, export: Path, tmp_path: Path
+) -> None:
+    """Issue #12: NICE-SLAM pairs image i with traj.txt line i; extra lines are ignored."""
+    root = copy_of(export, tmp_path)
+    for i in (5, 6, 7):  # keep frames 0..4 of the 8 trajectory lines
+        (root / "results" / f"frame{i:06d}.jpg").unlink()
+        (root / "results" / f"depth{i:06d}.png").unlink()
+    with pytest.warns(UserWarning, match="ignoring the last 3 trajectory lines") as rec:
+        reader = Replica(root)
+    assert len(rec) == 1, [str(w.message) for w in rec]  # one warning
+    assert "8 poses for 5 frames" in str(rec[0].message) and "not 0.." not in str(rec[0].message)
+    assert len(reader) == 5 and reader.ignored_poses == 3
+    traj = np.loadtxt(root / "traj.txt").reshape(-1, 4, 4)
+    for n in range(5):
+        assert reader.records[n].frame_id == f"frame{n:06d}"
+        np.testing.assert_array_equal(reader.records[n].pose, traj[n])
+    check_frames(reader, scene, list(range(5)), jpg=True)
+    # numbers with a gap: still paired by position, and the warning says so
+    (root / "results" / "frame000002.jpg").unlink()
+    (root / "results" / "depth000002.png").unlink()
+    with pytest.warns(UserWarning, match=r"ignoring the last 4 .*not 0\.\.3 \(they run 0\.\.4\)"):
+        gap = Replica(root)
+    assert len(gap) == 4
+    np.testing.assert_array_equal(gap.records[2].pose, traj[2])  # frame000003 <-> line 3 (index 2)
+    # a trajectory of the same length as the images: no warning
+    (root / "traj.txt").write_text("\n".join((root / "traj.txt").read_text().splitlines()[:4]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(Replica(root)) == 4 and Replica(root).ignored_poses == 0
+
+
+def test_missing_cam_params_warns_with_searched_paths_or_strict_raises(
+    export: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    root = copy_of(export, tmp_path)
+    cam = root / "cam_params.json"
+    keys = {"width": 160, "height": 120, "cx": 79.5, "cy": 59.5}  # fx, fy: the default 600
+    with caplog.at_level(logging.INFO, logger="uniffield"):
+        Replica(root, **keys)
+    assert f"cam_params.json read from {cam}" in caplog.text
+    cam.unlink()
+    searched = [str(cam), str(tmp_path / "cam_params.json")]
+    with pytest.warns(UserWarning, match="no cam_params.json file found") as rec:
+        reader = Replica(root, **keys)
+    text = str(rec[0].message)
+    assert all(p in text for p in searched), text
+    assert "width=160 height=120 fx=600.0 fy=600.0 cx=79.5 cy=59.5 depth_scale=6553.5" in text
+    assert reader.intrinsics[0, 0] == 600.0
+    with pytest.raises(InputError, match="dataset.strict=true") as err:
+        Replica(root, strict=True, **keys)
+    assert all(p in str(err.value) for p in searched)

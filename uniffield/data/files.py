@@ -8,6 +8,7 @@ raises :class:`~uniffield.errors.InputError` naming the file and the reason, so 
 
 from __future__ import annotations
 
+import logging
 import re
 import warnings
 from collections.abc import Callable, Sequence
@@ -21,6 +22,8 @@ from uniffield.data.base import Scene
 from uniffield.data.io import image_size, read_depth, read_matrix, read_rgb
 from uniffield.errors import InputError
 from uniffield.types import Camera, Mesh, RGBDFrame, validate_intrinsics
+
+logger = logging.getLogger(__name__)
 
 #: Median depths outside this range (metres) are implausible for indoor RGB-D: a unit mistake.
 PLAUSIBLE_MEDIAN_DEPTH = (0.1, 15.0)
@@ -195,6 +198,106 @@ def check_image_size(paths: Sequence[Path], expected: tuple[int, int], hint: str
                 f"{expected[0]}x{expected[1]} ({hint})"
             )
         return
+
+
+# --------------------------------------------------------------------------------------------
+# Calibration: explicit keys, files searched in order, documented defaults
+# --------------------------------------------------------------------------------------------
+
+
+def explicit_pinhole(values: dict[str, float | None]) -> np.ndarray | None:
+    """The 3x3 matrix of explicit ``fx``, ``fy``, ``cx``, ``cy`` dataset keys, or ``None``.
+
+    Args:
+        values: ``{"fx": ..., "fy": ..., "cx": ..., "cy": ...}``, ``None`` where not given.
+
+    Raises:
+        InputError: when only some of the four are given (the message names the missing ones),
+            or one is not a positive / finite number.
+    """
+    names = ("fx", "fy", "cx", "cy")
+    given = [n for n in names if values.get(n) is not None]
+    if not given:
+        return None
+    missing = [n for n in names if n not in given]
+    if missing:
+        raise InputError(
+            f"dataset.fx, fy, cx, cy: give all four (pixels) or none; missing "
+            f"{', '.join(f'dataset.{n}' for n in missing)}"
+        )
+    try:
+        fx, fy, cx, cy = (float(values[n]) for n in names)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InputError(
+            f"dataset.fx, fy, cx, cy must be numbers, got {[values[n] for n in names]}"
+        ) from None
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+        raise InputError(f"dataset.fx, fy must be positive and cx, cy finite, got {fx, fy, cx, cy}")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def unique_paths(paths: Sequence[Path]) -> list[Path]:
+    """``paths`` without repeats (compared resolved), in order."""
+    out: list[Path] = []
+    seen: set[Path] = set()
+    for p in paths:
+        key = p.resolve()
+        if key not in seen:
+            seen.add(key)
+            out.append(p)
+    return out
+
+
+def find_calibration(
+    candidates: Sequence[Path],
+    *,
+    reader: str,
+    what: str,
+    default: str,
+    hint: str,
+    strict: bool,
+    needed: bool = True,
+) -> Path | None:
+    """The first existing file among ``candidates``; when none exists, warn or (strict) raise.
+
+    The file used is logged (``logger.info``). Without one the reader falls back on a documented
+    default calibration: a :class:`UserWarning` names every path searched and the values used,
+    or, with ``strict``, an :class:`InputError` names the paths searched.
+
+    Args:
+        candidates: the files to try, in order (repeats are dropped).
+        reader: the reader's name, for messages ("7-Scenes").
+        what: the file's name, for messages ("camera-intrinsics.txt").
+        default: the default and its values, for messages ("7-Scenes Kinect calibration (fx=585
+            fy=585 cx=320 cy=240)").
+        hint: how to give the calibration instead ("set dataset.fx, fy, cx, cy").
+        strict: ``dataset.strict``: a missing calibration is an error instead of a warning.
+        needed: ``False`` when dataset keys already give the whole calibration: a missing file
+            is then neither warned about nor an error.
+
+    Returns:
+        The file, or ``None`` when the caller should use its default.
+    """
+    paths = unique_paths(candidates)
+    for p in paths:
+        if p.is_file():
+            logger.info("%s: %s read from %s", reader, what, p)
+            return p
+    if not needed:
+        return None
+    searched = ", ".join(str(p) for p in paths)
+    if strict:
+        raise InputError(
+            f"{reader}: no {what} file found (searched {searched}) and dataset.strict=true; "
+            f"{hint}, or set dataset.strict=false to use the default {default}"
+        )
+    warnings.warn(
+        f"{reader}: no {what} file found (searched {searched}); using the default {default}. "
+        f"If that is not your camera, {hint} (dataset.strict=true makes this an error)",
+        UserWarning,
+        stacklevel=4,
+    )
+    return None
 
 
 # --------------------------------------------------------------------------------------------

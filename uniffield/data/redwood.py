@@ -16,6 +16,7 @@ position, as Open3D's reconstruction system does. :class:`Redwood` reads the lay
 from __future__ import annotations
 
 import json
+import logging
 import warnings
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,7 @@ from uniffield.data.files import (
     FileScene,
     FrameRecord,
     check_image_size,
+    find_calibration,
     natural_key,
     refuse_scene,
     require_root,
@@ -45,6 +47,8 @@ from uniffield.data.writing import (
 )
 from uniffield.errors import InputError
 
+logger = logging.getLogger(__name__)
+
 #: Open3D's ``PinholeCameraIntrinsicParameters.PrimeSenseDefault``: 640x480, 525/525/319.5/239.5.
 PRIMESENSE_DEFAULT = np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]])
 PRIMESENSE_SIZE = (640, 480)
@@ -52,6 +56,10 @@ PRIMESENSE_SIZE = (640, 480)
 COLOR_FOLDERS = ("image", "rgb", "color")
 COLOR_EXTS = (".jpg", ".jpeg", ".png")
 INTRINSIC_FILE = "camera_intrinsic.json"
+PRIMESENSE_TEXT = "Open3D PrimeSense calibration (640x480, fx=525 fy=525 cx=319.5 cy=239.5)"
+#: Trajectory names tried in this order when ``dataset.trajectory`` is not given; ``{scene}`` is
+#: the folder's name. After them, a lone ``*.log`` of another name.
+TRAJECTORY_NAMES = ("{scene}.log", "trajectory.log", "traj.log", "*-traj.log")
 
 
 def read_log(path: Path) -> list[np.ndarray]:
@@ -166,20 +174,49 @@ def _images(folder: Path, exts: tuple[str, ...]) -> list[Path]:
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
+def _name_matches(name: str, rank: str) -> bool:
+    """A file name against a :data:`TRAJECTORY_NAMES` entry: ``*`` prefixes, else exact."""
+    if rank.startswith("*"):
+        return name.endswith(rank[1:]) and len(name) > len(rank) - 1
+    return name == rank
+
+
 def _trajectory_file(root: Path, trajectory: str | Path | None) -> Path:
+    """``dataset.trajectory``, else the first of :data:`TRAJECTORY_NAMES`, else a lone ``.log``.
+
+    Raises:
+        InputError: no ``.log`` at all, or several candidates of the same rank (listed).
+    """
     if trajectory is not None:
         p = resolve_in_root(trajectory, root)
         if not p.is_file():
             raise InputError(f"dataset.trajectory: {p} not found")
+        logger.info("Redwood: trajectory %s (dataset.trajectory)", p)
         return p
-    logs = sorted(root.glob("*.log"))
-    if len(logs) != 1:
-        found = f"found {[p.name for p in logs]}" if logs else "found none"
-        raise InputError(
-            f"{root}: expected exactly one .log trajectory in the folder, {found}; set "
-            "dataset.trajectory=PATH"
+    logs = sorted(p for p in root.glob("*.log") if p.is_file())
+    if not logs:
+        raise InputError(f"{root}: no .log trajectory in the folder; set dataset.trajectory=PATH")
+    ranks = [pattern.format(scene=root.name) for pattern in TRAJECTORY_NAMES]
+    for rank in [*ranks, "*.log"]:
+        hits = [p for p in logs if _name_matches(p.name, rank)]
+        if not hits:
+            continue
+        if len(hits) > 1:
+            why = f"match {rank}" if rank != "*.log" else "are .log files of no usual name"
+            raise InputError(
+                f"{root}: cannot choose the trajectory: {[p.name for p in hits]} all {why} "
+                f"(names tried in order: {', '.join(ranks)}, then a lone .log); set "
+                "dataset.trajectory=PATH"
+            )
+        others = [p.name for p in logs if p != hits[0]]
+        logger.info(
+            "Redwood: trajectory %s (%s)%s",
+            hits[0],
+            "a lone .log" if rank == "*.log" else f"name {rank}",
+            f"; also present, not used: {', '.join(others)}" if others else "",
         )
-    return logs[0]
+        return hits[0]
+    raise AssertionError("unreachable: '*.log' matches every file found")
 
 
 class Redwood(FileScene):
@@ -195,9 +232,13 @@ class Redwood(FileScene):
         intrinsics: Open3D intrinsic JSON file (absolute, or relative to the working folder or to
             ``root``); ``None``: ``camera_intrinsic.json`` in ``root`` if present, else Open3D's
             PrimeSense default (640x480, fx = fy = 525, cx = 319.5, cy = 239.5) with a warning.
-        trajectory: the ``.log`` file (same path rules); ``None``: the single ``*.log`` in
-            ``root``.
+        trajectory: the ``.log`` file (same path rules); ``None``: the first of
+            ``<root name>.log``, ``trajectory.log``, ``traj.log``, ``*-traj.log`` in ``root``,
+            else its only ``.log`` (several candidates of the same rank are an error).
         gt_mesh: optional ground-truth mesh file.
+        strict: no intrinsics file (``dataset.intrinsics`` unset and no
+            ``camera_intrinsic.json``) is an error instead of a warning and Open3D's PrimeSense
+            default.
     """
 
     def __init__(
@@ -210,6 +251,7 @@ class Redwood(FileScene):
         intrinsics: str | Path | None = None,
         trajectory: str | Path | None = None,
         gt_mesh: str | None = None,
+        strict: bool = False,
     ) -> None:
         self.root = require_root(root, "Redwood", "a folder with image/, depth/ and a .log file")
         refuse_scene(scene, "Redwood", self.root)
@@ -230,7 +272,7 @@ class Redwood(FileScene):
             FrameRecord(c.stem, c, d, p)
             for c, d, p in select(list(zip(colors, depths, poses, strict=True)), stride, max_frames)
         ]
-        k, size, source = self._calibration(intrinsics)
+        k, size, source = self._calibration(intrinsics, bool(strict))
         check_image_size([r.depth for r in records], size, source)
         stem = self.root.name
         super().__init__(
@@ -243,18 +285,22 @@ class Redwood(FileScene):
         )
 
     def _calibration(
-        self, intrinsics: str | Path | None
+        self, intrinsics: str | Path | None, strict: bool
     ) -> tuple[np.ndarray, tuple[int, int], str]:
+        path: Path | None
         if intrinsics is not None:
             path = resolve_in_root(intrinsics, self.root)
-        elif (self.root / INTRINSIC_FILE).is_file():
-            path = self.root / INTRINSIC_FILE
+            logger.info("Redwood: intrinsics from %s (dataset.intrinsics)", path)
         else:
-            warnings.warn(
-                f"{self.root}: no {INTRINSIC_FILE} and no dataset.intrinsics; using Open3D's "
-                "PrimeSense default (640x480, fx=fy=525, cx=319.5, cy=239.5)",
-                stacklevel=3,
+            path = find_calibration(
+                [self.root / INTRINSIC_FILE],
+                reader="Redwood",
+                what=INTRINSIC_FILE,
+                default=PRIMESENSE_TEXT,
+                hint="set dataset.intrinsics=PATH (Open3D's intrinsic JSON)",
+                strict=strict,
             )
+        if path is None:
             return (
                 PRIMESENSE_DEFAULT.copy(),
                 PRIMESENSE_SIZE,

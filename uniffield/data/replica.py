@@ -10,13 +10,16 @@ Layout::
         traj.txt                 per frame one line: 4x4 camera-to-world, 16 numbers row-major
 
 Frames are sorted by number and paired with the lines of ``traj.txt`` by position (as NICE-SLAM
-does). :class:`Replica` reads the layout, :func:`export_replica` writes any scene as a scene
+does: image i <-> line i); extra trajectory lines after the last image are ignored with a
+warning. ``width`` / ``height`` are the size of the images on disk (part of the calibration, not
+a resize). :class:`Replica` reads the layout, :func:`export_replica` writes any scene as a scene
 folder.
 """
 
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +31,7 @@ from uniffield.data.files import (
     FrameRecord,
     check_image_size,
     choose_sequence,
+    find_calibration,
     require_root,
     select,
 )
@@ -131,7 +135,14 @@ class Replica(FileScene):
 
     Calibration: an explicit key wins; otherwise ``cam_params.json`` (in the scene folder, else in
     its parent, the Replica folder) gives it; otherwise NICE-SLAM's camera (1200x680,
-    fx = fy = 600, cx = 599.5, cy = 339.5) and depth scale 6553.5.
+    fx = fy = 600, cx = 599.5, cy = 339.5) and depth scale 6553.5, with a warning naming the
+    paths searched (an error with ``strict``) unless the six keys ``fx`` ... ``height`` are all
+    given. The calibration describes the images as they are on disk: nothing is resized, and
+    depth images of another size than ``width`` x ``height`` are an error.
+
+    Frames pair with the lines of ``traj.txt`` by position, as NICE-SLAM does. A trajectory
+    longer than the image sequence (a partial download, a cut-down copy) is accepted: the lines
+    after the last image are ignored, with one warning. Fewer lines than images is an error.
 
     Args:
         root: a scene folder (``results/``, ``traj.txt``) or the Replica folder holding them.
@@ -145,9 +156,15 @@ class Replica(FileScene):
         fy: vertical focal length (``None``: ``cam_params.json`` or 600).
         cx: principal point x (``None``: ``cam_params.json`` or 599.5).
         cy: principal point y (``None``: ``cam_params.json`` or 339.5).
-        width: depth image width (``None``: ``cam_params.json`` or 1200).
-        height: depth image height (``None``: ``cam_params.json`` or 680).
+        width: width in pixels of the depth (and colour) images on disk, the size the
+            calibration is for; not a resize (``None``: ``cam_params.json`` or 1200).
+        height: height in pixels of the images on disk (``None``: ``cam_params.json`` or 680).
         gt_mesh: optional ground-truth mesh file (NICE-SLAM ships ``Replica/<scene>_mesh.ply``).
+        strict: no ``cam_params.json`` (and not all six calibration keys given) is an error
+            instead of a warning and NICE-SLAM's camera.
+
+    Attributes:
+        ignored_poses: the number of ``traj.txt`` lines after the last image (not used).
     """
 
     def __init__(
@@ -164,6 +181,7 @@ class Replica(FileScene):
         width: int | None = None,
         height: int | None = None,
         gt_mesh: str | None = None,
+        strict: bool = False,
     ) -> None:
         base = require_root(root, "Replica", "a scene folder (results/, traj.txt)")
         self.root = choose_sequence(
@@ -175,7 +193,7 @@ class Replica(FileScene):
             neither="a Replica scene folder (results/, traj.txt) nor a folder of them",
         )
         given = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "width": width, "height": height}
-        calib, source = self._calibration({**given, "depth_scale": depth_scale})
+        calib, source = self._calibration({**given, "depth_scale": depth_scale}, bool(strict))
         records = select(self._records(), stride, max_frames)
         k = np.array(
             [[calib["fx"], 0.0, calib["cx"]], [0.0, calib["fy"], calib["cy"]], [0.0, 0.0, 1.0]]
@@ -191,16 +209,27 @@ class Replica(FileScene):
             gt_mesh=gt_mesh,
         )
 
-    def _calibration(self, given: dict[str, Any]) -> tuple[dict[str, float], str]:
+    def _calibration(self, given: dict[str, Any], strict: bool) -> tuple[dict[str, float], str]:
         """Merge explicit keys, ``cam_params.json`` and NICE-SLAM's defaults; name the source."""
         calib: dict[str, float] = {**NICE_SLAM_CAMERA, "depth_scale": REPLICA_DEPTH_SCALE}
         source = "NICE-SLAM's Replica camera; set dataset.width/height/fx/fy/cx/cy"
-        for folder in (self.root, self.root.parent):
-            if (folder / CAM_PARAMS).is_file():
-                calib.update(read_cam_params(folder / CAM_PARAMS))
-                source = str(folder / CAM_PARAMS)
-                break
         explicit = {k: v for k, v in given.items() if v is not None}
+        fallback = {**calib, **explicit}
+        used = " ".join(f"{k}={fallback[k]}" for k in (*NICE_SLAM_CAMERA, "depth_scale"))
+        mixed = f", with dataset keys {sorted(explicit)}" if explicit else ""
+        path = find_calibration(
+            [self.root / CAM_PARAMS, self.root.parent / CAM_PARAMS],
+            reader="Replica",
+            what=CAM_PARAMS,
+            default=f"NICE-SLAM Replica camera{mixed} ({used})",
+            hint="copy NICE-SLAM's Replica/cam_params.json next to the scene folders or set "
+            "dataset.width, height, fx, fy, cx, cy",
+            strict=strict,
+            needed=not set(NICE_SLAM_CAMERA) <= set(explicit),
+        )
+        if path is not None:
+            calib.update(read_cam_params(path))
+            source = str(path)
         if explicit:
             source += f", with dataset keys {sorted(explicit)}"
         calib.update(explicit)
@@ -216,11 +245,11 @@ class Replica(FileScene):
         colors, depths = _frames(results)
         traj_path = self.root / "traj.txt"
         poses = read_traj(traj_path)
-        if not len(colors) == len(depths) == len(poses):
+        if len(colors) != len(depths):
             raise InputError(
                 f"{self.root}: {len(colors)} colour images, {len(depths)} depth images and "
-                f"{len(poses)} poses in traj.txt; frames pair with traj.txt lines by position, "
-                "so the three counts must be equal"
+                f"{len(poses)} poses in traj.txt; every frameNNNNNN.jpg needs its "
+                "depthNNNNNN.png"
             )
         if sorted(colors) != sorted(depths):
             odd = sorted(set(colors) ^ set(depths))[:5]
@@ -228,9 +257,33 @@ class Replica(FileScene):
                 f"{results}: colour and depth frame numbers differ (e.g. {odd}); every "
                 "frameNNNNNN.jpg needs its depthNNNNNN.png"
             )
+        numbers = sorted(colors)
+        if not numbers:
+            raise InputError(f"{results}: no frameNNNNNN.jpg / depthNNNNNN.png images")
+        if len(numbers) > len(poses):
+            raise InputError(
+                f"{results}: {len(numbers)} frames (frameNNNNNN.jpg + depthNNNNNN.png) but only "
+                f"{len(poses)} poses in {traj_path}; frames pair with traj.txt lines by position "
+                "(image i <-> line i), so every image needs a line"
+            )
+        self.ignored_poses = len(poses) - len(numbers)
+        if self.ignored_poses:
+            gaps = ""
+            if numbers[-1] != len(numbers) - 1:
+                gaps = (
+                    f"; note the frame numbers are not 0..{len(numbers) - 1} (they run "
+                    f"{numbers[0]}..{numbers[-1]}), so check that image i is line i's frame"
+                )
+            warnings.warn(
+                f"{traj_path}: {len(poses)} poses for {len(numbers)} frames in {results}; pairing "
+                f"by position (image i <-> line i, as NICE-SLAM does) and ignoring the last "
+                f"{self.ignored_poses} trajectory lines{gaps}",
+                UserWarning,
+                stacklevel=3,
+            )
         return [
             FrameRecord(f"frame{n:06d}", colors[n], depths[n], pose)
-            for n, pose in zip(sorted(colors), poses, strict=True)
+            for n, pose in zip(numbers, poses[: len(numbers)], strict=True)
         ]
 
 

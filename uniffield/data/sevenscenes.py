@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import logging
 import re
 from pathlib import Path
 
@@ -16,6 +17,8 @@ from uniffield.data.files import (
     FileScene,
     FrameRecord,
     choose_sequence,
+    explicit_pinhole,
+    find_calibration,
     first_readable_size,
     require_root,
     select,
@@ -33,8 +36,12 @@ from uniffield.data.writing import (
 )
 from uniffield.errors import InputError
 
+logger = logging.getLogger(__name__)
+
 #: The Kinect depth camera of 7-Scenes (the data set's documented calibration).
 DEFAULT_INTRINSICS = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
+DEFAULT_TEXT = "7-Scenes Kinect calibration (fx=585 fy=585 cx=320 cy=240)"
+INTRINSICS_FILE = "camera-intrinsics.txt"
 _FRAME_RE = re.compile(r"^frame-(\d+)\.pose\.txt$")
 #: The raw depth that means "no measurement" in 7-Scenes, besides 0.
 _NO_DEPTH = 65535
@@ -62,7 +69,9 @@ class SevenScenes(FileScene):
         root: folder holding ``frame-NNNNNN.color.png`` (or ``.jpg``),
             ``frame-NNNNNN.depth.png`` (uint16 mm, 0 and 65535 = no measurement),
             ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world) and optionally
-            ``camera-intrinsics.txt`` (3x3; the documented Kinect calibration otherwise).
+            ``camera-intrinsics.txt`` (3x3), looked for in the sequence folder, then in its
+            parent (the scene folder: the 3DMatch / SUN3D layout); without one the documented
+            Kinect calibration is used with a warning.
             ``root`` may also be a scene folder of the original data set, holding ``seq-NN``
             sequence folders (and ``TrainSplit.txt`` / ``TestSplit.txt``); then ``scene`` and
             ``split`` pick the sequence.
@@ -74,6 +83,17 @@ class SevenScenes(FileScene):
         max_frames: stop after this many frames (``None``: all).
         depth_scale: raw depth units per metre.
         gt_mesh: optional ground-truth mesh file.
+        fx: explicit focal length in x, pixels (all four of ``fx``, ``fy``, ``cx``, ``cy`` or
+            none); they take precedence over ``camera-intrinsics.txt``.
+        fy: explicit focal length in y, pixels.
+        cx: explicit principal point x, pixels.
+        cy: explicit principal point y, pixels.
+        strict: a missing ``camera-intrinsics.txt`` (and no ``fx`` ... ``cy``) is an error
+            instead of a warning and the default calibration.
+
+    Attributes:
+        intrinsics_source: where the calibration came from (a file, the dataset keys, or the
+            default).
     """
 
     def __init__(
@@ -85,7 +105,13 @@ class SevenScenes(FileScene):
         max_frames: int | None = None,
         depth_scale: float = 1000.0,
         gt_mesh: str | None = None,
+        fx: float | None = None,
+        fy: float | None = None,
+        cx: float | None = None,
+        cy: float | None = None,
+        strict: bool = False,
     ) -> None:
+        k_explicit = explicit_pinhole({"fx": fx, "fy": fy, "cx": cx, "cy": cy})
         base = require_root(root, "7-Scenes", "a sequence folder (frame-NNNNNN.pose.txt, ...)")
         self.root = choose_sequence(
             base,
@@ -105,8 +131,7 @@ class SevenScenes(FileScene):
                 f"{self.root}: no frame-NNNNNN.pose.txt files; is this a 7-Scenes folder?"
             )
         records = [self._record(i) for i in select(ids, stride, max_frames)]
-        kfile = self.root / "camera-intrinsics.txt"
-        k = read_matrix(kfile, (3, 3)) if kfile.exists() else DEFAULT_INTRINSICS
+        k = self._intrinsics(k_explicit, bool(strict))
         stem = self.root.name
         super().__init__(
             records,
@@ -117,6 +142,28 @@ class SevenScenes(FileScene):
             invalid_depth=(0, _NO_DEPTH),
             gt_mesh=gt_mesh,
         )
+
+    def _intrinsics(self, explicit: np.ndarray | None, strict: bool) -> np.ndarray:
+        """Explicit keys, else the first ``camera-intrinsics.txt`` found, else the default."""
+        if explicit is not None:
+            self.intrinsics_source = "dataset.fx/fy/cx/cy"
+            logger.info("7-Scenes: intrinsics from dataset.fx, fy, cx, cy")
+            return explicit
+        # the sequence folder, then its parent: 3DMatch / SUN3D keep one file per scene, and a
+        # dataset.root that is a scene folder of seq-NN is that parent
+        kfile = find_calibration(
+            [self.root / INTRINSICS_FILE, self.root.parent / INTRINSICS_FILE],
+            reader="7-Scenes",
+            what=INTRINSICS_FILE,
+            default=DEFAULT_TEXT,
+            hint="put camera-intrinsics.txt next to the frames or set dataset.fx, fy, cx, cy",
+            strict=strict,
+        )
+        if kfile is None:
+            self.intrinsics_source = "the default " + DEFAULT_TEXT
+            return DEFAULT_INTRINSICS.copy()
+        self.intrinsics_source = str(kfile)
+        return read_matrix(kfile, (3, 3))
 
     def _record(self, fid: str) -> FrameRecord:
         base = self.root / f"frame-{fid}"

@@ -9,6 +9,7 @@ fx: null            # focal length, pixels; null: cam_params.json, else 600 (NIC
 fy: null            # vertical focal length; null: cam_params.json, else 600
 cx: null            # principal point x; null: cam_params.json, else 599.5
 cy: null            # principal point y; null: cam_params.json, else 339.5
-width: null         # depth image width; null: cam_params.json, else 1200
-height: null        # depth image height; null: cam_params.json, else 680
+width: null         # width of the images ON DISK that fx..cy are for (calibration, not a resize); null: cam_params.json, else 1200
+height: null        # height of the images on disk (calibration, not a resize); null: cam_params.json, else 680
 gt_mesh: null       # optional ground-truth mesh file (NICE-SLAM: Replica/<scene>_mesh.ply)
+strict: false       # true: no cam_params.json (scene folder or its parent) and not all of fx fy cx cy width height is an error, not a warning + NICE-SLAM's camera
