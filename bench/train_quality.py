@@ -38,7 +38,7 @@ of JSON lines written by several runs, e.g. over parts of the scenes).
 Usage::
 
     python bench/train_quality.py --checkpoint checkpoints/synthetic_small/model.ckpt \
-        [--scenes 10] [--m-ref 10 50] [--targets 3] [--extend 1]
+        [--scenes 10] [--m-ref 10 50] [--targets 3] [--extend 1] [--prior-weight trained|none|w0]
     python bench/train_quality.py --summarize part1.jsonl part2.jsonl
 """
 
@@ -213,6 +213,11 @@ def main() -> None:
     )
     ap.add_argument("--mesh-only", action="store_true", help="F-scores only (no rendering)")
     ap.add_argument(
+        "--prior-weight",
+        default="trained",
+        help="the do-no-harm gate (model.prior_weight): trained (the checkpoint's), none, or w0",
+    )
+    ap.add_argument(
         "--summarize",
         type=Path,
         nargs="+",
@@ -239,6 +244,9 @@ def main() -> None:
     from uniffield.training.checkpoint import load_module
 
     module = load_module(args.checkpoint)
+    if args.prior_weight != "trained":
+        pw = None if args.prior_weight.lower() in ("none", "null") else float(args.prior_weight)
+        module.model.prior_weight = pw
     cfg = module.config
     ov = cfg["data"].get("scene_overrides") or {}
     teacher = (

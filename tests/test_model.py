@@ -4,6 +4,7 @@ checkpoints, and DDP on two CPU processes."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -179,7 +180,9 @@ def test_guidance_prior_starts_as_classical_fusion(compose, scene) -> None:
     t = frames_tensors(frames)
     with torch.no_grad():
         v_psi = model(t["rgb"], t["depth"], t["K"], t["pose"], grid)
-        assert v_psi.shape[1] == model.field_channels == model.refiner.out_channels + 4
+        # the refiner's channels, the prior [tsdf, r, g, b], the fusion weight (for the gate)
+        assert v_psi.shape[1] == model.field_channels == model.refiner.out_channels + 4 + 1
+        assert model.head_channels == model.refiner.out_channels + 4
         centres = torch.from_numpy(grid.voxel_centers().reshape(-1, 3)).float()
         out = model.field(v_psi, grid)(centres)
     backend = DenseBackend(
@@ -203,6 +206,8 @@ def test_guidance_prior_starts_as_classical_fusion(compose, scene) -> None:
     torch.testing.assert_close(out["tsdf"][:, 0], fused, atol=1e-4, rtol=0)
     colour = backend.color().float().reshape(3, -1).T.clamp(1 - PRIOR_CLIP, PRIOR_CLIP)
     torch.testing.assert_close(out["rgb"][seen], colour[seen], atol=1e-4, rtol=0)
+    # the fusion weight rides along unchanged, as the last channel
+    torch.testing.assert_close(v_psi[0, -1].reshape(-1), backend.weight().float().reshape(-1))
 
     cfg["model"]["depth_guidance"] = False
     plain = build_model(cfg, 0)
@@ -226,3 +231,79 @@ def test_voxel_samples_lie_in_observed_voxels_half_near_the_surface() -> None:
     in_band = (ijk[:, 0] == 2).float().mean()
     assert 0.5 <= float(in_band) <= 0.5 + 0.5 * 0.25 + 0.05  # half + the band's share of the rest
     assert voxel_samples(gt, torch.zeros_like(observed), grid, 10, g) is None
+
+
+def test_gate_blends_the_network_with_the_fused_prior_by_observation_count() -> None:
+    """x = (W x_fused + w0 x_net) / (W + w0); log-variance + 2 log(w0 / (W + w0)); seen free
+    space stays free."""
+    from uniffield.model import PRIOR_CLIP, gate_outputs
+
+    prior = torch.tensor([[0.2, 0.5, 0.5, 0.5], [0.2, 0.5, 0.5, 0.5], [1.0, 0.1, 0.2, 0.3]])
+    weight = torch.tensor([[0.0], [3.0], [1.0]])
+    out = {
+        "tsdf": torch.tensor([[-0.6], [-0.6], [-1.0]]),
+        "tsdf_logvar": torch.zeros(3, 1),
+        "rgb": torch.full((3, 3), 0.9),
+        "rgb_logvar": torch.ones(3, 1),
+        "feature": torch.ones(3, 2),
+    }
+    res = gate_outputs(out, prior, weight, prior_weight=1.0)
+    # no observation: the network alone
+    assert res["tsdf"][0, 0] == pytest.approx(-0.6)
+    assert res["rgb"][0].tolist() == pytest.approx([0.9] * 3)
+    # three observations against one for the network
+    assert res["tsdf"][1, 0] == pytest.approx((3 * 0.2 - 0.6) / 4)
+    assert res["rgb"][1, 0] == pytest.approx((3 * 0.5 + 0.9) / 4)
+    assert res["tsdf_logvar"][1, 0] == pytest.approx(2 * math.log(1 / 4))
+    assert res["rgb_logvar"][0, 0] == pytest.approx(1.0)
+    # seen as free space (fused TSDF at the truncation): free, whatever the network says
+    assert res["tsdf"][2, 0] == pytest.approx(PRIOR_CLIP)
+    assert torch.equal(res["feature"], out["feature"])
+
+
+def test_image_size_resizes_what_the_encoder_sees_only(compose, scene) -> None:
+    """A model with ``image_size`` sees frames 2x larger than it was built for exactly as the
+    small frames (area resize of a 2x2-block image, intrinsics scaled by the resize); the TSDF
+    still fuses the large depth. Settings parse with clear errors."""
+    from omegaconf import OmegaConf
+
+    from uniffield.errors import ConfigError
+    from uniffield.model import build_model, resize_images, resolve_image_size
+    from uniffield.training.data import frames_tensors, scene_grid
+
+    cfg = OmegaConf.to_container(compose("train", ["experiment=synthetic_small", "teacher=none"]))
+    model = build_model(cfg, 0).eval()
+    frames = [scene.get_frame(i) for i in range(0, len(scene), 4)]
+    t = frames_tensors(frames)
+    h, w = t["rgb"].shape[-2:]
+    big_rgb = t["rgb"].repeat_interleave(2, dim=2).repeat_interleave(2, dim=3)
+    big_depth = t["depth"].repeat_interleave(2, dim=1).repeat_interleave(2, dim=2)
+    big_k = torch.stack(
+        [torch.from_numpy(f.color_camera.scaled(2 * w, 2 * h).intrinsics).float() for f in frames]
+    )
+    assert torch.equal(resize_images(big_rgb, (w, h)), t["rgb"])
+    assert resize_images(big_rgb, None) is big_rgb
+    grid = scene_grid(scene, 0.16, model.refiner.multiple_of)
+    c = model.encoder.out_channels
+    with torch.no_grad():
+        small = model.input_volumes(t["rgb"], t["depth"], t["K"], t["pose"], grid)
+        model.image_size = (w, h)
+        big = model.input_volumes(big_rgb, big_depth, big_k, t["pose"], grid)
+        model.image_size = None
+        native = model.input_volumes(big_rgb, big_depth, big_k, t["pose"], grid)
+    torch.testing.assert_close(big[0, :c], small[0, :c], atol=1e-5, rtol=0)
+    assert (native[0, :c] - small[0, :c]).abs().max() > 1e-3  # the full-size frames differ
+    # settings
+    trained = {"data": {"scene_overrides": {"width": 160, "height": 120}}}
+    assert resolve_image_size("trained", trained) == (160, 120)
+    assert resolve_image_size("trained", {"data": {"image_size": [80, 60]}}) == (80, 60)
+    assert resolve_image_size("trained", {}) is None
+    assert resolve_image_size("native", trained) is None
+    assert resolve_image_size([64, 48]) == (64, 48)
+    with pytest.raises(ConfigError, match="image_size"):
+        resolve_image_size("half")
+    with pytest.raises(ConfigError, match="at least 8"):
+        resolve_image_size([4, 3])
+    cfg["model"]["prior_weight"] = 0.0
+    with pytest.raises(ValueError, match="prior_weight must be > 0"):
+        build_model(cfg, 0)

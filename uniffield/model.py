@@ -82,13 +82,15 @@ def fuse_depth(
     unobserved: float = 1.0,
     occluded: float | None = None,
     in_view: Tensor | None = None,
+    weight: bool = False,
 ) -> Tensor:
     """The input depth fused into a TSDF ``(1, X, Y, Z)`` (every voxel in view; for the voxels
     no depth measurement updated see :func:`guidance_tsdf`: by default 1, the classical
     convention, free space).
 
     With ``color=True`` the fused colour follows: ``(4, X, Y, Z)`` = ``[tsdf, r, g, b]``, colour
-    in ``[0, 1]`` and 0.5 where unobserved. These are the classical baseline's volumes.
+    in ``[0, 1]`` and 0.5 where unobserved. These are the classical baseline's volumes. With
+    ``weight=True`` the fusion weight (depth observations per voxel) is the last channel.
     """
     from uniffield.backends.dense import DenseBackend
 
@@ -104,12 +106,15 @@ def fuse_depth(
             else cam.scaled(d.shape[1], d.shape[0])
         )
         backend.integrate(RGBDFrame(rgb8[i].numpy(), d, cam_d, f"ref{i}"))
-    seen = backend.weight() > 0
+    w = backend.weight().float()
+    seen = w > 0
     tsdf = guidance_tsdf(backend.tsdf().float(), seen, in_view, unobserved, occluded)[None]
-    if not color:
-        return tsdf
-    rgb_v = torch.where(seen[None], backend.color().float(), torch.full_like(tsdf, 0.5))
-    return torch.cat([tsdf, rgb_v], dim=0)
+    parts = [tsdf]
+    if color:
+        parts.append(torch.where(seen[None], backend.color().float(), torch.full_like(tsdf, 0.5)))
+    if weight:
+        parts.append(w[None])
+    return torch.cat(parts, dim=0)
 
 
 def guidance_tsdf(
@@ -131,6 +136,92 @@ def guidance_tsdf(
         behind = ~seen & in_view.to(device=seen.device, dtype=torch.bool)
         out = torch.where(behind, torch.full_like(out, float(occluded)), out)
     return out
+
+
+#: A fused TSDF at least this high was seen as free space in front of a surface (the truncation
+#: clamps it to 1): the gated field keeps it free (see :func:`gate_outputs`).
+FREE_SPACE_TSDF = 0.999
+
+
+def resize_images(rgb: Tensor, size: tuple[int, int] | None) -> Tensor:
+    """``(M, 3, H, W)`` images resized to ``size = (W', H')``, or as they are when ``size`` is
+    ``None`` or already theirs: averaged over each target pixel's footprint when shrinking
+    (``area``), bilinear when growing. The whole image is resampled, so a feature map of the
+    result covers the original camera's image exactly."""
+    if size is None or (rgb.shape[-1], rgb.shape[-2]) == tuple(size):
+        return rgb
+    import torch.nn.functional as F
+
+    w, h = (int(v) for v in size)
+    if w <= rgb.shape[-1] and h <= rgb.shape[-2]:
+        return F.interpolate(rgb, size=(h, w), mode="area")
+    return F.interpolate(rgb, size=(h, w), mode="bilinear", align_corners=False)
+
+
+def resolve_image_size(value: Any, config: Any = None) -> tuple[int, int] | None:
+    """The encoder's input size ``(W, H)`` of a setting: ``None`` / ``"native"`` (the frames
+    as read), ``[W, H]``, or ``"trained"``: what the checkpoint's ``config`` trained on
+    (``model.image_size``, else ``data.image_size``, else the synthetic scenes'
+    ``data.scene_overrides`` width and height; ``None`` when it says nothing)."""
+    from uniffield.errors import ConfigError
+
+    if value is None or value == "native":
+        return None
+    if value == "trained":
+        cfg = config or {}
+        model_cfg, data = cfg.get("model") or {}, cfg.get("data") or {}
+        for v in (model_cfg.get("image_size"), data.get("image_size")):
+            if v is not None:
+                return resolve_image_size(list(v))
+        ov = data.get("scene_overrides") or {}
+        if ov.get("width") and ov.get("height"):
+            return int(ov["width"]), int(ov["height"])
+        return None
+    if isinstance(value, str) or len(value) != 2:
+        raise ConfigError(
+            f"model.image_size must be trained, native or [W, H] pixels, got {value!r}"
+        )
+    w, h = (int(v) for v in value)
+    if w < 8 or h < 8:
+        raise ConfigError(f"model.image_size: [W, H] must be at least 8 pixels, got {[w, h]}")
+    return w, h
+
+
+def gate_outputs(
+    out: dict[str, Tensor], prior: Tensor, weight: Tensor, prior_weight: float
+) -> dict[str, Tensor]:
+    """The do-no-harm gate: the network's colour and TSDF count as ``prior_weight`` depth
+    observations next to the ``weight`` observations the fused prior holds.
+
+    ``x = (W x_fused + w0 x_net) / (W + w0)``: where no depth reached a voxel (``W = 0``) the
+    network decides alone; where many frames agree the fused value wins, so dense input decodes
+    to classical fusion. The log-variances shrink with the network's share ``g = w0 / (W + w0)``
+    (``u + 2 log g``: the variance of ``g x_net`` when the fused value is taken as exact), and
+    space a frame saw as free in front of a surface (fused TSDF at the truncation, ``W > 0``)
+    stays free.
+
+    Args:
+        out: the heads' outputs (``tsdf``, ``rgb`` and their log-variances; others unchanged).
+        prior: ``(P, 4)`` the interpolated fused ``[tsdf, r, g, b]``.
+        weight: ``(P, 1)`` the interpolated fusion weight.
+        prior_weight: ``w0 > 0``.
+    """
+    w = weight.clamp(min=0)
+    g = prior_weight / (prior_weight + w)
+    log_g2 = 2.0 * torch.log(g.clamp(min=1e-12))
+    res = dict(out)
+    c = PRIOR_CLIP
+    fused = {"tsdf": prior[:, :1].clamp(-c, c), "rgb": prior[:, 1:4].clamp(1 - c, c)}
+    for key, value in fused.items():
+        if key not in out:
+            continue
+        res[key] = g * out[key] + (1 - g) * value
+        if f"{key}_logvar" in out:
+            res[f"{key}_logvar"] = out[f"{key}_logvar"] + log_g2
+    if "tsdf" in res:
+        free = (w > 0) & (prior[:, :1] >= FREE_SPACE_TSDF)
+        res["tsdf"] = torch.where(free, torch.maximum(res["tsdf"], fused["tsdf"]), res["tsdf"])
+    return res
 
 
 def prior_logits(raw: Tensor) -> dict[str, Tensor]:
@@ -169,6 +260,14 @@ class UniFFieldModel(nn.Module):
             (behind an observed surface, see :func:`guidance_tsdf`); ``None``: as unobserved.
             ``-1`` (solid) is right for most of them, and a mesh of the learned TSDF need not
             close every surface with a false one at the far end of the truncation band.
+        image_size: ``(W, H)`` the encoder sees every frame at (:func:`resize_images`; the
+            depth and colour are fused as they come); ``None``: as given. A model trained on
+            160x120 images should see real 640x480 frames at 160x120.
+        prior_weight: the do-no-harm gate (:func:`gate_outputs`): the network's colour and
+            TSDF count as this many depth observations next to the fused prior's; ``None``:
+            no gate (the residual heads decide alone). With ``guidance_prior`` the fusion
+            weight rides along as the last channel of the input volumes and of ``V_psi``
+            (not seen by the refiner or the heads), so the gate can be set on any model.
     """
 
     def __init__(
@@ -186,8 +285,14 @@ class UniFFieldModel(nn.Module):
         indicator_groups: int = 1,
         unobserved_tsdf: float = 1.0,
         occluded_tsdf: float | None = None,
+        image_size: tuple[int, int] | None = None,
+        prior_weight: float | None = None,
     ) -> None:
         super().__init__()
+        if prior_weight is not None and not float(prior_weight) > 0:
+            raise ValueError(f"model.prior_weight must be > 0 (null: no gate), got {prior_weight}")
+        self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
+        self.prior_weight = None if prior_weight is None else float(prior_weight)
         for name, v in (("unobserved_tsdf", unobserved_tsdf), ("occluded_tsdf", occluded_tsdf)):
             if v is not None and not -1.0 <= float(v) <= 1.0:
                 raise ValueError(f"model.{name} must lie in [-1, 1], got {v}")
@@ -203,15 +308,22 @@ class UniFFieldModel(nn.Module):
         self.feature_dim = int(feature_dim)
         c = int(encoder.out_channels)  # type: ignore[arg-type]
         self.guidance_channels = (4 if self.guidance_prior else 1) if self.depth_guidance else 0
-        self.in_channels = c + self.guidance_channels + 1 + self.indicator_groups
-        self.refiner = refiner_factory(self.in_channels)
+        #: the fusion weight rides along (input volumes and ``V_psi``) for the gate
+        self.weight_channels = 1 if self.guidance_prior else 0
+        #: channels the refiner reads: ``[V_c, V_d, V_u]``
+        self.refiner_in_channels = c + self.guidance_channels + 1 + self.indicator_groups
+        #: channels of the input volumes: ``[V_c, V_d, V_u]``, then the weight (if any)
+        self.in_channels = self.refiner_in_channels + self.weight_channels
+        self.refiner = refiner_factory(self.refiner_in_channels)
         self.prior_channels = 4 if self.guidance_prior else 0
-        #: channels of ``V_psi``: the refiner's output, then the prior's (if any)
-        self.field_channels = int(self.refiner.out_channels) + self.prior_channels  # type: ignore[arg-type]
+        #: channels the heads read: the refiner's output, then the prior's (if any)
+        self.head_channels = int(self.refiner.out_channels) + self.prior_channels  # type: ignore[arg-type]
+        #: channels of ``V_psi``: the heads' channels, then the weight (if any)
+        self.field_channels = self.head_channels + self.weight_channels
         if self.guidance_prior:
-            self.heads = heads_factory(self.field_channels, self.feature_dim, True)
+            self.heads = heads_factory(self.head_channels, self.feature_dim, True)
         else:
-            self.heads = heads_factory(self.field_channels, self.feature_dim)
+            self.heads = heads_factory(self.head_channels, self.feature_dim)
         self.renderer = renderer
 
     def input_volumes(
@@ -226,11 +338,18 @@ class UniFFieldModel(nn.Module):
             pose: ``(M, 4, 4)`` camera-to-world.
             grid: the voxel grid.
         """
-        from uniffield.fusion.features import uncertainty_indicators
-
         size = (rgb.shape[-1], rgb.shape[-2])
         cams = frame_cameras(k, pose, size)
-        feats = self.encoder(rgb)
+        return self.volumes_from_features(self.encode(rgb), rgb, depth, cams, grid)[0]
+
+    def volumes_from_features(
+        self, feats: Tensor, rgb: Tensor, depth: Tensor, cams: list[Camera], grid: VoxelGrid
+    ) -> tuple[Tensor, Tensor]:
+        """The input volumes ``(1, in_channels, X, Y, Z)`` of :meth:`input_volumes` from the
+        frames' encoder features ``(M, C, h, w)``, and the feature observation count
+        ``(X, Y, Z)``."""
+        from uniffield.fusion.features import uncertainty_indicators
+
         mean, var, count = backproject(feats, cams, grid, self.depth_min, self.depth_max)
         parts = [mean, uncertainty_indicators(count, var, self.indicator_groups)]
         if self.depth_guidance:
@@ -246,9 +365,15 @@ class UniFFieldModel(nn.Module):
                 self.unobserved_tsdf,
                 self.occluded_tsdf,
                 count > 0,
-            )
-            parts.insert(1, guide.to(mean.device))
-        return torch.cat(parts, dim=0)[None]
+                weight=bool(self.weight_channels),
+            ).to(mean.device)
+            parts.insert(1, guide[: self.guidance_channels])
+            parts.append(guide[self.guidance_channels :])
+        return torch.cat(parts, dim=0)[None], count
+
+    def encode(self, rgb: Tensor) -> Tensor:
+        """The encoder's feature maps of ``(M, 3, H, W)`` images, seen at :attr:`image_size`."""
+        return self.encoder(resize_images(rgb, self.image_size))
 
     def field(self, v_psi: Tensor, grid: VoxelGrid) -> FieldFn:
         """The continuous field of ``V_psi`` ``(1, C, X, Y, Z)``: world points ``(P, 3)`` to the
@@ -273,8 +398,8 @@ class UniFFieldModel(nn.Module):
             ``fn(points (P, 3)) -> (z (P, C), inside (P,) bool)``: the trilinear interpolation of
             ``V_psi`` at the points (voxel centres at ``grid.lower + (i + 0.5) * voxel_size``)
             and whether each point lies inside the box of the voxel centres; ``z`` is 0 outside.
-            ``C = field_channels``; the last ``prior_channels`` are the fused prior
-            ``[tsdf, r, g, b]`` when the model has one.
+            ``C = field_channels``; with a prior, :meth:`prior_of` and :meth:`weight_of` pick the
+            fused ``[tsdf, r, g, b]`` and the fusion weight out of ``z``.
         """
         from uniffield.networks.sampling import sample_volume
 
@@ -287,9 +412,24 @@ class UniFFieldModel(nn.Module):
 
         return fn
 
+    def prior_of(self, z: Tensor) -> Tensor | None:
+        """The ``(P, 4)`` fused ``[tsdf, r, g, b]`` channels of features ``z``, or ``None``."""
+        n, end = self.prior_channels, self.head_channels
+        return z[:, end - n : end] if n else None
+
+    def weight_of(self, z: Tensor) -> Tensor | None:
+        """The ``(P, 1)`` fusion weight channel of features ``z``, or ``None``."""
+        return z[:, self.head_channels : self.head_channels + 1] if self.weight_channels else None
+
     def _prior(self, z: Tensor) -> dict[str, Tensor] | None:
-        n_prior = self.prior_channels
-        return prior_logits(z[:, -n_prior:]) if n_prior else None
+        raw = self.prior_of(z)
+        return prior_logits(raw) if raw is not None else None
+
+    def _gate(self, out: dict[str, Tensor], z: Tensor) -> dict[str, Tensor]:
+        prior, weight = self.prior_of(z), self.weight_of(z)
+        if self.prior_weight is None or prior is None or weight is None:
+            return out
+        return gate_outputs(out, prior, weight, self.prior_weight)
 
     def decode(
         self, z: Tensor, inside: Tensor | None = None, outputs: Collection[str] | None = None
@@ -298,8 +438,10 @@ class UniFFieldModel(nn.Module):
 
         Args:
             z: ``(P, field_channels)`` features, e.g. from :meth:`field_features` or composited
-                along rays; the last ``prior_channels`` are the ``[tsdf, r, g, b]`` prior, turned
-                into the heads' pre-activation priors with :func:`prior_logits`.
+                along rays; the heads read the first ``head_channels``, whose last
+                ``prior_channels`` are the ``[tsdf, r, g, b]`` prior, turned into the heads'
+                pre-activation priors with :func:`prior_logits`; the fusion weight after them
+                feeds the gate (:func:`gate_outputs`, with ``prior_weight``).
             inside: optional ``(P,)`` bool; the TSDF is +1 where it is ``False`` (outside the
                 grid: free space).
             outputs: optional heads to run (``"rgb"``, ``"feature"``; the TSDF always runs),
@@ -311,11 +453,12 @@ class UniFFieldModel(nn.Module):
         """
         from uniffield.networks.heads import FieldHeads
 
+        zh = z[:, : self.head_channels]
         if outputs is not None and isinstance(self.heads, FieldHeads):
-            raw = self.heads(z, self._prior(z), outputs={*outputs, "tsdf"})
+            raw = self.heads(zh, self._prior(z), outputs={*outputs, "tsdf"})
         else:
-            raw = self.heads(z, self._prior(z))
-        out = {k: v for k, v in raw.items() if v is not None}
+            raw = self.heads(zh, self._prior(z))
+        out = self._gate({k: v for k, v in raw.items() if v is not None}, z)
         if inside is not None:
             keep = inside.reshape(-1, 1)
             out["tsdf"] = torch.where(keep, out["tsdf"], torch.ones_like(out["tsdf"]))
@@ -331,7 +474,9 @@ class UniFFieldModel(nn.Module):
         if not isinstance(head, nn.Module):
             return self.decode(z, inside)["tsdf"]
         prior = self._prior(z)
-        tsdf, _ = head(z, prior["tsdf"] if prior is not None else None)
+        tsdf_prior = prior["tsdf"] if prior is not None else None
+        tsdf, logvar = head(z[:, : self.head_channels], tsdf_prior)
+        tsdf = self._gate({"tsdf": tsdf, "tsdf_logvar": logvar}, z)["tsdf"]
         if inside is not None:
             tsdf = torch.where(inside.reshape(-1, 1), tsdf, torch.ones_like(tsdf))
         return tsdf
@@ -340,15 +485,19 @@ class UniFFieldModel(nn.Module):
         self, rgb: Tensor, depth: Tensor, k: Tensor, pose: Tensor, grid: VoxelGrid
     ) -> Tensor:
         """``V_psi`` ``(1, C, X, Y, Z)`` from reference frames (see :meth:`input_volumes`);
-        ``C = field_channels`` (the refiner's output, then the fused prior channels if any)."""
+        ``C = field_channels`` (the refiner's output, then the fused prior channels and the
+        fusion weight if any)."""
         return self.refine(self.input_volumes(rgb, depth, k, pose, grid))
 
     def refine(self, inputs: Tensor) -> Tensor:
         """``V_psi`` from the input volumes ``(1, in_channels, X, Y, Z)``."""
-        out = self.refiner(inputs)
+        out = self.refiner(inputs[:, : self.refiner_in_channels])
         if self.prior_channels:
             c = int(self.encoder.out_channels)  # type: ignore[arg-type]
-            out = torch.cat([out, inputs[:, c : c + self.prior_channels]], dim=1)
+            ride = [inputs[:, c : c + self.prior_channels]]
+            if self.weight_channels:
+                ride.append(inputs[:, self.refiner_in_channels :])
+            out = torch.cat([out, *ride], dim=1)
         return out
 
 
@@ -384,4 +533,6 @@ def build_model(cfg: Any, feature_dim: int, registries: Any = None) -> UniFField
         indicator_groups=int(m["indicator_groups"]),
         unobserved_tsdf=float(m.get("unobserved_tsdf", 1.0)),
         occluded_tsdf=None if m.get("occluded_tsdf") is None else float(m["occluded_tsdf"]),
+        image_size=resolve_image_size(m.get("image_size")),
+        prior_weight=None if m.get("prior_weight") is None else float(m["prior_weight"]),
     )

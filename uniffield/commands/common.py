@@ -342,6 +342,42 @@ def checkpoint_path(value: Any) -> Path:
     return p
 
 
+def load_learned(mcfg: Any) -> tuple[Path, Any]:
+    """The checkpoint of ``model.checkpoint`` and its module, with the inference settings of
+    the ``model`` keys applied to the model and written into the module's config (which a saved
+    field keeps, so that a reloaded field decodes the same):
+
+    - ``model.image_size``: ``trained`` (what the checkpoint trained on), ``native`` or
+      ``[W, H]``: the size the encoder sees frames at (:func:`uniffield.model.resolve_image_size`);
+    - ``model.prior_weight``: ``trained`` (the checkpoint's), ``null`` (no gate) or a number: the
+      do-no-harm gate (:func:`uniffield.model.gate_outputs`).
+    """
+    from omegaconf import OmegaConf
+
+    from uniffield.model import resolve_image_size
+    from uniffield.training.checkpoint import load_module
+
+    ckpt = checkpoint_path(mcfg.checkpoint)
+    module = load_module(ckpt)
+    model, config = module.model, module.config
+    if OmegaConf.is_config(config):
+        config = OmegaConf.to_container(config, resolve=True)
+        module.config = config
+    mc = config.setdefault("model", {})
+    size = mcfg.get("image_size", "trained")
+    model.image_size = resolve_image_size(size, config)
+    mc["image_size"] = None if model.image_size is None else list(model.image_size)
+    pw = mcfg.get("prior_weight", "trained")
+    if pw != "trained":
+        if pw is not None and (isinstance(pw, (bool, str)) or not float(pw) > 0):
+            raise ConfigError(
+                f"model.prior_weight must be trained, null (no gate) or a number > 0, got {pw!r}"
+            )
+        model.prior_weight = None if pw is None else float(pw)
+        mc["prior_weight"] = model.prior_weight
+    return ckpt, module
+
+
 def learned(cfg: DictConfig) -> bool:
     """Whether the config selects the learned field (``model.checkpoint`` set)."""
     return cfg.get("model") is not None and cfg.model.get("checkpoint") is not None

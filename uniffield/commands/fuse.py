@@ -30,8 +30,8 @@ from uniffield.commands.common import (
     FrameStream,
     camera_to_dict,
     check_device,
-    checkpoint_path,
     learned,
+    load_learned,
     log,
     mesh_extend,
     novel_cameras,
@@ -257,13 +257,11 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     from uniffield import plugins
     from uniffield.field import FeatureField
     from uniffield.io_utils import atomic_write_text, write_metrics
-    from uniffield.training.checkpoint import load_module
 
     device = check_device(cfg.device)
     out = run_dir(cfg)
     mcfg = cfg.model
-    ckpt = checkpoint_path(mcfg.checkpoint)
-    module = load_module(ckpt)
+    ckpt, module = load_learned(mcfg)
     model = module.model
     regs = plugins.registries()
     scene, frames = open_frames(cfg)

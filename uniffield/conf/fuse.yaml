@@ -24,6 +24,10 @@ model:                # the learned field (null checkpoint: classical fusion wit
   mode: lazy          # lazy (exact, refines what changed) | average (the paper's running average)
   dtype: float32      # storage of the running statistics: float32 | float16
   mesh_extend: 0      # mesh this many voxels past the observed ones, outside every view (learned completion)
+  image_size: trained # the size the encoder sees frames at: trained (the checkpoint's training
+                      # images, e.g. 160x120), native (as read) or [W, H]; depth fuses as read
+  prior_weight: trained  # do-no-harm gate: the network's colour and TSDF count as this many depth
+                      # observations next to the fused prior's; trained (the checkpoint's), null: off
 
 grid:
   voxel_size: 0.04    # metres

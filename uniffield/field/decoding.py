@@ -56,7 +56,7 @@ class Decoder:
         from uniffield.model import prior_logits
 
         n_prior = int(self.model.prior_channels)
-        prior = prior_logits(z[:, -n_prior:]) if n_prior else None
+        prior = prior_logits(z[:, -n_prior:]) if n_prior else None  # a model without prior_of
         out = {k: v for k, v in self.model.heads(z, prior).items() if v is not None}
         if inside is not None:
             keep = inside.reshape(-1, 1)

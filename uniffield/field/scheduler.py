@@ -493,9 +493,6 @@ class RefinedVolume:
         returns the chunks refined (``None``: nothing pending)."""
         if not self.pending:
             return None
-        from uniffield.fusion.features import uncertainty_indicators
-        from uniffield.model import backproject, fuse_depth
-
         batch, self.pending = self.pending, []
         m, grid, dev = self.model, self.grid, self.device
         feats = torch.stack([p.features for p in batch])
@@ -516,14 +513,7 @@ class RefinedVolume:
             lo = grid.lower + np.asarray(w.win_lo) * grid.voxel_size
             dims = tuple(b - a for a, b in zip(w.win_lo, w.win_hi))
             sub = VoxelGrid(tuple(lo), grid.voxel_size, dims)  # type: ignore[arg-type]
-            mean, var, count = backproject(feats, cams, sub, m.depth_min, m.depth_max)
-            parts = [mean, uncertainty_indicators(count, var, self.groups)]
-            if m.depth_guidance:
-                trunc, dmax, prior = m.truncation, m.depth_max, m.guidance_prior
-                u0, occ = m.unobserved_tsdf, m.occluded_tsdf
-                guide = fuse_depth(rgb, depth, cams, sub, trunc, dmax, prior, u0, occ, count > 0)
-                parts.insert(1, guide.to(dev))
-            return torch.cat(parts, dim=0)[None], count
+            return m.volumes_from_features(feats, rgb, depth, cams, sub)
 
         assert self.volume is not None and self.avg_weight is not None
         for w in windows:

@@ -276,7 +276,8 @@ class InputStatistics:
             raise InputError(msg if msg.startswith(who) else f"{who}: {msg}") from None
         rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb).astype(np.float32) / 255.0)
         rgb = rgb.permute(2, 0, 1).contiguous().to(self.device)
-        feats = self.model.encoder(rgb[None])[0].float()
+        encode = getattr(self.model, "encode", self.model.encoder)
+        feats = encode(rgb[None])[0].float()
         if feats.ndim != 3 or feats.shape[0] != self.channels:
             raise InputError(f"{who}: the encoder gave features {tuple(feats.shape)}")
         if not torch.isfinite(feats).all():
@@ -372,4 +373,7 @@ class InputStatistics:
                 parts.append(torch.where(seen, col, torch.full_like(col, 0.5)))
         var = group_variance(count, self.m2[(slice(None), *sl)], self.channels // self.groups)
         parts += [torch.log1p(count)[None], var]
+        if getattr(self.model, "weight_channels", 0):
+            assert self.weight is not None
+            parts.append(self.weight[sl].float()[None])
         return torch.cat(parts, dim=0)[None]

@@ -194,7 +194,8 @@ def decode_tsdf_volume(
     fill_value: Tensor | float
     if fill in ("auto", "prior"):
         if n_prior:
-            fill_value = v_psi[0, -n_prior].detach()
+            first = int(getattr(model, "head_channels", v_psi.shape[1])) - n_prior
+            fill_value = v_psi[0, first].detach()
         elif fill == "prior":
             raise InputError("decode_tsdf_volume: fill='prior' needs a model with prior channels")
         else:
