@@ -697,7 +697,9 @@ class FeatureField:
                 field._refined = v.to(device, rdtype).clone()
                 continue
             own[name].copy_(v.to(device))
-        if field._refined is not None and field.mode == "lazy":
-            field._dirty.zero_()
+        if field._refined is not None:
+            field._refined = fileformat.upgrade_refined(path, field._refined, model, own)
+            if field.mode == "lazy":
+                field._dirty.zero_()
         field.frames_integrated = int(meta.get("frames_integrated", 0))
         return field

@@ -536,3 +536,24 @@ def field_volumes(
         if name not in vols and name not in ("dirty", "refined"):
             raise InputError(f"{path}: missing volume {name!r}")
     return vols
+
+
+def upgrade_refined(
+    path: str | Path, refined: torch.Tensor, model: Any, own: Mapping[str, torch.Tensor]
+) -> torch.Tensor:
+    """A stored ``V_psi`` ``(C, X, Y, Z)`` in the model's current layout: files written before
+    the fusion weight rode along in ``V_psi`` (one channel fewer) get it appended from the
+    field's ``weight`` volume, which is exactly that channel.
+
+    Raises:
+        InputError: a ``V_psi`` of any other channel count.
+    """
+    want = int(getattr(model, "field_channels", refined.shape[0]))
+    extra = int(getattr(model, "weight_channels", 0))
+    have = int(refined.shape[0])
+    if have == want:
+        return refined
+    if extra and have == want - extra and "weight" in own:
+        w = own["weight"].to(refined.device, refined.dtype)[None]
+        return torch.cat([refined, w], dim=0)
+    raise InputError(f"{path}: the stored V_psi has {have} channels, the model needs {want}")
