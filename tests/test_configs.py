@@ -72,7 +72,7 @@ def test_every_component_option_instantiates(compose, kind: str, tmp_path) -> No
 
 
 #: Experiments of ``uniffield train``; the others are experiments of ``uniffield fuse``.
-TRAIN_EXPERIMENTS = {"synthetic_small", "scannet_paper"}
+TRAIN_EXPERIMENTS = {"synthetic_small", "scannet_paper", "real_mixed_4cm"}
 
 
 def test_experiments_and_debug_compose(compose) -> None:

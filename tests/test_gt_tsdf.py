@@ -57,3 +57,19 @@ def test_fused_is_cached_and_invalidated(scene_and_export) -> None:
     assert len(list((root / "gt_tsdf").glob("*.npz"))) == 2
     assert other.observed.sum() < a.observed.sum()
     assert not list(Path(root / "gt_tsdf").glob(".*tmp*"))
+
+
+def test_default_cache_root_and_calibration_in_the_key(
+    scene_and_export, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``cache_root=None`` caches under ``$UNIFFIELD_CACHE``; the same files read with another
+    calibration (``dataset.fx``...) or depth scale are another cache entry."""
+    _, real, grid, tmp = scene_and_export
+    monkeypatch.setenv("UNIFFIELD_CACHE", str(tmp / "env"))
+    a = ground_truth_tsdf(real, grid)
+    assert len(list((tmp / "env" / "gt_tsdf").glob("*.npz"))) == 1
+    k = real.get_frame(0).camera.intrinsics
+    other = SevenScenes(real.root, fx=k[0, 0] * 1.1, fy=k[1, 1], cx=k[0, 2], cy=k[1, 2])
+    b = ground_truth_tsdf(other, grid)
+    assert len(list((tmp / "env" / "gt_tsdf").glob("*.npz"))) == 2
+    assert not np.array_equal(a.tsdf, b.tsdf)

@@ -316,27 +316,31 @@ def load_cameras(spec: Any) -> list[Camera]:
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def shipped_checkpoint() -> Path:
-    """The checkpoint shipped with the repository (``checkpoints/synthetic_small/model.ckpt``)."""
+#: The checkpoints shipped with the repository, by ``model.checkpoint`` name: folders of
+#: ``checkpoints/`` (each with ``model.ckpt`` and a README of its recipe and quality).
+SHIPPED = {"shipped": "synthetic_small", "shipped_4cm": "mixed_4cm"}
+
+
+def shipped_checkpoint(name: str = "shipped") -> Path:
+    """A checkpoint shipped with the repository (:data:`SHIPPED`; ``shipped``:
+    ``checkpoints/synthetic_small/model.ckpt``)."""
     import uniffield
 
-    return (
-        Path(uniffield.__file__).resolve().parents[1]
-        / "checkpoints"
-        / "synthetic_small"
-        / ("model.ckpt")
-    )
+    root = Path(uniffield.__file__).resolve().parents[1] / "checkpoints"
+    return root / SHIPPED[name] / "model.ckpt"
 
 
 def checkpoint_path(value: Any) -> Path:
-    """``model.checkpoint``: a path, or ``shipped`` for the repository's trained checkpoint."""
-    p = shipped_checkpoint() if str(value) == "shipped" else Path(str(value))
+    """``model.checkpoint``: a path, or the name of a shipped checkpoint (:data:`SHIPPED`:
+    ``shipped`` for 8 cm, ``shipped_4cm``)."""
+    name = str(value)
+    p = shipped_checkpoint(name) if name in SHIPPED else Path(name)
     if not p.is_file():
         hint = (
-            " (the shipped checkpoint lives in the source repository; run from a clone, or pass "
+            " (the shipped checkpoints live in the source repository; run from a clone, or pass "
             "model.checkpoint=<your .ckpt>)"
-            if str(value) == "shipped"
-            else ""
+            if name in SHIPPED
+            else f" (or name a shipped one: {', '.join(SHIPPED)})"
         )
         raise InputError(f"model.checkpoint: {p} not found{hint}")
     return p

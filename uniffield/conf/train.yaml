@@ -36,6 +36,9 @@ model:
                          # which saturates the prior and keeps voxels behind surfaces "free"
   occluded_tsdf: null    # V_d where a reference frame looked but no depth reached (behind an
                          # observed surface), e.g. -1 (solid); null: as unobserved
+  image_size: null       # [W, H] the encoder sees frames at (resized); null: as the data gives them
+  prior_weight: null     # do-no-harm gate: the network's colour and TSDF count as this many depth
+                         # observations next to the fused prior's (null: no gate)
 
 data:
   train_scenes: 8        # synthetic train scenes 0..N-1
@@ -51,6 +54,13 @@ data:
     num_frames: 30
     width: 160
     height: 120
+  real: []               # real scans trained on next to the synthetic scenes, each a dataset
+                         # config, e.g. {name: tum, root: PATH} (no labels: no feature loss)
+  real_fraction: 0.0     # share of the training samples drawn from data.real (0..1)
+  val_real: []           # real scans validated on (one full-grid sample each), after val_scenes
+  image_size: null       # [W, H]: every frame of a sample resized to it (null: as read)
+  real_ref_spacing: 0    # real scans: chosen frames at least this many frames apart (0: any)
+  real_gt_depth_max: 3.0 # real scans: depth cap (m) of the fused ground-truth TSDF (Atlas: 3)
 
 loss:
   rgb: 1.0

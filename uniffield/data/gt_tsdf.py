@@ -17,6 +17,7 @@ import numpy as np
 
 from uniffield.data.base import Scene
 from uniffield.errors import InputError
+from uniffield.io_utils import cache_root as default_cache_root
 from uniffield.types import VoxelGrid
 
 #: Bump when the fusion recipe changes, so that old caches are not reused.
@@ -45,8 +46,17 @@ class GroundTruthTSDF:
 
 
 def _fingerprint(scene: Scene) -> str:
-    """Changes when the scene's files change (paths, sizes, modification times)."""
+    """Changes when the scene's files change (paths, sizes, modification times) or how they are
+    read (the first frame's calibration, the depth scale)."""
     h = hashlib.sha1(f"{type(scene).__name__}:{scene.name}:{len(scene)}".encode())
+    h.update(f"depth_scale:{getattr(scene, 'depth_scale', None)}".encode())
+    if len(scene):
+        try:
+            cam = scene.get_frame(0).camera
+            h.update(np.ascontiguousarray(cam.intrinsics, dtype=np.float64).tobytes())
+            h.update(f"{cam.width}x{cam.height}".encode())
+        except InputError:
+            h.update(b"frame0:unreadable")
     for rec in getattr(scene, "records", []):
         for p in (rec.color, rec.depth, rec.pose):
             if isinstance(p, Path):
@@ -98,7 +108,7 @@ def ground_truth_tsdf(
     if callable(exact):
         tsdf = np.asarray(exact(grid, trunc_m), dtype=np.float32)
         return GroundTruthTSDF(tsdf, np.ones(tsdf.shape, bool), grid, trunc_m, "exact")
-    root = Path(cache_root) if cache_root is not None else cache_root()
+    root = Path(cache_root) if cache_root is not None else default_cache_root()
     path = cache_path(scene, grid, truncation_voxels, depth_max, root)
     if path.is_file():
         try:

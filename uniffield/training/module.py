@@ -41,6 +41,20 @@ def normalized_pixels(pixels: Tensor, size: tuple[int, int]) -> Tensor:
     return torch.stack([2 * (pixels[:, 0] + 0.5) / w - 1, 2 * (pixels[:, 1] + 0.5) / h - 1], -1)
 
 
+def feature_target(s: dict[str, Tensor], t: int) -> bool:
+    """Whether target ``t`` of sample ``s`` has teacher features to distil.
+
+    Real scans without labels have none (``tgt_feature_valid`` false, zero channels): their
+    feature term is left out altogether, not computed against a made-up target, so it adds
+    exactly 0 to the loss and the feature head and its log-variance (the heteroscedastic
+    ``0.5 u`` term included) get no gradient from them.
+    """
+    if s["tgt_feature"].shape[1] == 0:
+        return False
+    valid = s.get("tgt_feature_valid")
+    return valid is None or bool(valid.reshape(-1)[t])
+
+
 def gt_tsdf_at(
     points: Tensor, gt: Tensor, observed: Tensor, grid: VoxelGrid
 ) -> tuple[Tensor, Tensor]:
@@ -105,6 +119,7 @@ class UniFFieldModule(L.LightningModule):
         self.weights = {k: float(v) for k, v in config["loss"].items()}
         self.n_rays = int(config["data"]["n_rays"])
         self.n_voxel_samples = int(self.weights.pop("tsdf_voxel_samples", 0))
+        self.real_samples = 0  # real-scan training samples seen (this rank), logged
 
     def configure_optimizers(self) -> Any:
         o = self.config["optim"]
@@ -150,7 +165,7 @@ class UniFFieldModule(L.LightningModule):
             l_rgb = rgb_loss(out["rgb"], target)
             acc.setdefault("rgb", []).append(self.uncertainty.loss(l_rgb, out.get("u_rgb")))
             acc.setdefault("mse", []).append(((out["rgb"] - target) ** 2).mean())
-            if self.model.feature_dim and s["tgt_feature"].shape[1] > 0:
+            if self.model.feature_dim and feature_target(s, t):
                 ft = sample_image(s["tgt_feature"][t], normalized_pixels(px[keep], (w, h)))
                 l_f = feature_loss(out["feature"], ft)
                 acc.setdefault("feature", []).append(
@@ -191,9 +206,12 @@ class UniFFieldModule(L.LightningModule):
         stats = self.scene_losses(_unbatch(batch), g)
         if not stats["loss"].requires_grad:  # no target ray hit this sample's crop
             return None
-        self.log_dict(
-            {f"train/{k}": v.detach() for k, v in stats.items()}, prog_bar=False, batch_size=1
-        )
+        real = bool(batch["real"].any()) if "real" in batch else False
+        self.real_samples += int(real)
+        logged = {f"train/{k}": v.detach() for k, v in stats.items()}
+        logged["train/real"] = torch.tensor(float(real))
+        logged["train/real_samples"] = torch.tensor(float(self.real_samples))
+        self.log_dict(logged, prog_bar=False, batch_size=1)
         self.log("loss", stats["loss"].detach(), prog_bar=True, batch_size=1, logger=False)
         return stats["loss"]
 
@@ -207,9 +225,18 @@ class UniFFieldModule(L.LightningModule):
             "cos_dist": "val/feature_cos_dist",
             "loss": "val/loss",
         }
-        self.log_dict(
-            {names[k]: v for k, v in stats.items() if k in names}, batch_size=1, sync_dist=True
-        )
+        logged = {names[k]: v for k, v in stats.items() if k in names}
+        self.log_dict(logged, batch_size=1, sync_dist=True)
+        if "real" in batch and bool(batch["real"].any()):  # the real scans' share, on its own
+            # not synchronised: under DDP only some ranks may hold real samples (rank 0's mean)
+            real = {f"val/real_{n[4:]}": v for n, v in logged.items()}
+            self.log_dict(real, batch_size=1, sync_dist=False)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["real_samples"] = self.real_samples
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self.real_samples = int(checkpoint.get("real_samples", 0))
 
 
 def checkpoint_config_diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
