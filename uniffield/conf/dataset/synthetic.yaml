@@ -21,6 +21,15 @@ fy: null
 noise: false
 # Multiplier of the noise model's Gaussian sigma (used only when noise is true).
 noise_scale: 1.0
+# Kinect-like sensor model of depth and colour (uniffield.data.synthetic.sensor); null = off.
+# kinect: projector shadows, missing depth at edges, on dark / grazing / glossy surfaces and out
+# of range (0.5 to 4 m), disparity quantisation; auto exposure, vignetting, blur, colour noise.
+# Override parameters with a mapping: dataset.sensor={model:kinect,max_range:4.5}. About 1.4x
+# the render time. Not with noise.
+sensor: null
+# basic (the plain procedural look) or rich: saturated colours, dark materials, multi-scale
+# grain and stains, soft shadows and light falloff (about 1.5x the render time).
+appearance: basic
 # Hits farther than this (metres, along the optical axis) get no depth, label or colour.
 depth_max: 10.0
 # Keep rendered frames on disk (one compressed .npz per frame), keyed by all parameters.

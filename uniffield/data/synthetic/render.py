@@ -1,5 +1,12 @@
 """Open3D ray-casting renderer: RGB with solid textures and Lambertian shading, z-depth, labels.
 
+Two appearances: ``basic`` (the default and the original look: ambient, a headlight-like fill
+and point lights without shadows) and ``rich`` (issue #12, closer to real indoor photographs:
+the albedo of :class:`~uniffield.data.synthetic.materials.AlbedoShader` with ``rich=True``, a
+hemispherical ambient term, stronger light falloff and soft shadows of every point light, ray
+cast with Open3D's occlusion test towards a point jittered per pixel on a small sphere around the
+light and box-filtered in the image).
+
 Pixel convention: pixel ``(u, v)`` (column, row) looks along ``((u - cx) / fx, (v - cy) / fy, 1)``
 in the OpenCV camera frame, i.e. integer pixel coordinates are pixel centres. Ray directions are
 not normalised, so Open3D's ``t_hit`` is directly the depth along the optical axis.
@@ -13,12 +20,26 @@ from typing import Any
 import numpy as np
 
 from uniffield.data.synthetic.geometry import SceneMesh
-from uniffield.data.synthetic.materials import AlbedoShader
+from uniffield.data.synthetic.layout import CLASS_NAMES
+from uniffield.data.synthetic.materials import RICH_DARK_CLASSES, AlbedoShader
 
 #: Ambient light level (fraction of albedo).
 AMBIENT = 0.25
 #: Strength of the headlight-like fill term (light from the camera direction).
 FILL = 0.2
+#: ``appearance="rich"``: ambient level, its fraction that follows the normal's up component
+#: (light bounced off the floor and walls vs. from the ceiling lights), fill strength, light
+#: falloff distance (metres; intensity ``1 / (1 + (d / falloff)^2)``), light radius (metres) and
+#: the shadow filter's width (pixels at 640 px image width; shadow rays are cast from a quarter
+#: of the pixels and filtered).
+RICH_AMBIENT = 0.2
+RICH_AMBIENT_UP = 0.35
+RICH_FILL = 0.12
+RICH_FALLOFF = 2.2
+RICH_LIGHT_RADIUS = 0.25
+RICH_SHADOW_FILTER = 5
+#: Appearances of the renderer.
+APPEARANCES: tuple[str, ...] = ("basic", "rich")
 #: sRGB-like gamma (1/2.2) as a look-up table from linear intensity codes to uint8.
 _LUT_SIZE = 4096
 _GAMMA_LUT = (np.linspace(0.0, 1.0, _LUT_SIZE) ** (1.0 / 2.2) * 255.0 + 0.5).astype(np.uint8)
@@ -34,6 +55,7 @@ class RenderOutput:
         labels: ``(H, W)`` int32 class ids, -1 where nothing was hit.
         instances: ``(H, W)`` int32 instance ids, -1 where nothing was hit.
         cos_view: ``(H, W)`` float32 ``|n . view direction|`` (0 where nothing was hit).
+        albedo: ``(H, W)`` float32 luminance of the surface's albedo (0 where nothing was hit).
     """
 
     rgb: np.ndarray
@@ -41,6 +63,7 @@ class RenderOutput:
     labels: np.ndarray
     instances: np.ndarray
     cos_view: np.ndarray
+    albedo: np.ndarray
 
 
 def pixel_directions(k: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -58,11 +81,21 @@ class Renderer:
         mesh: the scene mesh (world frame, metres).
         light_pos: ``(L, 3)`` point light positions.
         light_power: ``(L,)`` light intensities.
+        appearance: ``"basic"`` or ``"rich"`` (see the module docstring).
     """
 
-    def __init__(self, mesh: SceneMesh, light_pos: np.ndarray, light_power: np.ndarray) -> None:
+    def __init__(
+        self,
+        mesh: SceneMesh,
+        light_pos: np.ndarray,
+        light_power: np.ndarray,
+        appearance: str = "basic",
+    ) -> None:
         import open3d as o3d
 
+        if appearance not in APPEARANCES:
+            raise ValueError(f"unknown appearance {appearance!r}; choose from {APPEARANCES}")
+        self.appearance = appearance
         self._o3d = o3d
         self.mesh = mesh
         self.scene = o3d.t.geometry.RaycastingScene()
@@ -78,7 +111,10 @@ class Renderer:
         self._n1 = np.ascontiguousarray(tn[:, 1] - tn[:, 0])
         self._n2 = np.ascontiguousarray(tn[:, 2] - tn[:, 0])
         self._dirs_cache: dict[tuple[Any, ...], np.ndarray] = {}
-        self._shade = AlbedoShader(mesh.materials)
+        rich = appearance == "rich"
+        dark = np.isin(material_classes(mesh), [CLASS_NAMES.index(c) for c in RICH_DARK_CLASSES])
+        self._shade = AlbedoShader(mesh.materials, rich=rich, always_dark=dark)
+        self._jitter: dict[int, np.ndarray] = {}
 
     def _dirs(self, k: np.ndarray, width: int, height: int) -> np.ndarray:
         key = (width, height, *np.round(k.ravel(), 9).tolist())
@@ -138,13 +174,18 @@ class Renderer:
         pts = dw * zh[:, None]
         pts += t
 
-        albedo = self._shade(pts, self.mesh.face_material[pid])
-        light = AMBIENT + FILL * cos_v
-        for lp, lw in zip(self.light_pos, self.light_power):
-            to_l = lp - pts
-            dist2 = np.einsum("ij,ij->i", to_l, to_l)
-            lam = np.einsum("ij,ij->i", nrm, to_l) / np.sqrt(dist2)
-            light += lw * np.maximum(lam, 0.0) / (1.0 + 0.08 * dist2)
+        albedo = self._shade(pts, self.mesh.face_material[pid], nrm)
+        if self.appearance == "rich":
+            light = self._rich_light(pts, nrm, cos_v, idx, width, height)
+        else:
+            light = AMBIENT + FILL * cos_v
+            for lp, lw in zip(self.light_pos, self.light_power):
+                to_l = lp - pts
+                dist2 = np.einsum("ij,ij->i", to_l, to_l)
+                lam = np.einsum("ij,ij->i", nrm, to_l) / np.sqrt(dist2)
+                light += lw * np.maximum(lam, 0.0) / (1.0 + 0.08 * dist2)
+        alb = np.zeros(n_pix, dtype=np.float32)
+        alb[idx] = albedo @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
         lin = albedo * light[:, None]
         code = np.minimum(lin * (_LUT_SIZE - 1), _LUT_SIZE - 1).astype(np.int32)
         rgb = np.zeros((n_pix, 3), dtype=np.uint8)
@@ -158,4 +199,67 @@ class Renderer:
             labels.reshape(shape),
             inst.reshape(shape),
             cv.reshape(shape),
+            alb.reshape(shape),
         )
+
+    def _rich_light(
+        self,
+        pts: np.ndarray,
+        nrm: np.ndarray,
+        cos_v: np.ndarray,
+        idx: np.ndarray,
+        width: int,
+        height: int,
+    ) -> np.ndarray:
+        """Irradiance ``(N,)`` of the hit points for ``appearance="rich"``: hemispherical
+        ambient, fill, and every light with falloff and soft shadows.
+
+        Shadow rays are cast from every second pixel of every second row (a quarter of the
+        pixels); the visibility is their box-filtered average, so the shadows are soft."""
+        from scipy.ndimage import uniform_filter
+
+        o3d = self._o3d
+        n_pix = width * height
+        light = RICH_AMBIENT * (1.0 - RICH_AMBIENT_UP + RICH_AMBIENT_UP * nrm[:, 2]) + (
+            RICH_FILL * cos_v
+        )
+        size = max(2, int(round(RICH_SHADOW_FILTER * width / 640)))
+        grid = np.zeros((height, width), dtype=np.float32)
+        grid[::2, ::2] = 1.0
+        sel = np.nonzero(grid.reshape(-1)[idx] > 0)[0]  # hit points that cast shadow rays
+        origin = pts[sel] + 0.01 * nrm[sel]  # off the surface, on the viewer's side
+        weight = uniform_filter(grid, size=size).reshape(-1)[idx]
+        for k, (lp, lw) in enumerate(zip(self.light_pos, self.light_power)):
+            to_l = lp - pts
+            dist2 = np.einsum("ij,ij->i", to_l, to_l)
+            lam = np.einsum("ij,ij->i", nrm, to_l) / np.sqrt(dist2)
+            lit = np.maximum(lam, 0.0) / (1.0 + dist2 / RICH_FALLOFF**2)
+            rays = np.empty((len(sel), 6), dtype=np.float32)
+            rays[:, :3] = origin
+            rays[:, 3:] = lp + self._light_jitter(k, len(sel)) - origin
+            occ = self.scene.test_occlusions(
+                o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=0.999
+            ).numpy()
+            vis = np.zeros(n_pix, dtype=np.float32)
+            vis[idx[sel]] = ~occ
+            vis = uniform_filter(vis.reshape(height, width), size=size).reshape(-1)[idx]
+            light += lw * lit * np.where(weight > 0, vis / np.maximum(weight, 1e-6), 1.0)
+        return light
+
+    def _light_jitter(self, k: int, n: int) -> np.ndarray:
+        """``(n, 3)`` fixed offsets in a ball of :data:`RICH_LIGHT_RADIUS` for light ``k``."""
+        have = self._jitter.get(k)
+        if have is None or len(have) < n:
+            rng = np.random.default_rng([0x11, k])
+            m = max(n, 1)
+            v = rng.standard_normal((m, 3))
+            v *= (rng.random(m) ** (1 / 3) / np.linalg.norm(v, axis=1))[:, None]
+            self._jitter[k] = (RICH_LIGHT_RADIUS * v).astype(np.float32)
+        return self._jitter[k][:n]
+
+
+def material_classes(mesh: SceneMesh) -> np.ndarray:
+    """``(M,)`` int64 class id of each material of the mesh (-1 for a material no face uses)."""
+    out = np.full(len(mesh.materials), -1, dtype=np.int64)
+    out[mesh.face_material] = mesh.face_class
+    return out

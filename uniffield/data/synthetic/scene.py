@@ -28,6 +28,7 @@ from uniffield.data.synthetic.geometry import SceneMesh, SceneSDF, build_scene_m
 from uniffield.data.synthetic.layout import CLASS_NAMES, Layout, ObjectInfo, generate_layout
 from uniffield.data.synthetic.noise import apply_depth_noise
 from uniffield.data.synthetic.paths import camera_path
+from uniffield.data.synthetic.sensor import KinectSensor, exposure_drift
 from uniffield.errors import ConfigError, InputError
 from uniffield.io_utils import atomic_write, cache_root
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
@@ -78,6 +79,12 @@ class SyntheticScene(Scene):
             width / 640``, square pixels).
         noise: apply the depth sensor noise model (:mod:`uniffield.data.synthetic.noise`).
         noise_scale: multiplier of the noise model's Gaussian sigma (only with ``noise``).
+        sensor: the Kinect-like sensor model of depth and colour
+            (:mod:`uniffield.data.synthetic.sensor`): ``None`` / ``"none"`` (off, the default),
+            ``"kinect"``, or a mapping of :class:`~uniffield.data.synthetic.sensor.KinectSensor`
+            parameters (with an optional ``model: kinect``). Not with ``noise``.
+        appearance: ``"basic"`` (the default) or ``"rich"``: image-like textures, dark materials,
+            soft shadows and light falloff (:mod:`uniffield.data.synthetic.render`).
         depth_max: hits farther than this (metres) have no depth, labels or colour.
         cache: keep rendered frames on disk under ``root``.
         **ignored: other dataset config keys (e.g. ``name``), ignored.
@@ -98,6 +105,8 @@ class SyntheticScene(Scene):
         fy: float | None = None,
         noise: bool = False,
         noise_scale: float = 1.0,
+        sensor: Any = None,
+        appearance: str = "basic",
         depth_max: float = 10.0,
         cache: bool = True,
         **ignored: Any,
@@ -121,6 +130,21 @@ class SyntheticScene(Scene):
             raise ConfigError(f"dataset.noise: expected true or false, got {noise!r}")
         self.noise = bool(noise)
         self.noise_scale = _check_pos_float("noise_scale", noise_scale)
+        self.sensor: KinectSensor | None = KinectSensor.from_config(sensor)
+        self._glossy = (
+            self.sensor.glossy_table(list(CLASS_NAMES)) if self.sensor is not None else None
+        )
+        if self.sensor is not None and self.noise:
+            raise ConfigError(
+                "dataset.noise: the sensor model (dataset.sensor) has its own depth noise; set "
+                "dataset.noise=false with dataset.sensor, or dataset.sensor=null with noise"
+            )
+        if appearance not in ("basic", "rich"):
+            raise ConfigError(
+                f"dataset.appearance: unknown appearance {appearance!r}; choose from "
+                "['basic', 'rich']"
+            )
+        self.appearance = str(appearance)
         self.depth_max = _check_pos_float("depth_max", depth_max)
         if not isinstance(cache, bool | np.bool_):
             raise ConfigError(f"dataset.cache: expected true or false, got {cache!r}")
@@ -146,13 +170,22 @@ class SyntheticScene(Scene):
     # -- parameters and cache ------------------------------------------------------------------
 
     def params(self) -> dict[str, Any]:
-        """Every parameter that changes generated content."""
-        return {
+        """Every parameter that changes generated content.
+
+        ``sensor`` and ``appearance`` appear only when not at their defaults, so the scenes (and
+        cache folders) of before they existed keep their keys.
+        """
+        out = {
             "version": GENERATOR_VERSION, "split": self.split, "scene": self.scene,
             "seed": self.seed, "num_frames": self.num_frames, "width": self.width,
             "height": self.height, "fx": self.fx, "fy": self.fy, "noise": self.noise,
             "noise_scale": self.noise_scale, "depth_max": self.depth_max,
         }  # fmt: skip
+        if self.sensor is not None:
+            out["sensor"] = self.sensor.as_dict()
+        if self.appearance != "basic":
+            out["appearance"] = self.appearance
+        return out
 
     def cache_key(self) -> str:
         """SHA-1 hex digest of :meth:`params`."""
@@ -218,10 +251,20 @@ class SyntheticScene(Scene):
     def gt_mesh(self) -> Mesh:
         """The whole scene as a mesh with per-vertex procedural colour and per-face class ids."""
         m = self.scene_mesh()
+        if self.appearance == "rich":
+            from uniffield.data.synthetic.materials import RICH_DARK_CLASSES, AlbedoShader
+            from uniffield.data.synthetic.render import material_classes
+
+            ids = [CLASS_NAMES.index(c) for c in RICH_DARK_CLASSES]
+            dark = np.isin(material_classes(m), ids)
+            shader = AlbedoShader(m.materials, rich=True, always_dark=dark)
+            colors = shader(m.vertices, m.vertex_material, m.normals)
+        else:
+            colors = m.vertex_colors()
         return Mesh(
             m.vertices.astype(np.float32),
             m.faces.astype(np.int32),
-            m.vertex_colors(),
+            colors,
             m.face_class.astype(np.int32),
         )
 
@@ -282,7 +325,7 @@ class SyntheticScene(Scene):
             from uniffield.data.synthetic.render import Renderer
 
             self._renderer = Renderer(
-                self.scene_mesh(), self.layout.light_pos, self.layout.light_power
+                self.scene_mesh(), self.layout.light_pos, self.layout.light_power, self.appearance
             )
         return self._renderer
 
@@ -290,12 +333,18 @@ class SyntheticScene(Scene):
         """Render frame ``index`` (no cache) as a dict of arrays (keys of the cache files)."""
         pose = self.poses[index]
         out = self.renderer().render(self.intrinsics, pose, self.width, self.height, self.depth_max)
-        depth = out.depth
+        depth, rgb = out.depth, out.rgb
         if self.noise:
             rng = np.random.default_rng([self.seed, index, 0xD3])
             depth = apply_depth_noise(depth, out.cos_view, rng, self.noise_scale)
+        if self.sensor is not None and self._glossy is not None:
+            glossy = self._glossy[out.labels]  # label -1 (nothing): the table's last entry
+            rng = np.random.default_rng([self.seed, index, 0x5E, 0])
+            depth = self.sensor.apply_depth(depth, out.cos_view, out.albedo, glossy, self.fx, rng)
+            rng = np.random.default_rng([self.seed, index, 0x5E, 1])
+            rgb = self.sensor.apply_color(rgb, index, exposure_drift(self.seed), rng)
         return {
-            "rgb": out.rgb,
+            "rgb": rgb,
             "depth": depth,
             "labels": out.labels,
             "instances": out.instances,
@@ -304,8 +353,8 @@ class SyntheticScene(Scene):
         }
 
     def render_view(self, camera: Camera) -> dict[str, np.ndarray]:
-        """Noise-free ground truth at any camera: ``rgb`` float32 in [0, 1], ``depth`` metres,
-        ``labels`` (H, W) class ids (-1 = none)."""
+        """Noise-free ground truth at any camera (no sensor model; the scene's appearance):
+        ``rgb`` float32 in [0, 1], ``depth`` metres, ``labels`` (H, W) class ids (-1 = none)."""
         out = self.renderer().render(
             camera.intrinsics, camera.pose, camera.width, camera.height, self.depth_max
         )
