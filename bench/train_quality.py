@@ -38,7 +38,8 @@ of JSON lines written by several runs, e.g. over parts of the scenes).
 Usage::
 
     python bench/train_quality.py --checkpoint checkpoints/synthetic_small/model.ckpt \
-        [--scenes 10] [--m-ref 10 50] [--targets 3] [--extend 1] [--prior-weight trained|none|w0]
+        [--scenes 10] [--m-ref 10 50] [--targets 3] [--extend 1] \
+        [--prior-weight auto|none|w0] [--prior-weight-rgb auto|none|w0]
     python bench/train_quality.py --summarize part1.jsonl part2.jsonl
 """
 
@@ -212,11 +213,12 @@ def main() -> None:
         help="synthetic split (choose checkpoints and settings on val, report test)",
     )
     ap.add_argument("--mesh-only", action="store_true", help="F-scores only (no rendering)")
-    ap.add_argument(
-        "--prior-weight",
-        default="trained",
-        help="the do-no-harm gate (model.prior_weight): trained (the checkpoint's), none, or w0",
-    )
+    for key in ("prior_weight", "prior_weight_rgb"):
+        ap.add_argument(
+            "--" + key.replace("_", "-"),
+            default="auto",
+            help=f"the do-no-harm gate (model.{key}) as uniffield fuse sets it: auto, none or w0",
+        )
     ap.add_argument(
         "--summarize",
         type=Path,
@@ -239,14 +241,28 @@ def main() -> None:
     if args.checkpoint is None:
         ap.error("--checkpoint is required (unless --summarize)")
 
-    from uniffield import plugins
-    from uniffield.data.synthetic import SyntheticScene
-    from uniffield.training.checkpoint import load_module
+    from omegaconf import OmegaConf
 
-    module = load_module(args.checkpoint)
-    if args.prior_weight != "trained":
-        pw = None if args.prior_weight.lower() in ("none", "null") else float(args.prior_weight)
-        module.model.prior_weight = pw
+    from uniffield import plugins
+    from uniffield.commands.common import load_learned
+    from uniffield.data.synthetic import SyntheticScene
+
+    def setting(v: str):
+        return None if v.lower() in ("none", "null") else v if v == "auto" else float(v)
+
+    mcfg = OmegaConf.create(
+        {
+            "checkpoint": str(args.checkpoint),
+            "prior_weight": setting(args.prior_weight),
+            "prior_weight_rgb": setting(args.prior_weight_rgb),
+        }
+    )
+    _, module = load_learned(mcfg)
+    print(
+        f"# gate: prior_weight={module.model.prior_weight}, "
+        f"prior_weight_rgb={module.model.prior_weight_rgb}",
+        flush=True,
+    )
     cfg = module.config
     ov = cfg["data"].get("scene_overrides") or {}
     teacher = (

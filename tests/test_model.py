@@ -247,7 +247,7 @@ def test_gate_blends_the_network_with_the_fused_prior_by_observation_count() -> 
         "rgb_logvar": torch.ones(3, 1),
         "feature": torch.ones(3, 2),
     }
-    res = gate_outputs(out, prior, weight, prior_weight=1.0)
+    res = gate_outputs(out, prior, weight, prior_weight=1.0, prior_weight_rgb=1.0)
     # no observation: the network alone
     assert res["tsdf"][0, 0] == pytest.approx(-0.6)
     assert res["rgb"][0].tolist() == pytest.approx([0.9] * 3)
@@ -259,6 +259,11 @@ def test_gate_blends_the_network_with_the_fused_prior_by_observation_count() -> 
     # seen as free space (fused TSDF at the truncation): free, whatever the network says
     assert res["tsdf"][2, 0] == pytest.approx(PRIOR_CLIP)
     assert torch.equal(res["feature"], out["feature"])
+    # the TSDF gated alone: the colour and its log-variance are the network's
+    tsdf_only = gate_outputs(out, prior, weight, prior_weight=1.0)
+    assert torch.equal(tsdf_only["rgb"], out["rgb"])
+    assert torch.equal(tsdf_only["rgb_logvar"], out["rgb_logvar"])
+    assert torch.equal(tsdf_only["tsdf"], res["tsdf"])
 
 
 def test_image_size_resizes_what_the_encoder_sees_only(compose, scene) -> None:

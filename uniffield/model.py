@@ -188,39 +188,47 @@ def resolve_image_size(value: Any, config: Any = None) -> tuple[int, int] | None
 
 
 def gate_outputs(
-    out: dict[str, Tensor], prior: Tensor, weight: Tensor, prior_weight: float
+    out: dict[str, Tensor],
+    prior: Tensor,
+    weight: Tensor,
+    prior_weight: float | None,
+    prior_weight_rgb: float | None = None,
 ) -> dict[str, Tensor]:
-    """The do-no-harm gate: the network's colour and TSDF count as ``prior_weight`` depth
-    observations next to the ``weight`` observations the fused prior holds.
+    """The do-no-harm gate: the network's TSDF (colour) counts as ``prior_weight``
+    (``prior_weight_rgb``) depth observations next to the ``weight`` observations the fused
+    prior holds; ``None`` leaves that output to the network.
 
     ``x = (W x_fused + w0 x_net) / (W + w0)``: where no depth reached a voxel (``W = 0``) the
     network decides alone; where many frames agree the fused value wins, so dense input decodes
-    to classical fusion. The log-variances shrink with the network's share ``g = w0 / (W + w0)``
-    (``u + 2 log g``: the variance of ``g x_net`` when the fused value is taken as exact), and
-    space a frame saw as free in front of a surface (fused TSDF at the truncation, ``W > 0``)
-    stays free.
+    to classical fusion. The log-variance shrinks with the network's share ``g = w0 / (W + w0)``
+    (``u + 2 log g``: the variance of ``g x_net`` when the fused value is taken as exact). With a
+    TSDF gate, space a frame saw as free in front of a surface (fused TSDF at the truncation,
+    ``W > 0``) stays free.
 
     Args:
         out: the heads' outputs (``tsdf``, ``rgb`` and their log-variances; others unchanged).
         prior: ``(P, 4)`` the interpolated fused ``[tsdf, r, g, b]``.
         weight: ``(P, 1)`` the interpolated fusion weight.
-        prior_weight: ``w0 > 0``.
+        prior_weight: ``w0 > 0`` of the TSDF, or ``None``.
+        prior_weight_rgb: ``w0 > 0`` of the colour, or ``None``.
     """
     w = weight.clamp(min=0)
-    g = prior_weight / (prior_weight + w)
-    log_g2 = 2.0 * torch.log(g.clamp(min=1e-12))
     res = dict(out)
     c = PRIOR_CLIP
-    fused = {"tsdf": prior[:, :1].clamp(-c, c), "rgb": prior[:, 1:4].clamp(1 - c, c)}
-    for key, value in fused.items():
-        if key not in out:
+    gates = {
+        "tsdf": (prior_weight, prior[:, :1].clamp(-c, c)),
+        "rgb": (prior_weight_rgb, prior[:, 1:4].clamp(1 - c, c)),
+    }
+    for key, (w0, fused) in gates.items():
+        if w0 is None or key not in out:
             continue
-        res[key] = g * out[key] + (1 - g) * value
+        g = w0 / (w0 + w)
+        res[key] = g * out[key] + (1 - g) * fused
         if f"{key}_logvar" in out:
-            res[f"{key}_logvar"] = out[f"{key}_logvar"] + log_g2
-    if "tsdf" in res:
-        free = (w > 0) & (prior[:, :1] >= FREE_SPACE_TSDF)
-        res["tsdf"] = torch.where(free, torch.maximum(res["tsdf"], fused["tsdf"]), res["tsdf"])
+            res[f"{key}_logvar"] = out[f"{key}_logvar"] + 2.0 * torch.log(g.clamp(min=1e-12))
+        if key == "tsdf":
+            free = (w > 0) & (prior[:, :1] >= FREE_SPACE_TSDF)
+            res[key] = torch.where(free, torch.maximum(res[key], fused), res[key])
     return res
 
 
@@ -263,9 +271,10 @@ class UniFFieldModel(nn.Module):
         image_size: ``(W, H)`` the encoder sees every frame at (:func:`resize_images`; the
             depth and colour are fused as they come); ``None``: as given. A model trained on
             160x120 images should see real 640x480 frames at 160x120.
-        prior_weight: the do-no-harm gate (:func:`gate_outputs`): the network's colour and
-            TSDF count as this many depth observations next to the fused prior's; ``None``:
-            no gate (the residual heads decide alone). With ``guidance_prior`` the fusion
+        prior_weight: the do-no-harm gate (:func:`gate_outputs`): the network's TSDF counts as
+            this many depth observations next to the fused prior's; ``None``: no gate (the
+            residual head decides alone).
+        prior_weight_rgb: the same for the colour. With ``guidance_prior`` the fusion
             weight rides along as the last channel of the input volumes and of ``V_psi``
             (not seen by the refiner or the heads), so the gate can be set on any model.
     """
@@ -287,10 +296,13 @@ class UniFFieldModel(nn.Module):
         occluded_tsdf: float | None = None,
         image_size: tuple[int, int] | None = None,
         prior_weight: float | None = None,
+        prior_weight_rgb: float | None = None,
     ) -> None:
         super().__init__()
-        if prior_weight is not None and not float(prior_weight) > 0:
-            raise ValueError(f"model.prior_weight must be > 0 (null: no gate), got {prior_weight}")
+        for name, v in (("prior_weight", prior_weight), ("prior_weight_rgb", prior_weight_rgb)):
+            if v is not None and not float(v) > 0:
+                raise ValueError(f"model.{name} must be > 0 (null: no gate), got {v}")
+        self.prior_weight_rgb = None if prior_weight_rgb is None else float(prior_weight_rgb)
         self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
         self.prior_weight = None if prior_weight is None else float(prior_weight)
         for name, v in (("unobserved_tsdf", unobserved_tsdf), ("occluded_tsdf", occluded_tsdf)):
@@ -427,9 +439,10 @@ class UniFFieldModel(nn.Module):
 
     def _gate(self, out: dict[str, Tensor], z: Tensor) -> dict[str, Tensor]:
         prior, weight = self.prior_of(z), self.weight_of(z)
-        if self.prior_weight is None or prior is None or weight is None:
+        gated = self.prior_weight is not None or self.prior_weight_rgb is not None
+        if not gated or prior is None or weight is None:
             return out
-        return gate_outputs(out, prior, weight, self.prior_weight)
+        return gate_outputs(out, prior, weight, self.prior_weight, self.prior_weight_rgb)
 
     def decode(
         self, z: Tensor, inside: Tensor | None = None, outputs: Collection[str] | None = None
@@ -534,5 +547,17 @@ def build_model(cfg: Any, feature_dim: int, registries: Any = None) -> UniFField
         unobserved_tsdf=float(m.get("unobserved_tsdf", 1.0)),
         occluded_tsdf=None if m.get("occluded_tsdf") is None else float(m["occluded_tsdf"]),
         image_size=resolve_image_size(m.get("image_size")),
-        prior_weight=None if m.get("prior_weight") is None else float(m["prior_weight"]),
+        prior_weight=_optional_float(m.get("prior_weight")),
+        prior_weight_rgb=_optional_float(_rgb_gate(m)),
     )
+
+
+def _rgb_gate(m: Any) -> Any:
+    """``model.prior_weight_rgb``: ``same`` (and checkpoints from before the key, which gated
+    the colour with ``prior_weight``) follows ``prior_weight``."""
+    value = m.get("prior_weight_rgb", "same")
+    return m.get("prior_weight") if value == "same" else value
+
+
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)

@@ -346,6 +346,12 @@ def checkpoint_path(value: Any) -> Path:
     return p
 
 
+#: The TSDF gate ``model.prior_weight=auto`` gives checkpoints trained before the gate existed
+#: (on the real scans of ``bench/real.py`` it lifts the shipped 8 cm model's mesh F-score above
+#: classical fusion's; their colour stays ungated, which keeps their synthetic PSNR).
+DEFAULT_PRIOR_WEIGHT = 1.0
+
+
 def load_learned(mcfg: Any) -> tuple[Path, Any]:
     """The checkpoint of ``model.checkpoint`` and its module, with the inference settings of
     the ``model`` keys applied to the model and written into the module's config (which a saved
@@ -353,8 +359,10 @@ def load_learned(mcfg: Any) -> tuple[Path, Any]:
 
     - ``model.image_size``: ``trained`` (what the checkpoint trained on), ``native`` or
       ``[W, H]``: the size the encoder sees frames at (:func:`uniffield.model.resolve_image_size`);
-    - ``model.prior_weight``: ``trained`` (the checkpoint's), ``null`` (no gate) or a number: the
-      do-no-harm gate (:func:`uniffield.model.gate_outputs`).
+    - ``model.prior_weight`` / ``model.prior_weight_rgb``: the do-no-harm gate of the TSDF /
+      the colour (:func:`uniffield.model.gate_outputs`): ``auto`` (the checkpoint's own
+      setting; a checkpoint from before the gate existed gets :data:`DEFAULT_PRIOR_WEIGHT` on
+      the TSDF and no colour gate), ``null`` (no gate) or a number > 0.
     """
     from omegaconf import OmegaConf
 
@@ -371,14 +379,17 @@ def load_learned(mcfg: Any) -> tuple[Path, Any]:
     size = mcfg.get("image_size", "trained")
     model.image_size = resolve_image_size(size, config)
     mc["image_size"] = None if model.image_size is None else list(model.image_size)
-    pw = mcfg.get("prior_weight", "trained")
-    if pw != "trained":
-        if pw is not None and (isinstance(pw, (bool, str)) or not float(pw) > 0):
+    before_gate = "prior_weight" not in mc
+    for key, fallback in (("prior_weight", DEFAULT_PRIOR_WEIGHT), ("prior_weight_rgb", None)):
+        value = mcfg.get(key, "auto")
+        if value == "auto":
+            value = fallback if before_gate else getattr(model, key)
+        elif value is not None and (isinstance(value, (bool, str)) or not float(value) > 0):
             raise ConfigError(
-                f"model.prior_weight must be trained, null (no gate) or a number > 0, got {pw!r}"
+                f"model.{key} must be auto, null (no gate) or a number > 0, got {value!r}"
             )
-        model.prior_weight = None if pw is None else float(pw)
-        mc["prior_weight"] = model.prior_weight
+        setattr(model, key, None if value is None else float(value))
+        mc[key] = getattr(model, key)
     return ckpt, module
 
 

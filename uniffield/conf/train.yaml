@@ -37,8 +37,9 @@ model:
   occluded_tsdf: null    # V_d where a reference frame looked but no depth reached (behind an
                          # observed surface), e.g. -1 (solid); null: as unobserved
   image_size: null       # [W, H] the encoder sees frames at (resized); null: as the data gives them
-  prior_weight: null     # do-no-harm gate: the network's colour and TSDF count as this many depth
+  prior_weight: null     # do-no-harm gate: the network's TSDF counts as this many depth
                          # observations next to the fused prior's (null: no gate)
+  prior_weight_rgb: same # the colour's gate: same (as prior_weight), null (none) or a number
 
 data:
   train_scenes: 8        # synthetic train scenes 0..N-1
