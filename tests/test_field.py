@@ -411,3 +411,24 @@ def test_from_checkpoint_with_bounds() -> None:
     assert field.config is not None and field.frames_integrated == 0
     with pytest.raises(InputError, match="either"):
         FeatureField.from_checkpoint(CKPT)
+
+
+def test_renders_draw_no_surface_where_nothing_was_measured(tiny_field) -> None:
+    """Both renderers see the decoded TSDF only where the mesh may go (observed voxels, and
+    ``extend`` steps past them): elsewhere (space around a camera no frame saw) it is free."""
+    mask = tiny_field.surface_mask()
+    assert torch.equal(mask, tiny_field.observed())
+    assert 0 < mask.float().mean() < 1
+    split = tiny_field.split_field()
+    decoded = tiny_field.decoded_tsdf()
+    assert torch.all(split.tsdf_volume[~mask] == 1.0)
+    assert torch.equal(split.tsdf_volume[mask], decoded[mask])
+    centres = torch.from_numpy(tiny_field.grid.voxel_centers().reshape(-1, 3)).float()
+    tsdf = tiny_field.masked_field_fn()(centres)["tsdf"].reshape(mask.shape)
+    assert torch.all(tsdf[~mask] == 1.0)
+    raw = tiny_field.field_fn(centres)["tsdf"].reshape(mask.shape)
+    assert torch.equal(tsdf[mask], raw[mask])
+    assert (raw[~mask] < 1.0).any()  # the network does guess there: the mask is what hides it
+    tiny_field.extend = 1
+    assert tiny_field.surface_mask().sum() > mask.sum()
+    tiny_field.extend = 0

@@ -12,7 +12,16 @@ Two paths, chosen by ``model.checkpoint``:
   render``), novel-view panels and ``metrics.json``.
 
 Both score the mesh against the scene's ground truth (culled to what the frames saw) or, where
-there is none, an Open3D fusion of the same frames.
+there is none, an Open3D fusion of the same frames (extracted at
+``metrics.reference_weight_threshold``). The learned path also fuses the same frames classically
+at the same voxel size on the same grid (``eval.baseline``: ``mesh_classical.ply``, the
+``mesh/classical_*`` metrics), the fair baseline of the learned field.
+
+With ``eval.holdout_every=k`` the frames at stream positions ``k-1, 2k-1, ...`` are not
+integrated but kept as target views: the field (and the classical mesh) are rendered at their
+cameras and compared with the real frames (``heldout/*`` metrics, ``heldout_XX.png`` panels,
+``heldout.jsonl``), and the mesh reference is built from all frames of the stream, held-out ones
+included (see ``docs/metrics.md``).
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +77,57 @@ class FuseResult:
     frames: FrameStream
     metrics: dict[str, Any]
     out: Path
+    #: the held-out frames (``eval.holdout_every``), or ``None``
+    heldout: FrameStream | None = None
+    #: ``(kind, reference, culled reference or None)`` once :func:`score_mesh` has built it
+    reference: tuple[str, Any, Any] | None = dc_field(default=None, repr=False)
+
+    @property
+    def all_frames(self) -> FrameStream:
+        """The frames the mesh reference is built from: the whole stream, held-out frames
+        included (the integrated frames when nothing is held out)."""
+        if self.heldout is None:
+            return self.frames
+        indices = sorted({*self.frames.indices, *self.heldout.indices})
+        return FrameStream(self.frames.scene, indices, self.frames.strict, {})
+
+
+def eval_settings(cfg: DictConfig) -> dict[str, Any]:
+    """The checked ``eval:`` settings (defaults where a config has no ``eval`` section)."""
+    from uniffield.eval.heldout import check_holdout_every, check_image_scale
+
+    e = cfg.get("eval") or {}
+    panels = e.get("panels", 8)
+    if isinstance(panels, bool) or not isinstance(panels, int) or panels < 0:
+        raise ConfigError(f"eval.panels must be an integer >= 0, got {panels!r}")
+    return {
+        "holdout_every": check_holdout_every(e.get("holdout_every", 0)),
+        "image_scale": check_image_scale(e.get("image_scale", 1.0)),
+        "panels": int(panels),
+        "baseline": bool(e.get("baseline", True)),
+    }
+
+
+def split_holdout(frames: FrameStream, every: int) -> tuple[FrameStream, FrameStream | None]:
+    """``(integrated, held_out)`` streams of ``frames``: with ``every = k > 0`` the frames at
+    stream positions ``k-1, 2k-1, ...`` are held out (:func:`uniffield.eval.heldout.
+    holdout_positions`); ``None`` for no held-out frame (``every = 0``)."""
+    from uniffield.eval.heldout import holdout_positions
+
+    if every == 0:
+        return frames, None
+    idx = list(frames.indices)
+    kept, held = holdout_positions(len(idx), every)
+    if not held:
+        raise ConfigError(
+            f"eval.holdout_every={every} holds out no frame of a stream of {len(idx)} frames "
+            "(the k-th, 2k-th, ... are held out); lower it or use more frames"
+        )
+    scene, strict = frames.scene, frames.strict
+    return (
+        FrameStream(scene, [idx[p] for p in kept], strict, frames.skipped),
+        FrameStream(scene, [idx[p] for p in held], strict, {}),
+    )
 
 
 def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
@@ -77,6 +138,7 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
 
     device = check_device(cfg.device)
     scene, frames = open_frames(cfg)
+    frames, held = split_holdout(frames, eval_settings(cfg)["holdout_every"])
     depth_max = float(cfg.backend.get("depth_max", 5.0))
     grid = resolve_grid(cfg.grid, scene, frames, depth_max)
     # The TSDF volumes: tsdf, weight and colour (3) channels in the storage dtype.
@@ -121,13 +183,29 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
         "grid/dims_y": grid.dims[1],
         "grid/dims_z": grid.dims[2],
     }
-    return FuseResult(scene, grid, backend, mesh, frames, metrics, out)
+    return FuseResult(scene, grid, backend, mesh, frames, metrics, out, held)
 
 
-def score_mesh(cfg: DictConfig, res: FuseResult) -> Any:
-    """Add mesh metrics against the reference (ground truth or Open3D fusion); return it."""
-    from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
+def reference_weight_threshold(cfg: DictConfig) -> float:
+    """``metrics.reference_weight_threshold`` (default 0.5), checked."""
+    v = cfg.metrics.get("reference_weight_threshold", 0.5)
+    try:
+        t = float(v)
+    except (TypeError, ValueError):
+        t = float("nan")
+    if not t >= 0:
+        raise ConfigError(f"metrics.reference_weight_threshold must be a number >= 0, got {v!r}")
+    return t
 
+
+def _reference(cfg: DictConfig, res: FuseResult) -> tuple[str, Any, Any] | None:
+    """``(kind, reference, culled or None)``: the scene's ground truth (culled to what all frames
+    of the stream saw, with ``metrics.cull``), else the Open3D fusion of all frames of the
+    stream; ``None`` for ``metrics.reference=none``. Built once per result."""
+    from uniffield.eval.mesh_metrics import cull_mesh_to_observed
+
+    if res.reference is not None:
+        return res.reference
     mode = str(cfg.metrics.reference)
     if mode not in ("auto", "gt", "open3d", "none"):
         raise ConfigError(f"metrics.reference must be auto, gt, open3d or none, got {mode!r}")
@@ -135,6 +213,7 @@ def score_mesh(cfg: DictConfig, res: FuseResult) -> Any:
         return None
     ref = res.scene.gt_mesh() if mode in ("auto", "gt") else None
     kind = "gt"
+    frames = res.all_frames
     if ref is None:
         if mode == "gt":
             raise ConfigError(
@@ -144,19 +223,83 @@ def score_mesh(cfg: DictConfig, res: FuseResult) -> Any:
 
         kind = "open3d"
         b = res.backend
-        ref = fuse_open3d(res.frames, res.grid.voxel_size, b.truncation, b.depth_max)
+        ref = fuse_open3d(
+            frames,
+            res.grid.voxel_size,
+            b.truncation,
+            b.depth_max,
+            weight_threshold=reference_weight_threshold(cfg),
+        )
+    culled = cull_mesh_to_observed(ref, frames) if cfg.metrics.cull and kind == "gt" else None
+    res.reference = (kind, ref, culled)
+    res.metrics["mesh/reference"] = kind
+    res.metrics["mesh/reference_frames"] = len(frames.indices)
+    return res.reference
+
+
+def score_mesh(cfg: DictConfig, res: FuseResult, mesh: Any = None, prefix: str = "") -> Any:
+    """Add mesh metrics of ``mesh`` (default ``res.mesh``) against the reference (ground truth
+    or Open3D fusion, :func:`_reference`) as ``mesh/{prefix}*``; return the reference."""
+    from uniffield.eval.mesh_metrics import mesh_metrics
+
+    ref = _reference(cfg, res)
+    if ref is None:
+        return None
+    _, full, culled = ref
+    mesh = res.mesh if mesh is None else mesh
     kw = dict(
         threshold=float(cfg.metrics.threshold), sample_spacing=float(cfg.metrics.sample_spacing)
     )
-    res.metrics["mesh/reference"] = kind
-    if cfg.metrics.cull and kind == "gt":
-        culled = cull_mesh_to_observed(ref, res.frames)
-        res.metrics.update(mesh_metrics(res.mesh, culled, **kw))
-        full = mesh_metrics(res.mesh, ref, **kw)
-        res.metrics.update({k.replace("mesh/", "mesh_uncropped/"): v for k, v in full.items()})
+
+    def put(values: dict[str, Any], group: str) -> None:
+        res.metrics.update({k.replace("mesh/", f"{group}/{prefix}"): v for k, v in values.items()})
+
+    if culled is not None:
+        put(mesh_metrics(mesh, culled, **kw), "mesh")
+        put(mesh_metrics(mesh, full, **kw), "mesh_uncropped")
     else:
-        res.metrics.update(mesh_metrics(res.mesh, ref, **kw))
-    return ref
+        put(mesh_metrics(mesh, full, **kw), "mesh")
+    return full
+
+
+def evaluate_heldout(
+    cfg: DictConfig, res: FuseResult, field: Any = None, mesh: Any = None
+) -> list[dict[str, Any]]:
+    """Render the held-out frames of ``res`` with the learned ``field`` and the classical
+    ``mesh`` (either may be ``None``) and score them (:func:`~uniffield.commands.panels.
+    render_heldout`): the ``heldout/*`` metrics into ``res.metrics``, ``heldout_XX.png``
+    panels, ``heldout.jsonl`` (one row per held-out frame) and ``heldout_cameras.json`` (their
+    cameras, for ``uniffield render``) into the run directory."""
+    from uniffield.commands.panels import render_heldout
+    from uniffield.io_utils import atomic_write_text
+
+    if res.heldout is None:
+        return []
+    ev = eval_settings(cfg)
+    t0 = time.perf_counter()
+    metrics, rows = render_heldout(
+        res.heldout,
+        res.out,
+        field=field,
+        mesh=mesh,
+        fast=bool(cfg.render.get("fast", True)),
+        image_scale=ev["image_scale"],
+        max_panels=ev["panels"],
+    )
+    metrics["heldout/eval_s"] = time.perf_counter() - t0
+    metrics["heldout/skipped_frames"] = len(res.heldout.skipped)
+    res.metrics.update(metrics)
+    cams = [camera_to_dict(r.pop("camera")) for r in rows]
+    atomic_write_text(res.out / "heldout_cameras.json", json.dumps(cams))
+    text = "".join(json.dumps({k: _json_value(v) for k, v in r.items()}) + "\n" for r in rows)
+    atomic_write_text(res.out / "heldout.jsonl", text)
+    return rows
+
+
+def _json_value(v: Any) -> Any:
+    if isinstance(v, float | np.floating) and not np.isfinite(v):
+        return None if np.isnan(v) else ("inf" if v > 0 else "-inf")
+    return v.item() if isinstance(v, np.generic) else v
 
 
 def render_views(cfg: DictConfig, res: FuseResult, ref: Any) -> None:
@@ -214,14 +357,20 @@ def _finish(cfg: DictConfig, res: FuseResult, name: str) -> dict[str, Any]:
         "mesh/accuracy",
         "mesh/completeness",
         "render/psnr",
+        "heldout/psnr",
+        "heldout/depth_l1",
+        "heldout/coverage",
         "fuse/ms_per_frame",
     )
     say(
         f"uniffield {name}: {res.metrics['fuse/frames']} frames fused "
-        f"({res.metrics['fuse/skipped_frames']} skipped) from {res.scene.name}. "
+        f"({res.metrics['fuse/skipped_frames']} skipped"
+        + (f", {len(res.heldout.indices)} held out" if res.heldout is not None else "")
+        + f") from {res.scene.name}. "
         + summary(res.metrics, keys)
     )
-    say(f"uniffield {name}: outputs in {res.out.resolve()} (mesh.ply, metrics.json)")
+    files = "mesh.ply, metrics.json" + (", heldout_*.png, heldout.jsonl" if res.heldout else "")
+    say(f"uniffield {name}: outputs in {res.out.resolve()} ({files})")
     return res.metrics
 
 
@@ -230,6 +379,7 @@ def run_classical(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     res = fuse_scene(cfg, run_dir(cfg))
     ref = score_mesh(cfg, res)
     render_views(cfg, res, ref)
+    evaluate_heldout(cfg, res, mesh=res.mesh)
     return _finish(cfg, res, name)
 
 
@@ -249,6 +399,22 @@ def _write_meshes(field: Any, out: Path, extend: int = 0) -> tuple[Any, dict[str
     return base, metrics
 
 
+def _baseline_backend(cfg: DictConfig, model: Any, grid: VoxelGrid, device: str) -> Any:
+    """The classical baseline of a learned run: the configured ``backend`` on the field's grid
+    (the same voxel size and voxels), with the model's truncation, depth range."""
+    from uniffield import plugins
+
+    bcfg = cfg.backend.copy()
+    for key, value in (
+        ("truncation", model.truncation),
+        ("depth_min", model.depth_min),
+        ("depth_max", model.depth_max),
+    ):
+        if key in bcfg:
+            bcfg[key] = float(value)
+    return plugins.registries().build("backend", bcfg, grid=grid, device=device)
+
+
 def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     """Stream the configured scene into a learned field of ``model.checkpoint``; save it, mesh
     it (coloured by rgb and by each uncertainty), score the mesh, render novel views."""
@@ -264,7 +430,9 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     ckpt, module = load_learned(mcfg)
     model = module.model
     regs = plugins.registries()
+    ev = eval_settings(cfg)
     scene, frames = open_frames(cfg)
+    frames, held = split_holdout(frames, ev["holdout_every"])
     vs = mcfg.get("voxel_size")
     voxel_size = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
     gcfg = cfg.grid.copy()
@@ -280,6 +448,7 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
         device=device,
         config=module.config,
     )
+    field.extend = mesh_extend(cfg.model.get("mesh_extend"), "model.mesh_extend")
     teacher = None
     if model.feature_dim:
         teacher = regs.build("teacher", module.config["teacher"])
@@ -287,13 +456,23 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
         if teacher is not None and names and hasattr(teacher, "set_class_names"):
             teacher.set_class_names(names)
     cams: list[dict[str, Any]] = []
+    baseline = _baseline_backend(cfg, model, grid, device) if ev["baseline"] else None
+    t_base = [0.0]
+
+    def on_integrated(frame: RGBDFrame) -> None:
+        cams.append(camera_to_dict(frame.color_camera))
+        if baseline is not None:
+            t0 = time.perf_counter()
+            baseline.integrate(frame)
+            t_base[0] += time.perf_counter() - t0
+
     n, t_int = stream_frames(
         frames,
         field.integrate,
         bool(cfg.strict),
         bool(cfg.progress),
         "integrating",
-        lambda frame: cams.append(camera_to_dict(frame.color_camera)),
+        on_integrated,
     )
     if n == 0:
         raise InputError(
@@ -321,15 +500,26 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     field.save(out / "field.uff")
     metrics["field/save_s"] = time.perf_counter() - t0
     atomic_write_text(out / "cameras.json", json.dumps(cams))
-    mesh, mmetrics = _write_meshes(
-        field, out, mesh_extend(cfg.model.get("mesh_extend"), "model.mesh_extend")
-    )
+    mesh, mmetrics = _write_meshes(field, out, field.extend)
     metrics.update(mmetrics)
     # score like the classical fuse (the culled ground truth, or Open3D fusion of the frames)
     holder = type("Fused", (), {"truncation": model.truncation, "depth_max": model.depth_max})()
-    res = FuseResult(scene, grid, holder, mesh, frames, metrics, out)
+    res = FuseResult(scene, grid, holder, mesh, frames, metrics, out, held)
     if not mesh.is_empty:
         score_mesh(cfg, res)
+    classical = None
+    if baseline is not None:
+        from uniffield.geometry.mesh import write_ply
+
+        t0 = time.perf_counter()
+        classical = baseline.extract_mesh()
+        metrics["mesh/classical_extract_s"] = time.perf_counter() - t0
+        metrics["fuse/classical_ms_per_frame"] = 1000.0 * t_base[0] / n
+        metrics["mesh/classical_vertices"] = len(classical.vertices)
+        write_ply(classical, out / "mesh_classical.ply")
+        if not classical.is_empty:
+            score_mesh(cfg, res, classical, prefix="classical_")
+    evaluate_heldout(cfg, res, field=field, mesh=classical)
     views = int(cfg.render.views)
     if views > 0:
         cams_novel = novel_cameras(frames, views, int(cfg.seed))
@@ -341,6 +531,13 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     write_metrics(out / "metrics.json", metrics)
     keys = (
         "mesh/fscore",
+        "mesh/classical_fscore",
+        "heldout/psnr",
+        "heldout/classical_psnr",
+        "heldout/depth_l1",
+        "heldout/classical_depth_l1",
+        "heldout/spearman_u_rgb",
+        "heldout/spearman_u_tsdf",
         "render/psnr",
         "render/depth_l1",
         "render/feature_cos_dist",
@@ -351,10 +548,17 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     )
     say(
         f"uniffield {name}: {n} frames of {scene.name} integrated into the learned field "
-        f"({len(frames.skipped)} skipped). " + summary(metrics, keys)
+        f"({len(frames.skipped)} skipped"
+        + (f", {len(held.indices)} held out" if held is not None else "")
+        + "). "
+        + summary(metrics, keys)
     )
     files = ["field.uff", "mesh_rgb.ply", "mesh_u_*.ply", "cameras.json", "metrics.json"]
+    if baseline is not None:
+        files.append("mesh_classical.ply")
     if views > 0:
         files.append(f"view_00..{views - 1:02d}.png")
+    if held is not None:
+        files += ["heldout_*.png", "heldout.jsonl", "heldout_cameras.json"]
     say(f"uniffield {name}: outputs in {out.resolve()} ({', '.join(files)})")
     return metrics

@@ -184,6 +184,24 @@ def compose_panel(rows: list[list[Tile]], gap: int = 2) -> np.ndarray:
     return panel
 
 
+def mapped_tile(
+    values: np.ndarray, title: str, lo: Any = None, hi: Any = None, unit: str = ""
+) -> Tile:
+    """A colour-mapped (viridis) tile of ``(H, W)`` values with a colour bar of its range (the
+    2nd/98th percentiles, or ``lo``/``hi``)."""
+    from uniffield.eval.images import colormap_range
+
+    a, b = colormap_range(values, lo, hi)
+    return Tile(colormap_image(values, lo, hi), title, (a, b, unit, None))
+
+
+def depth_tile_of(d: np.ndarray, vmax: float, title: str) -> Tile:
+    """A depth tile (:func:`~uniffield.eval.images.depth_to_rgb`, 0 black) with its bar in m."""
+    from uniffield.eval.images import depth_colors, depth_to_rgb
+
+    return Tile(depth_to_rgb(d, vmax), title, (0.0, vmax, "m", depth_colors))
+
+
 def render_panels(
     field: Any,
     scene: Any,
@@ -207,17 +225,9 @@ def render_panels(
     uncertainty, the Spearman correlation of the rendered log-variance with the error over the
     pixels that have ground truth.
     """
-    from uniffield.eval.images import colormap_range, depth_colors, depth_to_rgb, psnr, save_png
+    from uniffield.eval.images import psnr, save_png
 
-    def mapped(
-        values: np.ndarray, title: str, lo: Any = None, hi: Any = None, unit: str = ""
-    ) -> Tile:
-        a, b = colormap_range(values, lo, hi)
-        return Tile(colormap_image(values, lo, hi), title, (a, b, unit, None))
-
-    def depth_tile(d: np.ndarray, vmax: float, title: str) -> Tile:
-        return Tile(depth_to_rgb(d, vmax), title, (0.0, vmax, "m", depth_colors))
-
+    mapped, depth_tile = mapped_tile, depth_tile_of
     has_feat = int(field.model.feature_dim) > 0
     layers = ["rgb", "depth", "u_rgb", "u_tsdf", "opacity"] + (
         ["feature", "u_feature"] if has_feat else []
@@ -326,3 +336,159 @@ def render_panels(
     if t_render:
         metrics["render/s_per_view"] = float(np.median(t_render))
     return metrics
+
+
+# ----------------------------------------------------------------------------- held-out views
+#: Layers of the learned field a held-out view needs (no feature head: real frames have no
+#: teacher features to compare with, and it is the widest head).
+HELDOUT_LAYERS = ("rgb", "depth", "u_rgb", "u_tsdf", "opacity")
+
+
+def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options: Any) -> Any:
+    """The learned field at a held-out camera as a :class:`~uniffield.eval.heldout.Render`: a
+    pixel has a surface where the fast renderer's cheap pass found one (``surface_depth > 0``;
+    with ``fast=False``, where the opacity exceeds 0.5)."""
+    from uniffield.eval.heldout import Render
+
+    layers = list(HELDOUT_LAYERS)
+    if fast:
+        layers.append("surface_depth")
+        options = {"surface_depth": True, **options}
+    maps = field.render(camera, layers, fast=fast, **options)
+    surface = maps["surface_depth"][..., 0] if fast else None
+    hit = surface > 0 if surface is not None else maps["opacity"][..., 0] > 0.5
+    return Render(
+        rgb=np.clip(maps["rgb"], 0.0, 1.0),
+        depth=maps["depth"][..., 0],
+        hit=hit,
+        u_rgb=maps["u_rgb"][..., 0],
+        u_tsdf=maps["u_tsdf"][..., 0],
+        surface_depth=surface,
+    )
+
+
+def render_mesh_view(caster: Any, camera: Camera) -> Any:
+    """A mesh ray-cast (:class:`~uniffield.rendering.mesh_raycast.MeshRaycaster`, or ``None``
+    for an empty mesh: no surface anywhere) as a :class:`~uniffield.eval.heldout.Render`."""
+    from uniffield.eval.heldout import Render
+
+    h, w = camera.height, camera.width
+    if caster is None:
+        return Render(
+            np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.float32), np.zeros((h, w), bool)
+        )
+    r = caster.render(camera)
+    return Render(r["rgb"], r["depth"], r["depth"] > 0)
+
+
+def _fmt(v: float, unit: str, digits: int = 1) -> str:
+    return "n/a" if not np.isfinite(v) else f"{v:.{digits}f}{unit}"
+
+
+def heldout_panel(view: Any, renders: dict[str, Any], row: dict[str, Any], key: Any) -> np.ndarray:
+    """The panel of one held-out view (:func:`compose_panel`):
+
+    - row 1: real rgb | each method's rgb | each method's ``|rgb error|`` | ``u_rgb``;
+    - row 2: real depth | each method's depth | each method's ``|depth error|`` | ``u_tsdf``
+
+    (the uncertainty tiles when the first method has them). Errors are shown where the real
+    depth is valid and that method has a surface (elsewhere black), on 0..0.5 (rgb, mean over
+    channels) and 0..0.2 m (depth); depths share one scale, the real depth's 99th percentile.
+    Titles give each method's PSNR and depth L1 on the common pixels (``row``, from
+    :meth:`~uniffield.eval.heldout.HeldoutScores.add`; ``key(method, name)`` its keys).
+    """
+    valid = view.valid
+    vmax = _depth_top(view.depth)
+    top = [Tile(view.rgb, f"real rgb ({view.frame_id})")]
+    bottom = [depth_tile_of(view.depth, vmax, "real depth")]
+    errs_top, errs_bottom = [], []
+    for name, r in renders.items():
+        psnr_v = row.get(key(name, "psnr"), float("nan"))
+        l1 = row.get(key(name, "depth_l1"), float("nan"))
+        top.append(Tile(np.clip(r.rgb, 0, 1), f"{name} rgb, {_fmt(psnr_v, ' dB')}"))
+        bottom.append(depth_tile_of(r.depth * r.hit, vmax, f"{name} depth, L1 {_fmt(l1, ' m', 3)}"))
+        ok = valid & r.hit
+        rgb_err = np.abs(np.clip(r.rgb, 0, 1) - view.rgb).mean(-1)
+        d_err = np.abs(r.depth - view.depth)
+        errs_top.append(mapped_tile(np.where(ok, rgb_err, 0), f"{name} |rgb error|", 0, 0.5))
+        errs_bottom.append(
+            mapped_tile(np.where(ok, d_err, 0), f"{name} |depth error|", 0, 0.2, "m")
+        )
+    top += errs_top
+    bottom += errs_bottom
+    first = next(iter(renders.values()))
+    if first.u_rgb is not None:
+        top.append(mapped_tile(first.u_rgb, "u_rgb (log-var)"))
+    if first.u_tsdf is not None:
+        bottom.append(mapped_tile(first.u_tsdf, "u_tsdf (log-var)"))
+    return compose_panel([top, bottom])
+
+
+def render_heldout(
+    frames: Any,
+    out: Path,
+    *,
+    field: Any = None,
+    mesh: Any = None,
+    fast: bool = True,
+    image_scale: float = 1.0,
+    max_panels: int = 8,
+    options: dict[str, Any] | None = None,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Render every held-out frame of ``frames`` (an iterable of real
+    :class:`~uniffield.types.RGBDFrame`, with ``indices`` to count them) with the learned
+    ``field`` (when given) and by ray-casting ``mesh`` (the classical fusion of the same
+    frames, when given), and score each against the real frame
+    (:class:`~uniffield.eval.heldout.HeldoutScores`, ``docs/metrics.md``).
+
+    Writes ``heldout_XX.png`` (:func:`heldout_panel`) for at most ``max_panels`` held-out
+    frames, evenly spaced (``XX`` the held-out frame's position among them). Returns the
+    ``heldout/*`` metrics (the learned field's plain, the mesh's as ``heldout/classical_*`` when
+    both are given) and the per-frame rows (with ``camera``, the frame's own full-size camera).
+    """
+    from uniffield.eval.heldout import HeldoutScores, target_view
+    from uniffield.eval.images import save_png
+
+    methods = (["learned"] if field is not None else []) + (
+        ["classical"] if mesh is not None else []
+    )
+    if not methods:
+        return {}, []
+    caster = None
+    if mesh is not None and not mesh.is_empty:
+        from uniffield.rendering.mesh_raycast import MeshRaycaster
+
+        caster = MeshRaycaster(mesh)
+    if field is not None and mesh is not None and caster is None:
+        methods = ["learned"]  # an empty classical mesh covers nothing: score the field alone
+    scores = HeldoutScores(methods)
+    n = len(getattr(frames, "indices", [])) or None
+    panels = set()
+    if n and max_panels > 0:
+        panels = set(np.linspace(0, n - 1, min(max_panels, n)).round().astype(int).tolist())
+    times: dict[str, list[float]] = {m: [] for m in methods}
+    size = None
+    for k, frame in enumerate(frames):
+        view = target_view(frame, image_scale)
+        size = (view.camera.width, view.camera.height)
+        renders: dict[str, Any] = {}
+        for m in methods:
+            t0 = time.perf_counter()
+            if m == "learned":
+                renders[m] = render_learned_view(field, view.camera, fast, **(options or {}))
+            else:
+                renders[m] = render_mesh_view(caster, view.camera)
+            times[m].append(time.perf_counter() - t0)
+        row = scores.add(view, renders)
+        row["index"] = k
+        row["camera"] = frame.camera
+        if k in panels or (n is None and k < max_panels):
+            save_png(out / f"heldout_{k:02d}.png", heldout_panel(view, renders, row, scores.key))
+    metrics = scores.metrics()
+    for m in methods:
+        if times[m]:
+            metrics[scores.key(m, "s_per_view")] = float(np.median(times[m]))
+    metrics["heldout/image_scale"] = float(image_scale)
+    if size is not None:
+        metrics["heldout/width"], metrics["heldout/height"] = size
+    return metrics, scores.rows

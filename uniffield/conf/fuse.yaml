@@ -26,8 +26,10 @@ model:                # the learned field (null checkpoint: classical fusion wit
   mesh_extend: 0      # mesh this many voxels past the observed ones, outside every view (learned completion)
   image_size: trained # the size the encoder sees frames at: trained (the checkpoint's training
                       # images, e.g. 160x120), native (as read) or [W, H]; depth fuses as read
-  prior_weight: trained  # do-no-harm gate: the network's colour and TSDF count as this many depth
-                      # observations next to the fused prior's; trained (the checkpoint's), null: off
+  prior_weight: auto  # do-no-harm gate: the network's TSDF counts as this many depth observations
+                      # next to the fused prior's; auto: the checkpoint's (1 for checkpoints from
+                      # before the gate), null: off
+  prior_weight_rgb: auto  # the same for the colour (auto: the checkpoint's; off for old ones)
 
 grid:
   voxel_size: 0.04    # metres
@@ -44,6 +46,13 @@ metrics:
   threshold: 0.05     # metres, precision / recall / F-score
   sample_spacing: 0.02  # metres, voxel down-sampling of the sampled points
   cull: true          # score against the part of the reference the frames observe (docs/metrics.md)
+  reference_weight_threshold: 0.5  # open3d reference: mesh voxels of weight > this (each frame adds 1; 1.0 drops voxels one frame saw)
+
+eval:                 # held-out views: real frames kept out of the fusion as targets (docs/metrics.md)
+  holdout_every: 0    # k >= 2: stream frames k-1, 2k-1, ... are not integrated but rendered and scored (0: off)
+  image_scale: 1.0    # held-out views rendered at this fraction of the depth image's size (real images area-downsampled)
+  panels: 8           # heldout_XX.png panels for at most this many held-out frames (all are scored)
+  baseline: true      # learned path: also fuse the same frames classically on the same grid (mesh_classical.ply, *classical* metrics)
 
 render:
   views: 0            # novel views rendered with the renderer next to the reference (PNG)

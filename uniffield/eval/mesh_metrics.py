@@ -80,12 +80,20 @@ def voxel_down_sample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """
     if voxel_size <= 0 or len(points) == 0:
         return np.asarray(points, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
     keys = np.floor(points / voxel_size).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    if float(np.prod(span.astype(np.float64))) < 2.0**62:
+        # one int64 per cube, ordered as the rows (x, then y, then z): a 1-d unique is much
+        # faster than np.unique(axis=0) and gives the same cubes in the same order
+        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+        _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    else:
+        _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
-    out = np.zeros((len(counts), 3))
-    np.add.at(out, inv, points)
-    return out / counts[:, None]
+    sums = [np.bincount(inv, weights=points[:, i], minlength=len(counts)) for i in range(3)]
+    return np.stack(sums, axis=1) / counts[:, None]
 
 
 def nearest_distances(query: np.ndarray, reference: np.ndarray) -> np.ndarray:

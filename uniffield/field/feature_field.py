@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -135,6 +136,9 @@ class FeatureField:
         self.max_window_voxels = int(max_window_voxels)
         self.query_chunk = int(query_chunk)
         self.average_batch = int(average_batch)
+        #: voxels past the observed ones where surfaces may be meshed and rendered (the learned
+        #: completion, :func:`~uniffield.geometry.mesh.completion_mask`); 0: the observed only
+        self.extend = 0
 
         m, dev = self.model, self.device
         channels, groups = feature_groups(m)  # checked before the plan and the volumes
@@ -468,18 +472,52 @@ class FeatureField:
         v = self.refined()[0]
         return self._cache.at(v, mask, self.query_chunk)
 
+    def surface_mask(self, extend: int | None = None) -> Tensor:
+        """``(X, Y, Z)`` bool: where the field may put surfaces in meshes and renders, the
+        observed voxels and ``extend`` (default :attr:`extend`) steps of completion past them
+        (:func:`~uniffield.geometry.mesh.completion_mask`). Elsewhere nothing was measured: the
+        network's guess there (space around a camera no frame saw, say) is not drawn as a wall."""
+        from uniffield.geometry.mesh import completion_mask
+
+        extend = self.extend if extend is None else extend
+        obs = self.observed()
+        if extend:
+            obs = torch.from_numpy(completion_mask(obs, extend, self._count > 0)).to(obs.device)
+        return obs
+
     def split_field(self, outputs: Sequence[str] | None = None) -> Any:
         """The field as a :class:`uniffield.rendering.fast.SplitField` (trilinear features,
-        decoders, the decoded-TSDF cache) on the up-to-date ``V_psi``; ``outputs``: decode only
-        these heads (``"rgb"``, ``"feature"``; the TSDF always)."""
+        decoders, the decoded-TSDF cache: +1, free, outside :meth:`surface_mask`) on the
+        up-to-date ``V_psi``; ``outputs``: decode only these heads (``"rgb"``, ``"feature"``;
+        the TSDF always)."""
         v = self.refined()
-        return self._decoder.split_field(v, self.decoded_tsdf(), self.truncation, outputs)
+        tsdf = self.decoded_tsdf()
+        tsdf = torch.where(self.surface_mask().to(tsdf.device), tsdf, torch.ones_like(tsdf))
+        return self._decoder.split_field(v, tsdf, self.truncation, outputs)
 
     @property
     def field_fn(self) -> Callable[[Tensor], dict[str, Tensor]]:
         """The field as a function ``(P, 3)`` world points to the heads' outputs (``(P, C)``
         tensors), on the up-to-date ``V_psi``; what :meth:`VolSDFRenderer.render` calls."""
         return self._decoder.field_fn(self.refined())
+
+    def masked_field_fn(self) -> Callable[[Tensor], dict[str, Tensor]]:
+        """:attr:`field_fn` with the TSDF +1 (free) at points whose voxel lies outside
+        :meth:`surface_mask`: what the reference renderer draws, as the fast one does."""
+        fn, grid = self.field_fn, self.grid
+        mask = self.surface_mask().to(self.device)
+        dims = torch.tensor(grid.dims, device=self.device)
+        lower = torch.as_tensor(grid.lower, dtype=torch.float32, device=self.device)
+
+        def masked(points: Tensor) -> dict[str, Tensor]:
+            out = fn(points)
+            ijk = ((points.float() - lower) / grid.voxel_size).floor().long()
+            ijk = torch.minimum(ijk.clamp(min=0), dims - 1)
+            keep = mask[ijk[:, 0], ijk[:, 1], ijk[:, 2]].reshape(-1, 1)
+            out["tsdf"] = torch.where(keep, out["tsdf"], torch.ones_like(out["tsdf"]))
+            return out
+
+        return masked
 
     @torch.no_grad()
     def query(self, points: np.ndarray | Tensor) -> dict[str, Any]:
@@ -514,7 +552,8 @@ class FeatureField:
             if options:
                 raise InputError(f"FeatureField.render: options {sorted(options)} need fast=True")
             renderer: Any = self.model.renderer
-            return renderer.render(self, camera)
+            source = SimpleNamespace(field_fn=self.masked_field_fn(), truncation=self.truncation)
+            return renderer.render(source, camera)
         from uniffield.rendering.fast import render_surface_guided
 
         return render_surface_guided(
@@ -594,12 +633,10 @@ class FeatureField:
             InputError: an unknown colouring, colours of the wrong length, or a negative
                 ``extend``.
         """
-        from uniffield.geometry.mesh import completion_mask, extract_mesh
+        from uniffield.geometry.mesh import extract_mesh
 
         _check_mesh_color(color)
-        obs = self.observed()
-        if extend:
-            obs = torch.from_numpy(completion_mask(obs, extend, self._count > 0))
+        obs = self.surface_mask(extend)
         # decode where the mesh may go; the one place to switch to a narrow-band extraction
         # (geometry.mesh.narrow_band_mesh)
         tsdf = self._decoded_tsdf_at(obs)

@@ -2,6 +2,13 @@
 
 Open3D's legacy ``ScalableTSDFVolume`` returns empty meshes with open3d 0.20 on some machines, so
 the tensor pipeline is the reference.
+
+The mesh is extracted at a weight threshold of :data:`DEFAULT_WEIGHT_THRESHOLD` (0.5, the
+``metrics.reference_weight_threshold`` of ``uniffield fuse``): open3d 0.20's
+``extract_triangle_mesh`` keeps only voxels whose weight is *above* the threshold, so a threshold
+of 1 drops every voxel that only one frame saw (each frame adds weight 1), and a sparse capture's
+single-view surfaces (the edges of the views, anything seen once) are missing from the
+reference; 0.5 keeps every observed voxel, as the classical fusion's own mesh does.
 """
 
 from __future__ import annotations
@@ -12,6 +19,10 @@ from typing import Any
 import numpy as np
 
 from uniffield.types import Mesh, RGBDFrame
+
+#: Weight threshold of the reference mesh: below one frame's weight (1), so that voxels seen by
+#: a single frame are kept (see the module docstring).
+DEFAULT_WEIGHT_THRESHOLD = 0.5
 
 
 class Open3DFusion:
@@ -79,15 +90,21 @@ class Open3DFusion:
     def integrate(self, frame: RGBDFrame) -> None:
         self.integrate_prepared(*self.prepare(frame))
 
-    def extract_mesh(self, weight_threshold: float = 1.0) -> Mesh:
-        """The zero crossing of voxels observed ``weight_threshold`` times or more (Open3D's
-        default is 3; 1 matches :meth:`uniffield.backends.base.VolumeBackend.extract_mesh`)."""
+    def extract_mesh(self, weight_threshold: float = DEFAULT_WEIGHT_THRESHOLD) -> Mesh:
+        """The zero crossing of voxels whose fusion weight exceeds ``weight_threshold`` (Open3D's
+        default is 3; each frame adds 1, so 0.5 keeps every observed voxel, like
+        :meth:`uniffield.backends.base.VolumeBackend.extract_mesh`, and 1 drops the voxels only
+        one frame saw)."""
         m = self.vbg.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
         return Mesh.from_open3d(m)
 
 
 def fuse_open3d(
-    frames: Iterable[RGBDFrame], voxel_size: float, truncation: float = 3.0, depth_max: float = 5.0
+    frames: Iterable[RGBDFrame],
+    voxel_size: float,
+    truncation: float = 3.0,
+    depth_max: float = 5.0,
+    weight_threshold: float = DEFAULT_WEIGHT_THRESHOLD,
 ) -> Mesh:
     """Fuse ``frames`` with Open3D's ``VoxelBlockGrid`` and extract its mesh.
 
@@ -96,8 +113,9 @@ def fuse_open3d(
         voxel_size: metres.
         truncation: in voxels.
         depth_max: metres.
+        weight_threshold: see :meth:`Open3DFusion.extract_mesh`.
     """
     fusion = Open3DFusion(voxel_size, truncation=truncation, depth_max=depth_max)
     for frame in frames:
         fusion.integrate(frame)
-    return fusion.extract_mesh()
+    return fusion.extract_mesh(weight_threshold)
