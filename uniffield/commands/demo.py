@@ -1,23 +1,88 @@
-"""``uniffield demo``: the main job on an unseen synthetic test scene.
+"""``uniffield demo``: what the learned field is for, beside classical fusion of the same frames.
 
-The scene's frames stream into the learned field of the shipped checkpoint (``conf/demo.yaml``
-sets the scene, its resolution and noise, and three novel views); the outputs are those of
-``uniffield fuse`` with a checkpoint (:func:`uniffield.commands.fuse.run_learned`): meshes
-coloured by rgb and by each uncertainty, novel-view panels, the saved field, ``metrics.json``.
+On an unseen synthetic test scene (``conf/demo.yaml``), the learned field of the shipped
+checkpoint runs twice through :func:`uniffield.commands.fuse.run_learned`, each run with the
+classical fusion of the same frames on the same grid (``eval.baseline``) and both scored on
+held-out views (``eval``, ``docs/metrics.md``):
+
+- ``sparse/``: few reference views (``demo.reference_every``: every r-th frame integrated, all
+  the others held out as novel views): where the network completes what fusion misses;
+- ``dense/``: every frame but each ``demo.holdout_every``-th: where the field must at least
+  match classical fusion (the do-no-harm gate, ``model.prior_weight``).
+
+Each run writes the outputs of ``uniffield fuse`` with a checkpoint (meshes coloured by rgb and
+by each uncertainty, ``mesh_classical.ply``, held-out panels, the saved field, ``metrics.json``)
+into its folder; the demo prints the two side by side and writes ``summary.json``.
 ``model.checkpoint=null`` runs the classical fusion pipeline instead.
 """
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf, open_dict
 
-from uniffield.commands.common import learned
+from uniffield.commands.common import learned, run_dir, say
 from uniffield.commands.fuse import run_classical, run_learned
+from uniffield.errors import ConfigError
+
+#: (label, metric of the learned field, metric of classical fusion, format)
+ROWS = (
+    ("mesh F-score", "mesh/fscore", "mesh/classical_fscore", "{:.3f}"),
+    ("held-out PSNR (dB)", "heldout/psnr", "heldout/classical_psnr", "{:.2f}"),
+    ("held-out SSIM", "heldout/ssim", "heldout/classical_ssim", "{:.3f}"),
+    ("held-out depth L1 (m)", "heldout/depth_l1", "heldout/classical_depth_l1", "{:.3f}"),
+    ("coverage", "heldout/coverage", "heldout/classical_coverage", "{:.2f}"),
+)
+
+
+def settings(cfg: DictConfig) -> list[tuple[str, dict[str, int]]]:
+    """The demo's two runs: ``(name, eval overrides)``."""
+    d = cfg.get("demo") or {}
+    r, k = d.get("reference_every", 6), d.get("holdout_every", 5)
+    for key, v in (("demo.reference_every", r), ("demo.holdout_every", k)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 2:
+            raise ConfigError(f"{key} must be an integer >= 2, got {v!r}")
+    return [
+        ("sparse", {"reference_every": int(r), "holdout_every": 0}),
+        ("dense", {"holdout_every": int(k), "reference_every": 0}),
+    ]
+
+
+def _fmt(fmt: str, v: Any) -> str:
+    return fmt.format(v) if isinstance(v, (int, float)) else "-"
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
-    """``uniffield demo``: the learned field of ``model.checkpoint`` (default ``shipped``), or
-    with ``model.checkpoint=null`` classical fusion."""
-    return run_learned(cfg, "demo") if learned(cfg) else run_classical(cfg, "demo")
+    """``uniffield demo``: the learned field of ``model.checkpoint`` (default ``shipped``) on
+    sparse and dense views beside classical fusion, or with ``model.checkpoint=null`` classical
+    fusion alone."""
+    if not learned(cfg):
+        return run_classical(cfg, "demo")
+    out = run_dir(cfg)
+    results: dict[str, dict[str, Any]] = {}
+    for name, ev in settings(cfg):
+        sub = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+        with open_dict(sub):
+            sub.eval = {**(sub.get("eval") or {}), **ev}
+        results[name] = run_learned(sub, f"demo ({name})", out / name)
+    lines = [
+        "| | " + " | ".join(f"{n} learned | {n} classical" for n in results) + " |",
+        "|---|" + "---|---|" * len(results),
+    ]
+    for label, ours, base, fmt in ROWS:
+        cells = [f"{_fmt(fmt, r.get(ours))} | {_fmt(fmt, r.get(base))}" for r in results.values()]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    frames = ", ".join(
+        f"{n}: {r.get('field/frames')} frames integrated, {r.get('heldout/frames')} held out"
+        for n, r in results.items()
+    )
+    say(f"uniffield demo: the learned field beside classical fusion of the same frames ({frames})")
+    say("\n".join(lines))
+    summary = {n: {k: r.get(k) for _, a, b, _ in ROWS for k in (a, b)} for n, r in results.items()}
+    from uniffield.io_utils import atomic_write_text
+
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    say(f"uniffield demo: outputs in {out.resolve()} (sparse/, dense/, summary.json)")
+    return {f"{n}/{k}": v for n, r in results.items() for k, v in r.items()}

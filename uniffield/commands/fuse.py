@@ -94,7 +94,11 @@ class FuseResult:
 
 def eval_settings(cfg: DictConfig) -> dict[str, Any]:
     """The checked ``eval:`` settings (defaults where a config has no ``eval`` section)."""
-    from uniffield.eval.heldout import check_holdout_every, check_image_scale
+    from uniffield.eval.heldout import (
+        check_holdout_every,
+        check_image_scale,
+        check_reference_every,
+    )
 
     e = cfg.get("eval") or {}
     panels = e.get("panels", 8)
@@ -102,22 +106,35 @@ def eval_settings(cfg: DictConfig) -> dict[str, Any]:
         raise ConfigError(f"eval.panels must be an integer >= 0, got {panels!r}")
     return {
         "holdout_every": check_holdout_every(e.get("holdout_every", 0)),
+        "reference_every": check_reference_every(e.get("reference_every", 0)),
         "image_scale": check_image_scale(e.get("image_scale", 1.0)),
         "panels": int(panels),
         "baseline": bool(e.get("baseline", True)),
     }
 
 
-def split_holdout(frames: FrameStream, every: int) -> tuple[FrameStream, FrameStream | None]:
+def _holdout(ev: dict[str, Any]) -> tuple[int, int]:
+    return ev["holdout_every"], ev["reference_every"]
+
+
+def split_holdout(
+    frames: FrameStream, every: int, reference_every: int = 0
+) -> tuple[FrameStream, FrameStream | None]:
     """``(integrated, held_out)`` streams of ``frames``: with ``every = k > 0`` the frames at
-    stream positions ``k-1, 2k-1, ...`` are held out (:func:`uniffield.eval.heldout.
-    holdout_positions`); ``None`` for no held-out frame (``every = 0``)."""
+    stream positions ``k-1, 2k-1, ...`` are held out, with ``reference_every = r > 0`` all but
+    positions ``0, r, 2r, ...`` (:func:`uniffield.eval.heldout.holdout_positions`); ``None`` for
+    no held-out frame (both 0)."""
     from uniffield.eval.heldout import holdout_positions
 
-    if every == 0:
+    if every == 0 and reference_every == 0:
         return frames, None
     idx = list(frames.indices)
-    kept, held = holdout_positions(len(idx), every)
+    kept, held = holdout_positions(len(idx), every, reference_every)
+    if not held and reference_every:
+        raise ConfigError(
+            f"eval.reference_every={reference_every} holds out no frame of a stream of "
+            f"{len(idx)} frames; lower it or use more frames"
+        )
     if not held:
         raise ConfigError(
             f"eval.holdout_every={every} holds out no frame of a stream of {len(idx)} frames "
@@ -138,7 +155,7 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
 
     device = check_device(cfg.device)
     scene, frames = open_frames(cfg)
-    frames, held = split_holdout(frames, eval_settings(cfg)["holdout_every"])
+    frames, held = split_holdout(frames, *_holdout(eval_settings(cfg)))
     depth_max = float(cfg.backend.get("depth_max", 5.0))
     grid = resolve_grid(cfg.grid, scene, frames, depth_max)
     # The TSDF volumes: tsdf, weight and colour (3) channels in the storage dtype.
@@ -415,9 +432,10 @@ def _baseline_backend(cfg: DictConfig, model: Any, grid: VoxelGrid, device: str)
     return plugins.registries().build("backend", bcfg, grid=grid, device=device)
 
 
-def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
+def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) -> dict[str, Any]:
     """Stream the configured scene into a learned field of ``model.checkpoint``; save it, mesh
-    it (coloured by rgb and by each uncertainty), score the mesh, render novel views."""
+    it (coloured by rgb and by each uncertainty), score the mesh, render novel views; into
+    ``out`` (default: the run directory)."""
     import torch
 
     from uniffield import plugins
@@ -425,14 +443,16 @@ def run_learned(cfg: DictConfig, name: str = "fuse") -> dict[str, Any]:
     from uniffield.io_utils import atomic_write_text, write_metrics
 
     device = check_device(cfg.device)
-    out = run_dir(cfg)
+    if out is None:
+        out = run_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
     mcfg = cfg.model
     ckpt, module = load_learned(mcfg)
     model = module.model
     regs = plugins.registries()
     ev = eval_settings(cfg)
     scene, frames = open_frames(cfg)
-    frames, held = split_holdout(frames, ev["holdout_every"])
+    frames, held = split_holdout(frames, *_holdout(ev))
     vs = mcfg.get("voxel_size")
     voxel_size = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
     gcfg = cfg.grid.copy()

@@ -1,6 +1,7 @@
 # uniffield demo: the main job. An unseen synthetic test scene streamed into the learned field of
-# the shipped checkpoint; meshes coloured by rgb and by each uncertainty, novel views (rgb, depth,
-# feature PCA, the three uncertainty maps beside their error maps), the saved field, metrics.json.
+# the shipped checkpoint twice, from sparse and from dense views, each beside classical fusion of
+# the same frames and scored on held-out views; meshes coloured by rgb and by each uncertainty,
+# held-out panels, the saved field, metrics.json per run, summary.json.
 # `uniffield demo model.checkpoint=null` runs the classical fusion pipeline instead.
 defaults:
   - fuse
@@ -20,7 +21,15 @@ model:
   checkpoint: shipped
 
 render:
-  views: 3
+  views: 0            # the held-out views are the novel views (eval.panels of them as panels)
+
+eval:
+  panels: 3
+  baseline: true      # classical fusion of the same frames beside the learned field
+
+demo:
+  reference_every: 6  # sparse/: every 6th frame integrated (10 of 60), the other 50 held out
+  holdout_every: 5    # dense/: every frame but each 5th (48 of 60), the other 12 held out
 
 hydra:
   job:

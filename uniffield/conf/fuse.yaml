@@ -50,6 +50,7 @@ metrics:
 
 eval:                 # held-out views: real frames kept out of the fusion as targets (docs/metrics.md)
   holdout_every: 0    # k >= 2: stream frames k-1, 2k-1, ... are not integrated but rendered and scored (0: off)
+  reference_every: 0  # r >= 2 (instead): only stream frames 0, r, 2r, ... are integrated (sparse views), all others are scored
   image_scale: 1.0    # held-out views rendered at this fraction of the depth image's size (real images area-downsampled)
   panels: 8           # heldout_XX.png panels for at most this many held-out frames (all are scored)
   baseline: true      # learned path: also fuse the same frames classically on the same grid (mesh_classical.ply, *classical* metrics)

@@ -39,11 +39,33 @@ def check_holdout_every(value: Any) -> int:
     return int(value)
 
 
-def holdout_positions(n: int, every: int) -> tuple[list[int], list[int]]:
+def check_reference_every(value: Any) -> int:
+    """``eval.reference_every``: 0 (off) or an integer ``r >= 2``."""
+    if value is None:
+        return 0
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0 or value == 1:
+        raise ConfigError(
+            "eval.reference_every must be 0 (off) or an integer >= 2 (only every r-th frame of "
+            f"the stream is integrated, the others are held out), got {value!r}"
+        )
+    return int(value)
+
+
+def holdout_positions(n: int, every: int, reference_every: int = 0) -> tuple[list[int], list[int]]:
     """Stream positions ``0..n-1`` split into ``(integrated, held_out)``: with ``every = k > 0``
     positions ``k-1, 2k-1, ...`` are held out (the first frame is always integrated, and every
-    held-out frame has ``k-1`` integrated ones before it); ``every = 0`` holds out none."""
+    held-out frame has ``k-1`` integrated ones before it); ``every = 0`` holds out none. With
+    ``reference_every = r > 0`` instead, only positions ``0, r, 2r, ...`` are integrated (sparse
+    reference views) and all the others are held out."""
     every = check_holdout_every(every)
+    ref = check_reference_every(reference_every)
+    if every and ref:
+        raise ConfigError(
+            "eval.holdout_every and eval.reference_every are two ways to choose the held-out "
+            f"frames; set one of them (got {every} and {ref})"
+        )
+    if ref:
+        return [p for p in range(n) if p % ref == 0], [p for p in range(n) if p % ref]
     if every == 0:
         return list(range(n)), []
     held = [p for p in range(n) if (p + 1) % every == 0]
