@@ -4,7 +4,6 @@ checkpoints, and DDP on two CPU processes."""
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -234,7 +233,7 @@ def test_voxel_samples_lie_in_observed_voxels_half_near_the_surface() -> None:
 
 
 def test_gate_blends_the_network_with_the_fused_prior_by_observation_count() -> None:
-    """x = (W x_fused + w0 x_net) / (W + w0); log-variance + 2 log(w0 / (W + w0)); seen free
+    """x = (W x_fused + w0 x_net) / (W + w0); the log-variances stay the network's; seen free
     space stays free."""
     from uniffield.model import PRIOR_CLIP, gate_outputs
 
@@ -254,8 +253,8 @@ def test_gate_blends_the_network_with_the_fused_prior_by_observation_count() -> 
     # three observations against one for the network
     assert res["tsdf"][1, 0] == pytest.approx((3 * 0.2 - 0.6) / 4)
     assert res["rgb"][1, 0] == pytest.approx((3 * 0.5 + 0.9) / 4)
-    assert res["tsdf_logvar"][1, 0] == pytest.approx(2 * math.log(1 / 4))
-    assert res["rgb_logvar"][0, 0] == pytest.approx(1.0)
+    assert torch.equal(res["tsdf_logvar"], out["tsdf_logvar"])
+    assert torch.equal(res["rgb_logvar"], out["rgb_logvar"])
     # seen as free space (fused TSDF at the truncation): free, whatever the network says
     assert res["tsdf"][2, 0] == pytest.approx(PRIOR_CLIP)
     assert torch.equal(res["feature"], out["feature"])

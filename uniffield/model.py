@@ -200,10 +200,11 @@ def gate_outputs(
 
     ``x = (W x_fused + w0 x_net) / (W + w0)``: where no depth reached a voxel (``W = 0``) the
     network decides alone; where many frames agree the fused value wins, so dense input decodes
-    to classical fusion. The log-variance shrinks with the network's share ``g = w0 / (W + w0)``
-    (``u + 2 log g``: the variance of ``g x_net`` when the fused value is taken as exact). With a
-    TSDF gate, space a frame saw as free in front of a surface (fused TSDF at the truncation,
-    ``W > 0``) stays free.
+    to classical fusion. With a TSDF gate, space a frame saw as free in front of a surface (fused
+    TSDF at the truncation, ``W > 0``) stays free. The log-variances are the network's: shrinking
+    them with its share (``u + 2 log g``, the variance of ``g x_net`` if the fused value were
+    exact) ranked the held-out depth errors of the real kitchen scan far worse (Spearman 0.08
+    against 0.66), as the fusion's own error does not fall with ``W`` where views disagree.
 
     Args:
         out: the heads' outputs (``tsdf``, ``rgb`` and their log-variances; others unchanged).
@@ -224,8 +225,6 @@ def gate_outputs(
             continue
         g = w0 / (w0 + w)
         res[key] = g * out[key] + (1 - g) * fused
-        if f"{key}_logvar" in out:
-            res[f"{key}_logvar"] = out[f"{key}_logvar"] + 2.0 * torch.log(g.clamp(min=1e-12))
         if key == "tsdf":
             free = (w > 0) & (prior[:, :1] >= FREE_SPACE_TSDF)
             res[key] = torch.where(free, torch.maximum(res[key], fused), res[key])
