@@ -272,3 +272,39 @@ def test_learned_fuse_on_a_real_tum_sequence_with_held_out_frames(compose) -> No
     assert m["mesh/reference"] == "open3d" and m["mesh/reference_frames"] == 10
     assert m["heldout/psnr"] > 12 and m["heldout/classical_psnr"] > 12
     assert m["heldout/depth_l1"] < 0.3 and m["mesh/classical_fscore"] > 0.8
+
+
+@pytest.mark.parametrize(
+    "layout", ["folder", "redwood", "replica", "scannet", "sevenscenes", "tum"]
+)
+def test_the_readme_learned_example_on_every_reader(compose, tmp_path: Path, layout: str) -> None:
+    """``uniffield fuse model.checkpoint=shipped dataset=<reader> dataset.root=...`` on frames
+    bigger than the checkpoint's 160x120, as a user's scan comes: the encoder sees them at the
+    trained size, and the held-out real frames are scored and shown (panels with the frame)."""
+    from uniffield.commands import fuse
+    from uniffield.data.export import export_scene
+    from uniffield.data.synthetic import SyntheticScene
+
+    scene = SyntheticScene("test", 1, num_frames=6, width=320, height=240, root=tmp_path / "s")
+    root = export_scene(scene, tmp_path / layout, layout)
+    cfg = compose(
+        "fuse",
+        [
+            f"dataset={layout}",
+            f"dataset.root={root}",
+            "model.checkpoint=shipped",
+            "eval.holdout_every=3",
+            "eval.panels=1",
+            "eval.image_scale=0.25",
+            "metrics.reference=open3d",
+            f"out={tmp_path / 'run'}",
+        ],
+    )
+    m = fuse.run(cfg)
+    assert m["field/encoder_image_size"] == "160x120"
+    assert m["field/frames"] == 4 and m["heldout/frames"] == 2
+    for k in (*KEYS, *LEARNED_KEYS):
+        assert k in m and np.isfinite(m[k]), k
+    assert m["heldout/psnr"] > 15.0  # the shipped model renders a real picture of the scene
+    tile = _gt_tile(tmp_path / "run" / "heldout_00.png", 60, 80)
+    assert tile.max() > 50  # the real frame, not black

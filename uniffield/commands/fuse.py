@@ -503,6 +503,11 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
     t_refine = time.perf_counter() - t0
     metrics: dict[str, Any] = {
         "field/checkpoint": str(ckpt),
+        "field/encoder_image_size": "native"
+        if model.image_size is None
+        else "{}x{}".format(*model.image_size),
+        "field/prior_weight": model.prior_weight,
+        "field/prior_weight_rgb": model.prior_weight_rgb,
         "field/frames": n,
         "field/skipped_frames": len(frames.skipped),
         "field/integrate_s_per_frame": t_int / n,
