@@ -113,7 +113,9 @@ def test_trainer_options_instantiate(compose, option: str, tmp_path) -> None:
 def test_demo_extends_fuse(compose) -> None:
     cfg = compose("demo")
     assert cfg.dataset.name == "synthetic" and cfg.dataset.split == "test"
-    assert cfg.render.views >= 1
+    # the held-out views are the demo's novel views, beside classical fusion
+    assert cfg.eval.panels >= 1 and cfg.eval.baseline
+    assert cfg.demo.reference_every >= 2 and cfg.demo.holdout_every >= 2
 
 
 def test_plugin_option_composes(compose) -> None:

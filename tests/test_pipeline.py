@@ -179,28 +179,40 @@ def test_memory_budget_fails_before_allocating(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_demo_writes_everything(tmp_path: Path) -> None:
-    """The main job (FeatureField issue, acceptance 3): the shipped checkpoint's learned field of
-    an unseen test scene, meshes by rgb and each uncertainty, panels, the field file, metrics."""
+    """The main job: the shipped checkpoint's learned field of an unseen test scene from sparse
+    and from dense views, each beside classical fusion of the same frames, scored on held-out
+    views; meshes by rgb and each uncertainty, panels, the field file, metrics."""
     from uniffield.field import FeatureField
 
     out = tmp_path / "demo"
     r = run(["demo", f"out={out}"])
     assert r.returncode == 0, r.stderr[-3000:]
-    m = metrics_of(out)
-    assert m["dataset/scene"].startswith("synthetic-test-")
-    assert m["field/frames"] == 60 and m["mesh/fscore"] >= 0.85
-    assert m["render/views"] == 3 and m["render/psnr"] > 18.0
-    assert m["render/feature_cos_dist"] <= 0.325
+    summary = json.loads((out / "summary.json").read_text())
+    sparse, dense = metrics_of(out / "sparse"), metrics_of(out / "dense")
+    assert sparse["dataset/scene"].startswith("synthetic-test-")
+    assert sparse["field/frames"] == 10 and sparse["heldout/frames"] == 50
+    assert dense["field/frames"] == 48 and dense["heldout/frames"] == 12
+    # sparse views: the learned field renders the held-out views better than the mesh of the
+    # fusion; dense views: it at least matches the fusion (the do-no-harm gate)
+    assert sparse["heldout/psnr"] > sparse["heldout/classical_psnr"]
+    assert sparse["heldout/coverage"] > sparse["heldout/classical_coverage"]
+    assert dense["mesh/fscore"] >= dense["mesh/classical_fscore"] - 0.002
+    assert dense["heldout/psnr"] >= dense["heldout/classical_psnr"] - 0.1
+    assert summary["dense"]["mesh/fscore"] == dense["mesh/fscore"]
+    assert dense["render/views"] == 3 and dense["render/psnr"] > 18.0
+    assert dense["render/feature_cos_dist"] <= 0.325
     for u in ("u_rgb", "u_tsdf", "u_feature"):  # each uncertainty tracks its error
-        assert m[f"uncertainty/spearman_{u}"] > 0.0, u
-        assert (out / f"mesh_{u}.ply").is_file()
-    assert (out / "mesh_rgb.ply").is_file() and len(list(out.glob("view_*.png"))) == 3
-    field = FeatureField.load(out / "field.uff")
-    assert field.frames_integrated == 60
+        assert dense[f"uncertainty/spearman_{u}"] > 0.0, u
+        assert (out / "dense" / f"mesh_{u}.ply").is_file()
+    assert len(list((out / "dense").glob("view_*.png"))) == 3
+    assert len(list((out / "sparse").glob("heldout_*.png"))) == 3
+    field = FeatureField.load(out / "dense" / "field.uff")
+    assert field.frames_integrated == 48
     q = field.query(field.grid.voxel_centers().reshape(-1, 3)[:100])
     assert q["rgb"].shape == (100, 3) and q["feature"].shape == (100, 384)
     assert "━" in r.stdout or "integrating" in r.stdout  # the progress bar
     assert str(out.resolve()) in r.stdout  # where the outputs are
+    assert "sparse learned" in r.stdout  # the side-by-side table
     assert "sentence_transformers" not in r.stdout + r.stderr  # no library chatter
     assert "integrated into the learned field" in (out / "demo.log").read_text()
 

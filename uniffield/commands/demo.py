@@ -38,7 +38,9 @@ ROWS = (
 
 
 def settings(cfg: DictConfig) -> list[tuple[str, dict[str, int]]]:
-    """The demo's two runs: ``(name, eval overrides)``."""
+    """The demo's two runs: ``(name, eval overrides)``; the dense run also renders the
+    ``render.views`` novel-view panels (every head, the feature's PCA and each uncertainty
+    beside its error)."""
     d = cfg.get("demo") or {}
     r, k = d.get("reference_every", 6), d.get("holdout_every", 5)
     for key, v in (("demo.reference_every", r), ("demo.holdout_every", k)):
@@ -66,6 +68,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         sub = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
         with open_dict(sub):
             sub.eval = {**(sub.get("eval") or {}), **ev}
+            if name != "dense":
+                sub.render.views = 0
         results[name] = run_learned(sub, f"demo ({name})", out / name)
     lines = [
         "| | " + " | ".join(f"{n} learned | {n} classical" for n in results) + " |",

@@ -21,7 +21,7 @@ model:
   checkpoint: shipped
 
 render:
-  views: 0            # the held-out views are the novel views (eval.panels of them as panels)
+  views: 3            # dense/: novel-view panels of every head (feature PCA, each uncertainty)
 
 eval:
   panels: 3

@@ -17,8 +17,9 @@ progress: true        # progress bar
 seed: 0
 
 model:                # the learned field (null checkpoint: classical fusion with the backend)
-  checkpoint: null    # a trained .ckpt, or "shipped" (checkpoints/synthetic_small); set: the
-                      # frames go into a FeatureField, saved as field.uff
+  checkpoint: null    # a trained .ckpt, "shipped" (checkpoints/synthetic_small, 8 cm) or
+                      # "shipped_4cm" (checkpoints/mixed_4cm); set: the frames go into a
+                      # FeatureField, saved as field.uff
   voxel_size: null    # metres; null: the checkpoint's training voxel size (grid.voxel_size is
                       # then not used)
   mode: lazy          # lazy (exact, refines what changed) | average (the paper's running average)
