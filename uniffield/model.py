@@ -201,10 +201,12 @@ def gate_outputs(
     ``x = (W x_fused + w0 x_net) / (W + w0)``: where no depth reached a voxel (``W = 0``) the
     network decides alone; where many frames agree the fused value wins, so dense input decodes
     to classical fusion. With a TSDF gate, space a frame saw as free in front of a surface (fused
-    TSDF at the truncation, ``W > 0``) stays free. The log-variances are the network's: shrinking
-    them with its share (``u + 2 log g``, the variance of ``g x_net`` if the fused value were
-    exact) ranked the held-out depth errors of the real kitchen scan far worse (Spearman 0.08
-    against 0.66), as the fusion's own error does not fall with ``W`` where views disagree.
+    TSDF at the truncation, ``W > 0``) stays free. The log-variances are the network's.
+    Shrinking them with its share (``u + 2 log g``, the variance of ``g x_net`` if the fused value
+    were exact) did not rank held-out real depth errors better: Spearman of ``u_tsdf`` 0.08,
+    0.38, 0.37, 0.01 on the kitchen, teddy, rpy and rpy_b scans (``bench/real.py``, shipped 8 cm
+    model) against 0.10, 0.05, 0.33, 0.09 unshrunk; neither ranks the errors of a gated field
+    well, whose errors are the fusion's (unseen space along a held-out ray, depth edges).
 
     Args:
         out: the heads' outputs (``tsdf``, ``rgb`` and their log-variances; others unchanged).
