@@ -268,14 +268,14 @@ def _old_field(model, v_psi, grid):
     from uniffield.networks.sampling import sample_volume
 
     lower = torch.as_tensor(grid.lower, dtype=v_psi.dtype)
-    n_prior = model.prior_channels
+    n_prior, h = model.prior_channels, model.head_channels  # then the fusion weight (no gate)
 
     def fn(points):
         idx = (points.to(v_psi.dtype) - lower) / grid.voxel_size - 0.5
         s = sample_volume(v_psi, idx[None])
         z = s.values[0]
-        prior = prior_logits(z[:, -n_prior:]) if n_prior else None
-        out = {k: v for k, v in model.heads(z, prior).items() if v is not None}
+        prior = prior_logits(z[:, h - n_prior : h]) if n_prior else None
+        out = {k: v for k, v in model.heads(z[:, :h], prior).items() if v is not None}
         inside = s.valid[0][:, None]
         out["tsdf"] = torch.where(inside, out["tsdf"], torch.ones_like(out["tsdf"]))
         return out
@@ -289,9 +289,11 @@ def test_field_is_features_then_decode_exactly(prior: bool) -> None:
     grid = VoxelGrid((-0.4, -0.3, 0.1), 0.1, (8, 6, 5))
     g = torch.Generator().manual_seed(1)
     v_psi = torch.randn(1, model.field_channels, *grid.dims, generator=g)
-    if prior:  # [tsdf, r, g, b] in range
-        v_psi[:, -4] = v_psi[:, -4].tanh()
-        v_psi[:, -3:] = v_psi[:, -3:].sigmoid()
+    if prior:  # [tsdf, r, g, b] in range, then the fusion weight
+        h = model.head_channels
+        v_psi[:, h - 4] = v_psi[:, h - 4].tanh()
+        v_psi[:, h - 3 : h] = v_psi[:, h - 3 : h].sigmoid()
+        v_psi[:, h:] = v_psi[:, h:].abs() * 3
     pts = torch.from_numpy(
         grid.lower
         + np.random.default_rng(0).uniform(-0.1, 1.1, (500, 3)) * (grid.upper - grid.lower)
@@ -318,7 +320,9 @@ def test_decode_tsdf_volume_full_and_banded(prior: bool) -> None:
         1, model.field_channels, *grid.dims, generator=torch.Generator().manual_seed(2)
     )
     if prior:
-        v_psi[:, -4] = v_psi[:, -4].tanh()
+        h = model.head_channels
+        v_psi[:, h - 4] = v_psi[:, h - 4].tanh()
+        v_psi[:, h:] = v_psi[:, h:].abs() * 3
     with torch.no_grad():
         full = decode_tsdf_volume(model, v_psi, grid, chunk=37)
         centres = torch.from_numpy(grid.voxel_centers().reshape(-1, 3)).float()
@@ -328,7 +332,7 @@ def test_decode_tsdf_volume_full_and_banded(prior: bool) -> None:
     band[2:5, 1:4, :] = True
     part = decode_tsdf_volume(model, v_psi, grid, band=band, chunk=7)
     torch.testing.assert_close(part[band], full[band], atol=1e-6, rtol=0)
-    fill = v_psi[0, -4] if prior else torch.ones(grid.dims)
+    fill = v_psi[0, model.head_channels - 4] if prior else torch.ones(grid.dims)
     assert torch.equal(part[~torch.from_numpy(band)], fill[~torch.from_numpy(band)])
 
 
