@@ -1,4 +1,5 @@
-"""The shipped checkpoint (checkpoints/synthetic_small/): it loads safely and builds a field."""
+"""The shipped checkpoints (checkpoints/synthetic_small/, 8 cm; checkpoints/mixed_4cm/, 4 cm): they
+load safely and build a field."""
 
 from __future__ import annotations
 
@@ -14,13 +15,41 @@ CKPT = REPO / "checkpoints" / "synthetic_small" / "model.ckpt"
 pytestmark = pytest.mark.skipif(not CKPT.exists(), reason=f"no shipped checkpoint at {CKPT}")
 
 
-def test_shipped_checkpoint_is_small_and_documented() -> None:
-    assert CKPT.stat().st_size < 20e6
-    folder = CKPT.parent
-    for name in ("config.yaml", "metrics.json", "training_log.csv", "README.md"):
+CKPT_4CM = REPO / "checkpoints" / "mixed_4cm" / "model.ckpt"
+
+
+@pytest.mark.parametrize("ckpt", [CKPT, CKPT_4CM], ids=["8cm", "4cm"])
+def test_shipped_checkpoint_is_small_and_documented(ckpt) -> None:
+    assert ckpt.stat().st_size < 20e6
+    folder = ckpt.parent
+    for name in ("config.yaml", "metrics.json", "training_log.csv", "README.md", "quality.jsonl"):
         assert (folder / name).exists(), name
     metrics = json.loads((folder / "metrics.json").read_text())
     assert metrics["val/feature_cos_dist"] <= 0.325  # the paper's MaskCLIP figure on ScanNet
+
+
+def test_shipped_4cm_is_selected_by_name_with_its_settings() -> None:
+    """``model.checkpoint=shipped_4cm``: the 4 cm checkpoint, trained on synthetic and real scans
+    at 160x120 with the gate; ``auto`` / ``trained`` give it its own settings, and the 8 cm one
+    (from before the gate) gets the TSDF gate alone."""
+    from omegaconf import OmegaConf
+
+    from uniffield.commands.common import checkpoint_path, load_learned
+
+    assert checkpoint_path("shipped_4cm") == CKPT_4CM.resolve()
+    _, module = load_learned(OmegaConf.create({"checkpoint": "shipped_4cm"}))
+    m = module.model
+    assert module.config["data"]["voxel_size"] == pytest.approx(0.04)
+    assert module.config["data"]["real"], "trained on real scans"
+    assert m.image_size == (160, 120) and (m.prior_weight, m.prior_weight_rgb) == (1.0, 1.0)
+    _, old = load_learned(OmegaConf.create({"checkpoint": "shipped"}))
+    assert (old.model.prior_weight, old.model.prior_weight_rgb) == (1.0, None)
+    assert old.model.image_size == (160, 120)
+    off = OmegaConf.create({"checkpoint": "shipped", "prior_weight": None, "image_size": "native"})
+    _, plain = load_learned(off)
+    assert plain.model.prior_weight is None and plain.model.image_size is None
+    with pytest.raises(Exception, match="prior_weight"):
+        load_learned(OmegaConf.create({"checkpoint": "shipped", "prior_weight": -1}))
 
 
 def test_shipped_checkpoint_builds_a_field(scene) -> None:
