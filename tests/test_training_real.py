@@ -275,3 +275,27 @@ def test_teddy_sample_at_the_synthetic_size() -> None:
         k[0, 2], torch.tensor((320.1 + 0.5) / 4 - 0.5)
     )
     assert s["gt_observed"].float().mean() > 0.2
+
+
+def test_every_epoch_draws_new_samples() -> None:
+    """SampleEpoch sets the train dataset's epoch to the trainer's: the samples of epoch 1 are
+    other frames than those of epoch 0 (the same index, the same seed), and epoch 0 is unchanged."""
+    from types import SimpleNamespace
+
+    from uniffield.data.synthetic import SyntheticScene
+    from uniffield.training.callbacks import SampleEpoch
+    from uniffield.training.data import SampleConfig, SceneSampleDataset
+
+    def make(i: int):
+        return SyntheticScene("train", i, num_frames=12, width=32, height=24)
+
+    cfg = SampleConfig(m_ref=3, m_tgt=1, voxel_size=0.2, crop=(8, 8, 8))
+    ds = SceneSampleDataset(make, 1, cfg, samples_per_scene=1, seed=0)
+    first = ds[0]["ref_pose"]
+    trainer = SimpleNamespace(current_epoch=1, train_dataloader=SimpleNamespace(dataset=ds))
+    SampleEpoch().on_train_epoch_start(trainer, None)
+    assert ds.epoch == 1
+    assert not torch.equal(ds[0]["ref_pose"], first)
+    trainer.current_epoch = 0
+    SampleEpoch().on_train_epoch_start(trainer, None)
+    assert torch.equal(ds[0]["ref_pose"], first)

@@ -90,7 +90,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     )
     trainer_kw = OmegaConf.to_container(cfg.trainer, resolve=True)
     assert isinstance(trainer_kw, dict)
-    callbacks: list[Any] = [ckpt]
+    from uniffield.training.callbacks import SampleEpoch
+
+    callbacks: list[Any] = [ckpt, SampleEpoch()]
     every = int(cfg.get("checkpoint_every") or 0)
     if every > 0:  # a resumable checkpoint every N steps (long CPU runs can stop at any time)
         callbacks.append(

@@ -29,3 +29,15 @@ class WeightDigest(L.Callback):
         self.folder.mkdir(parents=True, exist_ok=True)
         path = self.folder / f"weights_rank{trainer.global_rank}.sha256"
         path.write_text(weights_digest(pl_module) + "\n")
+
+
+class SampleEpoch(L.Callback):
+    """Each training epoch draws new samples: the train dataset's ``epoch`` (which seeds the
+    frames and crops of every sample, ``(seed, epoch, index)``) follows the trainer's epoch.
+    Without it every epoch would repeat the first one's samples. Workers see the new epoch as
+    they are started per epoch (the data module's loaders keep no persistent workers)."""
+
+    def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        dataset = getattr(trainer.train_dataloader, "dataset", None)
+        if dataset is not None and hasattr(dataset, "epoch"):
+            dataset.epoch = int(trainer.current_epoch)

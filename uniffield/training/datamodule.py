@@ -178,7 +178,9 @@ class SceneDataModule(L.LightningDataModule):
             batch_size=1,
             shuffle=True,
             num_workers=int(d["num_workers"]),
-            persistent_workers=int(d["num_workers"]) > 0,
+            # workers start afresh each epoch, so that they see the dataset's new epoch
+            # (training.callbacks.SampleEpoch)
+            persistent_workers=False,
         )
 
     def val_dataloader(self) -> DataLoader:
