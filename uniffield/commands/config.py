@@ -26,14 +26,10 @@ from uniffield.registry import KINDS
 
 #: Hydra options that take a value (``--cfg job``).
 _WITH_VALUE = {"--cfg", "-c", "--package", "-p"}
+#: Hydra options that name another config (their value follows as the next argument).
+_CONFIG_OPTIONS = {"--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd"}
 #: Hydra options after which we leave everything to Hydra (another config, shell completion...).
-_HANDS_OFF = {
-    "--config-path",
-    "-cp",
-    "--config-name",
-    "-cn",
-    "--config-dir",
-    "-cd",
+_HANDS_OFF = _CONFIG_OPTIONS | {
     "--shell-completion",
     "-sc",
     "--experimental-rerun",
@@ -44,15 +40,7 @@ _HANDS_OFF = {
 
 
 #: Options whose value follows as the next argument.
-_OPTION_VALUES = _WITH_VALUE | {
-    "--config-path",
-    "-cp",
-    "--config-name",
-    "-cn",
-    "--config-dir",
-    "-cd",
-    "--experimental-rerun",
-}
+_OPTION_VALUES = _WITH_VALUE | _CONFIG_OPTIONS | {"--experimental-rerun"}
 #: ``--info``'s optional value.
 _INFO_CHOICES = {"all", "config", "defaults", "defaults-tree", "plugins", "searchpath"}
 

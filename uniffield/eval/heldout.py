@@ -27,28 +27,26 @@ MAX_SPEARMAN_PIXELS = 2_000_000
 
 
 # ----------------------------------------------------------------------------- the split
-def check_holdout_every(value: Any) -> int:
-    """``eval.holdout_every``: 0 (no held-out frame) or an integer ``k >= 2``."""
+def _check_every(value: Any, key: str, meaning: str) -> int:
+    """A frame period ``key``: ``None`` / 0 (off) or an integer ``>= 2``; ``meaning`` says
+    what it does in the error."""
     if value is None:
         return 0
     if isinstance(value, bool) or not isinstance(value, int) or value < 0 or value == 1:
-        raise ConfigError(
-            "eval.holdout_every must be 0 (off) or an integer >= 2 (every k-th frame of the "
-            f"stream is held out; 1 would hold out all of them), got {value!r}"
-        )
+        raise ConfigError(f"{key} must be 0 (off) or an integer >= 2 ({meaning}), got {value!r}")
     return int(value)
+
+
+def check_holdout_every(value: Any) -> int:
+    """``eval.holdout_every``: 0 (no held-out frame) or an integer ``k >= 2``."""
+    meaning = "every k-th frame of the stream is held out; 1 would hold out all of them"
+    return _check_every(value, "eval.holdout_every", meaning)
 
 
 def check_reference_every(value: Any) -> int:
     """``eval.reference_every``: 0 (off) or an integer ``r >= 2``."""
-    if value is None:
-        return 0
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0 or value == 1:
-        raise ConfigError(
-            "eval.reference_every must be 0 (off) or an integer >= 2 (only every r-th frame of "
-            f"the stream is integrated, the others are held out), got {value!r}"
-        )
-    return int(value)
+    meaning = "only every r-th frame of the stream is integrated, the others are held out"
+    return _check_every(value, "eval.reference_every", meaning)
 
 
 def holdout_positions(n: int, every: int, reference_every: int = 0) -> tuple[list[int], list[int]]:

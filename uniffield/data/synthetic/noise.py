@@ -26,10 +26,13 @@ EDGE_DROP_PROB = 0.7
 DROPOUT_PROB = 0.005
 
 
-def depth_edges(depth: np.ndarray, rel_jump: float = EDGE_REL_JUMP) -> np.ndarray:
-    """``(H, W)`` bool: pixels whose 4-neighbour depth differs by more than ``rel_jump * z``."""
+def depth_edges(
+    depth: np.ndarray, rel_jump: float = EDGE_REL_JUMP, dtype: type = np.float32
+) -> np.ndarray:
+    """``(H, W)`` bool: pixels whose 4-neighbour depth differs by more than ``rel_jump * z``
+    (the jumps kept in ``dtype``)."""
     z = depth
-    jump = np.zeros(z.shape, dtype=np.float32)
+    jump = np.zeros(z.shape, dtype=dtype)
     dx = np.abs(np.diff(z, axis=1))
     dy = np.abs(np.diff(z, axis=0))
     jump[:, 1:] = np.maximum(jump[:, 1:], dx)

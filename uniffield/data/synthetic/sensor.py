@@ -46,14 +46,14 @@ from typing import Any
 import numpy as np
 from scipy import ndimage, special
 
+from uniffield.data.synthetic.noise import EDGE_REL_JUMP
+from uniffield.data.synthetic.noise import depth_edges as noise_depth_edges
 from uniffield.errors import ConfigError
 
 #: The sensor models ``dataset.sensor`` may name (``none`` / null: off).
 SENSOR_MODELS: tuple[str, ...] = ("none", "kinect")
 #: Native width of the sensor's images, pixels: pixel sizes of the model are given at it.
 NATIVE_WIDTH = 640
-#: Depth discontinuity: a 4-neighbour depth jump of more than this fraction of the depth.
-EDGE_REL_JUMP = 0.05
 _SRGB_GAMMA = 2.2
 
 
@@ -364,17 +364,11 @@ def _check_prob(key: str, value: Any) -> float:
 
 
 def depth_edges(depth: np.ndarray, rel_jump: float = EDGE_REL_JUMP) -> np.ndarray:
-    """``(H, W)`` bool: pixels with a 4-neighbour whose depth differs by more than
-    ``rel_jump * z`` (or that border a pixel without depth)."""
+    """``(H, W)`` bool: pixels with depth that have a 4-neighbour whose depth differs by more
+    than ``rel_jump * z`` (or that border a pixel without depth): the noise model's
+    :func:`~uniffield.data.synthetic.noise.depth_edges` in float64, on measured pixels."""
     z = depth.astype(np.float64)
-    jump = np.zeros(z.shape, dtype=np.float64)
-    dx = np.abs(np.diff(z, axis=1))
-    dy = np.abs(np.diff(z, axis=0))
-    jump[:, 1:] = np.maximum(jump[:, 1:], dx)
-    jump[:, :-1] = np.maximum(jump[:, :-1], dx)
-    jump[1:, :] = np.maximum(jump[1:, :], dy)
-    jump[:-1, :] = np.maximum(jump[:-1, :], dy)
-    return (jump > rel_jump * np.maximum(z, 1e-3)) & (z > 0)
+    return noise_depth_edges(z, rel_jump, dtype=np.float64) & (z > 0)
 
 
 def projector_shadow(depth: np.ndarray, fb: float, tol: float = 0.75) -> np.ndarray:
