@@ -240,13 +240,12 @@ def _reference(cfg: DictConfig, res: FuseResult) -> tuple[str, Any, Any] | None:
 
         kind = "open3d"
         b = res.backend
+        threshold = reference_weight_threshold(cfg)
         ref = fuse_open3d(
-            frames,
-            res.grid.voxel_size,
-            b.truncation,
-            b.depth_max,
-            weight_threshold=reference_weight_threshold(cfg),
+            frames, res.grid.voxel_size, b.truncation, b.depth_max, weight_threshold=threshold
         )
+        # the default changed from 1.0 (which drops surfaces only one frame saw): say it
+        res.metrics["mesh/reference_weight_threshold"] = threshold
     culled = cull_mesh_to_observed(ref, frames) if cfg.metrics.cull and kind == "gt" else None
     res.reference = (kind, ref, culled)
     res.metrics["mesh/reference"] = kind
