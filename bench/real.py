@@ -11,8 +11,9 @@ held-out ones included, at weight threshold 0.5 (``docs/metrics.md``).
 
 Per sequence and checkpoint: the mesh F-score of the learned field and of the classical mesh
 (5 cm), the held-out PSNR of both and its difference (learned minus classical, on the same
-pixels), depth L1 and SSIM of both, the Spearman correlations of ``u_rgb`` with the colour error
-and of ``u_tsdf`` with the depth error, the frame counts, the coverages and the wall time.
+pixels), depth L1 and SSIM of both, the Spearman correlations of ``u_rgb`` and ``u_rgb_total``
+with the colour error and of ``u_tsdf`` and ``u_depth`` with the depth error (the propagated
+uncertainties, ``docs/uncertainty.md``), the frame counts, the coverages and the wall time.
 Prints a markdown table and writes one JSON line per run to ``<out>/results.jsonl`` (each run's
 own outputs, panels included, under ``<out>/<checkpoint>/<sequence>/``). Sequences in
 ``--train-sequences`` (default: the kitchen and the teddy) are marked ``train``, the others
@@ -151,6 +152,8 @@ def run_one(
         "classical_ssim": g("heldout/classical_ssim"),
         "spearman_u_rgb": g("heldout/spearman_u_rgb"),
         "spearman_u_tsdf": g("heldout/spearman_u_tsdf"),
+        "spearman_u_rgb_total": g("heldout/spearman_u_rgb_total"),
+        "spearman_u_depth": g("heldout/spearman_u_depth"),
         "spearman_u_rgb_frame_median": g("heldout/spearman_u_rgb_frame_median"),
         "spearman_u_tsdf_frame_median": g("heldout/spearman_u_tsdf_frame_median"),
         "coverage": g("heldout/coverage"),
@@ -175,7 +178,8 @@ def table(rows: list[dict[str, Any]]) -> str:
     head = (
         "| sequence | split | checkpoint | voxel | frames int / held | F learned | F classical "
         "| PSNR learned | PSNR classical | ΔPSNR | depth L1 learned | depth L1 classical "
-        "| SSIM learned | SSIM classical | ρ u_rgb | ρ u_tsdf | coverage learned / classical "
+        "| SSIM learned | SSIM classical | ρ u_rgb | ρ u_tsdf | ρ u_rgb_total | ρ u_depth "
+        "| coverage learned / classical "
         "| wall s |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -200,6 +204,8 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _f(r["classical_ssim"]),
                     _f(r["spearman_u_rgb"]),
                     _f(r["spearman_u_tsdf"]),
+                    _f(r["spearman_u_rgb_total"]),
+                    _f(r["spearman_u_depth"]),
                     f"{_f(r['coverage'], 2)} / {_f(r['classical_coverage'], 2)}",
                     _f(r["wall_s"], 0),
                 ]

@@ -432,3 +432,53 @@ def test_renders_draw_no_surface_where_nothing_was_measured(tiny_field) -> None:
     tiny_field.extend = 1
     assert tiny_field.surface_mask().sum() > mask.sum()
     tiny_field.extend = 0
+
+
+def test_propagated_uncertainty_layers(tiny_field, scene40) -> None:
+    """``u_depth`` and ``u_rgb_total`` are :func:`propagate` at the rendered surface, the
+    no-surface value elsewhere, from both renderers."""
+    from uniffield.uncertainty.propagation import (
+        NO_SURFACE_LOGVAR,
+        Propagation,
+        propagated_maps,
+    )
+
+    cam = scene40.get_frame(5).camera.scaled(24, 18)
+    decoder = tiny_field._decoder
+    feats = decoder.features_fn(tiny_field.refined())
+
+    def colour_field(p):
+        return decoder.decode(*feats(p), ["rgb"])
+
+    for fast in (True, False):
+        opts = {"n_samples": 4} if fast else {}
+        maps = tiny_field.render(
+            cam, ("depth", "u_depth", "u_rgb_total", "opacity"), fast=fast, **opts
+        )
+        ud, uc = maps["u_depth"][..., 0], maps["u_rgb_total"][..., 0]
+        assert ud.shape == (18, 24) and np.isfinite(ud).all() and np.isfinite(uc).all()
+        hit = ud != NO_SURFACE_LOGVAR
+        assert hit.sum() > 20
+        if not fast:
+            assert (hit == ((maps["opacity"][..., 0] > 0.5) & (maps["depth"][..., 0] > 0))).all()
+        direct = propagated_maps(
+            colour_field,
+            maps["depth"][..., 0],
+            hit,
+            cam,
+            voxel_size=tiny_field.grid.voxel_size,
+            truncation=tiny_field.truncation,
+            settings=tiny_field.uncertainty,
+        )
+        np.testing.assert_allclose(direct["u_depth"], ud, atol=1e-5)
+        np.testing.assert_allclose(direct["u_rgb_total"], uc, atol=1e-5)
+    # a noisier sensor raises every pixel's depth variance
+    before = tiny_field.render(cam, ("u_depth",), fast=True, n_samples=4)["u_depth"]
+    old = tiny_field.uncertainty
+    try:
+        tiny_field.uncertainty = Propagation.from_config({"depth_noise": [0.05, 0.0019, 0.4]})
+        after = tiny_field.render(cam, ("u_depth",), fast=True, n_samples=4)["u_depth"]
+    finally:
+        tiny_field.uncertainty = old
+    hit = before != NO_SURFACE_LOGVAR
+    assert (after[hit] > before[hit]).all()

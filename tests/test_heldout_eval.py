@@ -39,6 +39,8 @@ KEYS = (
 LEARNED_KEYS = (
     "heldout/spearman_u_rgb",
     "heldout/spearman_u_tsdf",
+    "heldout/spearman_u_rgb_total",
+    "heldout/spearman_u_depth",
     "heldout/classical_psnr",
     "heldout/classical_ssim",
     "heldout/classical_depth_l1",
@@ -112,6 +114,8 @@ def test_scores_rank_uncertainties_against_the_errors_and_compare_on_common_pixe
         hit=np.ones((h, w), bool),
         u_rgb=np.log(c_err[..., 0] + 1e-4),  # perfectly ranked with the colour error
         u_tsdf=d_err**2,  # and with the depth error
+        u_rgb_total=-c_err[..., 0],  # the propagated ones: ranked backwards
+        u_depth=np.zeros((h, w), np.float32),  # and constant (undefined)
     )
     hit_c = np.ones((h, w), bool)
     hit_c[:12] = False  # the classical mesh covers the lower half only
@@ -123,6 +127,8 @@ def test_scores_rank_uncertainties_against_the_errors_and_compare_on_common_pixe
     assert m["heldout/spearman_u_rgb"] == pytest.approx(1.0)
     assert m["heldout/spearman_u_tsdf"] == pytest.approx(1.0)
     assert m["heldout/spearman_u_rgb_frame_median"] == pytest.approx(1.0)
+    assert m["heldout/spearman_u_rgb_total"] == pytest.approx(-1.0)
+    assert "heldout/spearman_u_depth" not in m
     valid = real_depth > 0
     assert m["heldout/coverage"] == pytest.approx(1.0)
     assert m["heldout/classical_coverage"] == pytest.approx((valid & hit_c).sum() / valid.sum())

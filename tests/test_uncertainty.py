@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
@@ -118,3 +119,134 @@ def test_heteroscedastic_yaml_keys_build_the_method() -> None:
     cfg = OmegaConf.to_container(OmegaConf.load(CONF / "uncertainty" / "heteroscedastic.yaml"))
     assert cfg.pop("name") == "heteroscedastic"
     assert Heteroscedastic(**cfg).p == cfg["p"]
+
+
+# ----------------------------------------------------------------------------- propagation
+def _plane_field(normal, offset, truncation, rgb_slope=0.0, tsdf_logvar=0.0, rgb_logvar=0.0):
+    """A field whose TSDF is the plane ``n . p = offset`` (normalised by ``truncation``) and
+    whose red channel rises by ``rgb_slope`` per metre along x."""
+    n = torch.tensor(normal, dtype=torch.float32)
+    n = n / n.norm()
+
+    def fn(p):
+        sdf = (p @ n - offset) / truncation
+        red = 0.5 + rgb_slope * p[:, 0]
+        rgb = torch.stack([red, torch.zeros_like(red), torch.zeros_like(red)], dim=-1)
+        m = p.shape[0]
+        return {
+            "tsdf": sdf[:, None],
+            "tsdf_logvar": torch.full((m, 1), float(tsdf_logvar)),
+            "rgb": rgb,
+            "rgb_logvar": torch.full((m, 3), float(rgb_logvar)),
+        }
+
+    return fn
+
+
+def test_propagation_on_a_plane_matches_first_order_error_propagation() -> None:
+    from uniffield.uncertainty.propagation import DepthNoise, Propagation, propagate
+
+    T, vs = 0.12, 0.04
+    noise = DepthNoise(0.001, 0.002, 0.4)
+    settings = Propagation(depth_noise=noise, position_voxels=1.0)
+    z = 2.0
+    sigma = 0.001 + 0.002 * (z - 0.4) ** 2
+    pts = np.array([[0.0, 0.0, z]])
+    dirs = np.array([[0.0, 0.0, 1.0]])
+    kw = dict(voxel_size=vs, truncation=T, settings=settings)
+    # a ray along the normal: the depth variance is the sensor's
+    out = propagate(_plane_field([0, 0, 1], z, T, 3.0), pts, dirs, np.array([z]), np.ones(1), **kw)
+    assert out["u_depth"][0] == pytest.approx(np.log(sigma**2), abs=1e-4)
+    # colour: |grad c|^2 / 3 (one of three channels) times (voxel^2 + var_t)
+    var_c = 3.0**2 / 3 * (vs**2 + sigma**2)
+    assert out["u_rgb_total"][0] == pytest.approx(np.log(var_c), abs=1e-4)
+    # a plane tilted by 60 degrees: the slope along the ray is cos 60 = 0.5, var_t = sigma^2 / 0.25
+    phi = np.deg2rad(60.0)
+    tilted = _plane_field([np.sin(phi), 0, np.cos(phi)], np.cos(phi) * z, T)
+    out = propagate(tilted, pts, dirs, np.array([z]), np.ones(1), **kw)
+    assert out["u_depth"][0] == pytest.approx(np.log(sigma**2 / 0.25), abs=1e-3)
+    # a grazing ray: the slope is floored at min_slope
+    phi = np.deg2rad(89.9)
+    grazing = _plane_field([np.sin(phi), 0, np.cos(phi)], np.cos(phi) * z, T)
+    out = propagate(grazing, pts, dirs, np.array([z]), np.ones(1), **kw)
+    assert out["u_depth"][0] == pytest.approx(np.log(sigma**2 / 0.02**2), abs=1e-3)
+    # the network's variances enter with their weights (TSDF: in metres, T^2 exp(logvar))
+    both = Propagation(depth_noise=noise, tsdf_scale=0.5, rgb_scale=2.0)
+    fn = _plane_field([0, 0, 1], z, T, 0.0, tsdf_logvar=np.log(0.01), rgb_logvar=np.log(0.03))
+    out = propagate(
+        fn, pts, dirs, np.array([z]), np.ones(1), voxel_size=vs, truncation=T, settings=both
+    )
+    assert out["u_depth"][0] == pytest.approx(np.log(sigma**2 + 0.5 * T**2 * 0.01), abs=1e-4)
+    assert out["u_rgb_total"][0] == pytest.approx(np.log(2.0 * 0.03), abs=1e-4)
+    # the z-depth variance of an oblique ray: var_t times the ray's cosine with the axis squared
+    out = propagate(_plane_field([0, 0, 1], z, T), pts, dirs, np.array([z]), np.full(1, 0.8), **kw)
+    assert out["u_depth"][0] == pytest.approx(np.log(sigma**2 * 0.64), abs=1e-4)
+
+
+def test_curvature_adds_the_sagitta_of_a_sphere() -> None:
+    """A sphere of radius R seen along its axis: curvature 2 / R (the sum of the absolute second
+    derivatives), so the signed distance's variance gains (kappa voxel^2 / 8)^2."""
+    from uniffield.uncertainty.propagation import (
+        DepthNoise,
+        Propagation,
+        combine,
+        propagation_terms,
+    )
+
+    T, vs, R = 0.12, 0.04, 0.5
+
+    def sphere(p):
+        m = p.shape[0]
+        return {"tsdf": ((p.norm(dim=-1) - R) / T)[:, None], "tsdf_logvar": torch.zeros(m, 1)}
+
+    pts, dirs = np.array([[0.0, 0.0, -R]]), np.array([[0.0, 0.0, 1.0]])  # the near pole
+    terms = propagation_terms(sphere, pts, dirs, voxel_size=vs, truncation=T)
+    assert terms["curvature"][0] == pytest.approx(2 / R, rel=2e-2)
+    assert terms["slope"][0] == pytest.approx(1.0, abs=1e-3)
+    assert np.isnan(terms["grad_rgb2"][0])  # no colour head: no colour terms
+    quiet = DepthNoise(0.0, 0.0, 0.0)
+    kw = dict(voxel_size=vs, truncation=T)
+    u = combine(terms, np.array([1.0]), np.ones(1), settings=Propagation(depth_noise=quiet), **kw)
+    sag = (2 / R) * vs**2 / 8
+    assert u["u_depth"][0] == pytest.approx(np.log(sag**2), abs=0.05)
+    twice = Propagation(depth_noise=quiet, curvature_scale=2.0)
+    assert combine(terms, np.array([1.0]), np.ones(1), settings=twice, **kw)["u_depth"][
+        0
+    ] == pytest.approx(np.log(4 * sag**2), abs=0.05)
+
+
+def test_surface_points_unproject_through_the_pose() -> None:
+    from uniffield.types import Camera
+    from uniffield.uncertainty.propagation import surface_points
+
+    pose = np.eye(4)
+    pose[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])  # 90 degrees about z
+    pose[:3, 3] = [1.0, 2.0, 3.0]
+    cam = Camera(np.array([[10.0, 0, 2.0], [0, 10.0, 2.0], [0, 0, 1]]), 4, 4, pose)
+    depth = np.full((4, 4), 2.0, np.float32)
+    hit = np.zeros((4, 4), bool)
+    hit[1, 3] = True  # pixel centre (3.5, 1.5): camera ray (0.15, -0.05, 1)
+    p, d, z, fw = surface_points(depth, hit, cam)
+    ray = np.array([0.15, -0.05, 1.0])
+    np.testing.assert_allclose(p[0], pose[:3, :3] @ (ray * 2.0) + pose[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(d[0], pose[:3, :3] @ (ray / np.linalg.norm(ray)), atol=1e-9)
+    assert z[0] == 2.0 and fw[0] == pytest.approx(1 / np.linalg.norm(ray))
+    with pytest.raises(InputError, match="depth"):
+        surface_points(depth[:2], hit, cam)
+
+
+def test_propagation_settings_from_config_refuse_bad_values() -> None:
+    from uniffield.uncertainty.propagation import DepthNoise, Propagation
+
+    p = Propagation.from_config({"depth_noise": [0.0, 0.001, 0.0], "tsdf_scale": 0.1})
+    assert p.depth_noise == DepthNoise(0.0, 0.001, 0.0) and p.tsdf_scale == 0.1
+    assert Propagation.from_config(None) == Propagation()
+    assert Propagation.from_config({"depth_noise": {"a": 0.01}}).depth_noise.a == 0.01
+    with pytest.raises(InputError, match="unknown"):
+        Propagation.from_config({"tsdf_weight": 1.0})
+    with pytest.raises(InputError, match=r"\[a, b, z0\]"):
+        Propagation.from_config({"depth_noise": [0.1, 0.2]})
+    with pytest.raises(InputError, match="min_slope"):
+        Propagation(min_slope=0.0)
+    with pytest.raises(InputError, match="rgb_scale"):
+        Propagation(rgb_scale=-1.0)

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from uniffield.commands.common import (
     FrameStream,
@@ -57,6 +57,7 @@ from uniffield.commands.panels import render_panels
 from uniffield.data.base import Scene
 from uniffield.errors import ConfigError, InputError
 from uniffield.types import RGBDFrame, VoxelGrid
+from uniffield.uncertainty.propagation import Propagation
 
 #: Mesh colourings written by the learned path (``u_feature`` only with a feature head).
 MESH_COLORINGS = ("rgb", "u_tsdf", "u_rgb", "u_feature")
@@ -468,6 +469,10 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
         config=module.config,
     )
     field.extend = mesh_extend(cfg.model.get("mesh_extend"), "model.mesh_extend")
+    ucfg = mcfg.get("uncertainty")
+    field.uncertainty = Propagation.from_config(
+        OmegaConf.to_container(ucfg) if isinstance(ucfg, DictConfig) else ucfg
+    )
     teacher = None
     if model.feature_dim:
         teacher = regs.build("teacher", module.config["teacher"])

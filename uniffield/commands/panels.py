@@ -341,7 +341,7 @@ def render_panels(
 # ----------------------------------------------------------------------------- held-out views
 #: Layers of the learned field a held-out view needs (no feature head: real frames have no
 #: teacher features to compare with, and it is the widest head).
-HELDOUT_LAYERS = ("rgb", "depth", "u_rgb", "u_tsdf", "opacity")
+HELDOUT_LAYERS = ("rgb", "depth", "u_rgb", "u_tsdf", "opacity", "u_rgb_total", "u_depth")
 
 
 def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options: Any) -> Any:
@@ -364,6 +364,8 @@ def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options
         u_rgb=maps["u_rgb"][..., 0],
         u_tsdf=maps["u_tsdf"][..., 0],
         surface_depth=surface,
+        u_rgb_total=maps["u_rgb_total"][..., 0],
+        u_depth=maps["u_depth"][..., 0],
     )
 
 
@@ -388,8 +390,10 @@ def _fmt(v: float, unit: str, digits: int = 1) -> str:
 def heldout_panel(view: Any, renders: dict[str, Any], row: dict[str, Any], key: Any) -> np.ndarray:
     """The panel of one held-out view (:func:`compose_panel`):
 
-    - row 1: real rgb | each method's rgb | each method's ``|rgb error|`` | ``u_rgb``;
-    - row 2: real depth | each method's depth | each method's ``|depth error|`` | ``u_tsdf``
+    - row 1: real rgb | each method's rgb | each method's ``|rgb error|`` | ``u_rgb`` |
+      ``u_rgb_total``;
+    - row 2: real depth | each method's depth | each method's ``|depth error|`` | ``u_tsdf`` |
+      ``u_depth``
 
     (the uncertainty tiles when the first method has them). Errors are shown where the real
     depth is valid and that method has a surface (elsewhere black), on 0..0.5 (rgb, mean over
@@ -421,6 +425,10 @@ def heldout_panel(view: Any, renders: dict[str, Any], row: dict[str, Any], key: 
         top.append(mapped_tile(first.u_rgb, "u_rgb (log-var)"))
     if first.u_tsdf is not None:
         bottom.append(mapped_tile(first.u_tsdf, "u_tsdf (log-var)"))
+    if first.u_rgb_total is not None:
+        top.append(mapped_tile(first.u_rgb_total, "u_rgb_total (log-var)"))
+    if first.u_depth is not None:
+        bottom.append(mapped_tile(first.u_depth, "u_depth (log m^2)"))
     return compose_panel([top, bottom])
 
 

@@ -31,6 +31,13 @@ model:                # the learned field (null checkpoint: classical fusion wit
                       # next to the fused prior's; auto: the checkpoint's (1 for checkpoints from
                       # before the gate), null: off
   prior_weight_rgb: auto  # the same for the colour (auto: the checkpoint's; off for old ones)
+  uncertainty:        # rendered u_depth, u_rgb_total: the surface's position error propagated (docs/uncertainty.md)
+    depth_noise: [0.0012, 0.0019, 0.4]  # sensor depth noise sigma(z) = a + b max(z - z0, 0)^2 m (Kinect v1); [0, 0, 0]: none
+    tsdf_scale: 0.0   # weight of the network's TSDF variance (0: left out; bench/uncertainty_calibration.py measures it)
+    rgb_scale: 0.0    # weight of the network's colour variance (0: left out)
+    position_voxels: 1.0  # sideways position error of the surface, voxels
+    min_slope: 0.02   # floor of the signed distance's slope along a ray
+    curvature_scale: 1.0  # weight of the discretisation error (the sagitta kappa voxel^2 / 8 of a curved surface)
 
 grid:
   voxel_size: 0.04    # metres

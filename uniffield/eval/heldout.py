@@ -205,8 +205,9 @@ def spearman(u: np.ndarray, err: np.ndarray, min_pixels: int = 10) -> float | No
 class Render:
     """One method's render of a target view: ``rgb`` ``(h, w, 3)`` in ``[0, 1]``, ``depth``
     ``(h, w)`` z-depth metres, ``hit`` ``(h, w)`` bool (the render has a surface there), and
-    optionally its uncertainties ``u_rgb``, ``u_tsdf`` ``(h, w)`` (rendered log-variances) and
-    ``surface_depth`` ``(h, w)`` (the surface the renderer found, 0 where none)."""
+    optionally its uncertainties ``u_rgb``, ``u_tsdf`` ``(h, w)`` (rendered log-variances),
+    ``surface_depth`` ``(h, w)`` (the surface the renderer found, 0 where none) and the propagated
+    ``u_rgb_total``, ``u_depth`` ``(h, w)`` (:mod:`uniffield.uncertainty.propagation`)."""
 
     rgb: np.ndarray
     depth: np.ndarray
@@ -214,6 +215,8 @@ class Render:
     u_rgb: np.ndarray | None = None
     u_tsdf: np.ndarray | None = None
     surface_depth: np.ndarray | None = None
+    u_rgb_total: np.ndarray | None = None
+    u_depth: np.ndarray | None = None
 
 
 def _nanmean(values: Sequence[float]) -> float:
@@ -230,7 +233,8 @@ class HeldoutScores:
     ``heldout/*`` keys are of (the learned field in a learned run, the classical mesh in a
     classical one); every other method ``m`` gets ``heldout/{m}_*`` keys. Image metrics of all
     methods are computed on the same pixels: a valid real depth and a surface in every method's
-    render. Uncertainties (the first method's ``u_rgb``, ``u_tsdf``) are ranked against that
+    render. Uncertainties (the first method's ``u_rgb`` and ``u_rgb_total`` against its colour
+    error, ``u_tsdf`` and ``u_depth`` against its depth error) are ranked against that
     method's errors over the pixels with a valid real depth and a surface in its own render.
     """
 
@@ -274,7 +278,13 @@ class HeldoutScores:
         own = valid & first.hit
         rgb_err = np.abs(np.clip(first.rgb, 0.0, 1.0) - view.rgb).mean(-1)
         d_err = np.abs(first.depth - view.depth)
-        for name, u, err in (("u_rgb", first.u_rgb, rgb_err), ("u_tsdf", first.u_tsdf, d_err)):
+        ranked = (
+            ("u_rgb", first.u_rgb, rgb_err),
+            ("u_tsdf", first.u_tsdf, d_err),
+            ("u_rgb_total", first.u_rgb_total, rgb_err),
+            ("u_depth", first.u_depth, d_err),
+        )
+        for name, u, err in ranked:
             if u is None:
                 continue
             pair = np.stack([np.asarray(u, np.float64)[own], err[own].astype(np.float64)])

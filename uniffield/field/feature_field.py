@@ -28,6 +28,7 @@ from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, DecodedTsdfCache, Deco
 from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, MODES, ChunkPlan, RefinedVolume
 from uniffield.field.statistics import InputStatistics, feature_groups
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
+from uniffield.uncertainty.propagation import PROPAGATED_LAYERS, Propagation, propagated_maps
 
 #: The layers :meth:`FeatureField.render` returns by default.
 RENDER_LAYERS = ("rgb", "depth", "feature", "u_rgb", "u_feature", "u_tsdf")
@@ -39,7 +40,13 @@ MESH_COLORS = {
     "u_tsdf": "tsdf_logvar",
 }
 #: The head a render layer needs (the fast renderer decodes only those; the TSDF always runs).
-HEAD_OF_LAYER = {"rgb": "rgb", "u_rgb": "rgb", "feature": "feature", "u_feature": "feature"}
+HEAD_OF_LAYER = {
+    "rgb": "rgb",
+    "u_rgb": "rgb",
+    "u_rgb_total": "rgb",
+    "feature": "feature",
+    "u_feature": "feature",
+}
 
 
 def _check_mesh_color(color: object) -> None:
@@ -139,6 +146,8 @@ class FeatureField:
         #: voxels past the observed ones where surfaces may be meshed and rendered (the learned
         #: completion, :func:`~uniffield.geometry.mesh.completion_mask`); 0: the observed only
         self.extend = 0
+        #: settings of the propagated rendered uncertainties (``u_depth``, ``u_rgb_total``)
+        self.uncertainty = Propagation()
 
         m, dev = self.model, self.device
         channels, groups = feature_groups(m)  # checked before the plan and the volumes
@@ -575,7 +584,10 @@ class FeatureField:
             camera: the camera (one ray per pixel).
             layers: maps to return: ``rgb`` (3), ``depth`` (1, z-depth, metres), ``feature``
                 (D; only with a feature head), ``u_rgb``, ``u_feature``, ``u_tsdf`` (1, rendered
-                log-variances), ``opacity``, ``depth_variance``.
+                log-variances), ``opacity``, ``depth_variance``; ``u_depth`` and
+                ``u_rgb_total`` (1, log-variances of the rendered z-depth, m^2, and colour with
+                the surface's position error propagated, :mod:`uniffield.uncertainty.propagation`,
+                settings :attr:`uncertainty`).
             fast: render surface-guided (:func:`uniffield.rendering.fast.render_surface_guided`,
                 a few samples around the surface of the decoded-TSDF cache) instead of with the
                 model's reference renderer (``n_stratified + n_surface`` samples per ray).
@@ -591,7 +603,12 @@ class FeatureField:
             raise InputError(f"FeatureField.render: expected a Camera, got {type(camera).__name__}")
         layers = [layers] if isinstance(layers, str) else list(layers)
         heads = sorted({HEAD_OF_LAYER[k] for k in layers if k in HEAD_OF_LAYER})
+        propagated = [k for k in layers if k in PROPAGATED_LAYERS]
+        if propagated and fast:
+            options = {**options, "surface_depth": True}
         maps = self._render_maps(camera, fast, options, heads)
+        if propagated:
+            maps.update(self._propagated_maps(camera, maps, fast, "rgb" in heads))
         missing = [k for k in layers if k not in maps]
         if missing:
             raise InputError(
@@ -601,6 +618,39 @@ class FeatureField:
         for k in layers:
             v = np.asarray(maps[k], dtype=np.float32)
             out[k] = v[..., None] if v.ndim == 2 else v
+        return out
+
+    def _propagated_maps(
+        self, camera: Camera, maps: dict, fast: bool, rgb: bool
+    ) -> dict[str, np.ndarray]:
+        """``u_depth`` and ``u_rgb_total`` (:mod:`uniffield.uncertainty.propagation`) at the
+        surface of a render: where the fast renderer found one (``surface_depth > 0``), or the
+        reference one's opacity exceeds 0.5; the surface point is the rendered depth's."""
+        depth = np.asarray(maps["depth"], np.float32).reshape(camera.height, camera.width)
+        if fast:
+            hit = np.asarray(maps["surface_depth"]).reshape(depth.shape) > 0
+        else:
+            hit = np.asarray(maps["opacity"]).reshape(depth.shape) > 0.5
+        hit &= depth > 0
+        decoder = self._decoder
+        features = decoder.features_fn(self.refined())
+        outputs = ["rgb"] if rgb else []
+
+        def fn(points: torch.Tensor) -> dict[str, torch.Tensor]:
+            return decoder.decode(*features(points), outputs)
+
+        out = propagated_maps(
+            fn,
+            depth,
+            hit,
+            camera,
+            voxel_size=self.grid.voxel_size,
+            truncation=self.truncation,
+            settings=self.uncertainty,
+            device=self.device,
+        )
+        if not rgb:
+            out.pop("u_rgb_total")
         return out
 
     # ------------------------------------------------------------------ meshing

@@ -1,0 +1,311 @@
+"""Rendered uncertainties with the surface's position error propagated: u_depth, u_rgb_total.
+
+The field predicts per-point log-variances of its outputs (the heteroscedastic heads). A pixel of a
+rendered view, though, is wrong for a reason the per-point variances do not see: the surface the
+ray hits is not exactly where the field puts it, and an error ``dx`` in the position of the hit
+changes the rendered depth by ``dx / slope`` and the rendered colour by ``grad(c) . dx``. On real
+scans this is most of the error: held-out colour errors sit on texture edges, depth errors at
+grazing angles, silhouettes and far surfaces (``docs/uncertainty.md`` has the measurements).
+
+At the surface point ``p`` a ray of direction ``d`` (unit) hits, with ``z`` its z-depth in the
+camera, first-order propagation gives:
+
+- the signed distance's variance: ``sigma_sdf^2 = sigma_noise(z)^2 + (curvature_scale kappa
+  voxel^2 / 8)^2 + tsdf_scale T^2 exp(tsdf_logvar)``: the depth sensor's noise at that depth
+  (:class:`DepthNoise`; the target of a held-out view is a sensor's depth, so its noise is part
+  of what the render cannot know), the discretisation error of a surface of curvature ``kappa``
+  (the sagitta of its arc over one voxel: corners, edges and thin objects, which a grid of that
+  voxel size cannot place exactly) and the network's TSDF variance (``T`` the truncation, metres)
+  weighted by a calibration factor;
+- the ray-depth variance: ``var_t = sigma_sdf^2 / s^2`` with ``s = max(|T grad(tsdf) . d|,
+  min_slope)`` the slope of the signed distance along the ray (1 for a ray along the normal, 0 at a
+  grazing ray or a silhouette); ``u_depth = log(var_t * (d . forward)^2)``, the z-depth's
+  log-variance, metres squared;
+- the colour variance: ``rgb_scale * exp(rgb_logvar) + |grad c|^2 / 3 * var_x`` with ``var_x =
+  (position_voxels * voxel)^2 + min(var_t, T^2)``: the surface is uncertain sideways by the
+  voxel size (the field cannot place a texture edge more finely) and along the ray by ``var_t``
+  (at most the truncation band); ``u_rgb_total`` is its log.
+
+The gradients are central differences of the decoded field at ``p +- voxel / 2`` along the axes
+(seven decodes per pixel of the TSDF and colour heads, not the feature head).
+
+:func:`propagate` is what :meth:`uniffield.field.FeatureField.render` calls for the layers
+``u_depth`` and ``u_rgb_total``; it needs only a function of world points, so any field can use it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from uniffield.errors import InputError
+from uniffield.types import Camera
+
+#: Layers :func:`propagate` makes.
+PROPAGATED_LAYERS = ("u_depth", "u_rgb_total")
+#: Log-variance of pixels without a surface (no estimate: the largest uncertainty).
+NO_SURFACE_LOGVAR = float(np.log(1e4))
+
+
+@dataclass(frozen=True)
+class DepthNoise:
+    """Standard deviation of a depth sensor's error at depth ``z`` (metres):
+    ``sigma(z) = a + b * max(z - z0, 0)^2``.
+
+    The default is Nguyen, Izadi and Lovell (3DIMPVT 2012)'s axial noise model of the Kinect v1
+    (``0.0012 + 0.0019 (z - 0.4)^2``), the sensor of 7-Scenes and TUM RGB-D; ``a = b = 0`` is a
+    noise-free sensor (then only the network's TSDF variance is propagated)."""
+
+    a: float = 0.0012
+    b: float = 0.0019
+    z0: float = 0.4
+
+    def __post_init__(self) -> None:
+        for name in ("a", "b", "z0"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
+                raise InputError(f"uncertainty.depth_noise.{name} must be a number >= 0, got {v!r}")
+
+    def sigma(self, z: Tensor) -> Tensor:
+        return self.a + self.b * (z - self.z0).clamp(min=0.0) ** 2
+
+
+@dataclass(frozen=True)
+class Propagation:
+    """Settings of :func:`propagate` (``docs/uncertainty.md``; fuse's ``model.uncertainty``).
+
+    Args:
+        depth_noise: the depth sensor's noise model.
+        tsdf_scale: weight of the network's TSDF variance in ``sigma_sdf^2``.
+        rgb_scale: weight of the network's colour variance in the colour variance.
+        position_voxels: sideways position error of the surface, voxels.
+        min_slope: floor of the signed distance's slope along the ray (bounds ``var_t``).
+        curvature_scale: weight of the discretisation error, the sagitta ``kappa voxel^2 / 8``
+            of a surface of curvature ``kappa`` over one voxel.
+    """
+
+    depth_noise: DepthNoise = field(default_factory=DepthNoise)
+    tsdf_scale: float = 0.0
+    rgb_scale: float = 0.0
+    position_voxels: float = 1.0
+    min_slope: float = 0.02
+    curvature_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("tsdf_scale", "rgb_scale", "position_voxels", "curvature_scale"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
+                raise InputError(f"uncertainty.{name} must be a number >= 0, got {v!r}")
+        if not (isinstance(self.min_slope, int | float) and 0 < self.min_slope <= 1):
+            raise InputError(f"uncertainty.min_slope must be in (0, 1], got {self.min_slope!r}")
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any] | None) -> Propagation:
+        """From a config mapping (``model.uncertainty``); missing keys take the defaults,
+        unknown ones are an error. ``depth_noise`` is ``[a, b, z0]`` or ``{a:, b:, z0:}``."""
+        if cfg is None:
+            return cls()
+        cfg = dict(cfg)
+        known = {
+            "depth_noise",
+            "tsdf_scale",
+            "rgb_scale",
+            "position_voxels",
+            "min_slope",
+            "curvature_scale",
+        }
+        unknown = sorted(set(cfg) - known)
+        if unknown:
+            raise InputError(f"model.uncertainty: unknown key(s) {unknown}; known: {sorted(known)}")
+        noise = cfg.pop("depth_noise", None)
+        if noise is None:
+            dn = DepthNoise()
+        elif isinstance(noise, Mapping):
+            dn = DepthNoise(**{k: float(v) for k, v in noise.items()})
+        else:
+            vals = list(noise)
+            if len(vals) != 3:
+                raise InputError(
+                    f"model.uncertainty.depth_noise must be [a, b, z0] (sigma(z) = a + b max(z - "
+                    f"z0, 0)^2), got {noise!r}"
+                )
+            dn = DepthNoise(*(float(v) for v in vals))
+        return cls(depth_noise=dn, **{k: float(v) for k, v in cfg.items()})
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def surface_points(
+    depth: np.ndarray, hit: np.ndarray, camera: Camera
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """World points of the pixels with a surface (``hit``), their unit ray directions, their
+    z-depths and the cosine of each ray with the camera's forward axis.
+
+    Args:
+        depth: ``(H, W)`` rendered z-depth, metres.
+        hit: ``(H, W)`` bool, the pixels with a surface.
+        camera: the camera.
+    """
+    h, w = camera.height, camera.width
+    if depth.shape != (h, w) or hit.shape != (h, w):
+        raise InputError(
+            f"surface_points: depth {depth.shape} and hit {hit.shape} must be the camera's {(h, w)}"
+        )
+    v, u = np.nonzero(hit)
+    z = depth[v, u].astype(np.float64)
+    x = (u + 0.5 - camera.cx) / camera.fx
+    y = (v + 0.5 - camera.cy) / camera.fy
+    dirs_cam = np.stack([x, y, np.ones_like(x)], axis=-1)
+    norm = np.linalg.norm(dirs_cam, axis=-1, keepdims=True)
+    rot, origin = camera.pose[:3, :3], camera.pose[:3, 3]
+    points = (dirs_cam * z[:, None]) @ rot.T + origin
+    dirs = (dirs_cam / norm) @ rot.T
+    forward = 1.0 / norm[:, 0]
+    return points, dirs, z, forward
+
+
+@torch.no_grad()
+def propagation_terms(
+    fn: Callable[[Tensor], dict[str, Tensor]],
+    points: np.ndarray,
+    dirs: np.ndarray,
+    *,
+    voxel_size: float,
+    truncation: float,
+    device: torch.device | str = "cpu",
+    chunk: int = 1 << 16,
+) -> dict[str, np.ndarray]:
+    """What :func:`combine` needs at surface points, from the field alone (no settings):
+
+    - ``slope``: ``|T grad(tsdf) . d|``, the signed distance's slope along the ray;
+    - ``curvature``: ``T sum_a |d^2 tsdf / d a^2|``, the sum of the absolute second derivatives
+      of the signed distance along the axes, 1/m (0 on a plane, ``2 / R`` on a sphere of
+      radius ``R`` seen along an axis);
+    - ``tsdf_var``: ``T^2 exp(tsdf_logvar)``, the network's signed-distance variance, m^2;
+    - ``grad_rgb2``: ``|grad c|^2 / 3``, the colour gradient's squared norm per channel, 1/m^2
+      (``nan`` without ``rgb`` in ``fn``'s outputs);
+    - ``rgb_var``: ``exp(rgb_logvar)`` averaged over the channels (``nan`` without it).
+
+    Args:
+        fn: the field: ``(P, 3)`` world points to at least ``tsdf``, ``tsdf_logvar`` ``(P, 1)``
+            and, for the colour terms, ``rgb`` ``(P, 3)``, ``rgb_logvar`` ``(P, 1 or 3)``.
+        points, dirs: ``(N, 3)`` surface points and unit ray directions (:func:`surface_points`).
+        voxel_size, truncation: of the field, metres; the gradients are central differences
+            at ``+- voxel_size / 2``.
+    """
+    n = len(points)
+    names = ("slope", "curvature", "tsdf_var", "grad_rgb2", "rgb_var")
+    out = {k: np.full(n, np.nan, np.float32) for k in names}
+    h = 0.5 * float(voxel_size)
+    offsets = torch.zeros((7, 3), dtype=torch.float32, device=device)
+    for a in range(3):
+        offsets[1 + 2 * a, a] = h
+        offsets[2 + 2 * a, a] = -h
+    for s in range(0, n, chunk):
+        p = torch.as_tensor(points[s : s + chunk], dtype=torch.float32, device=device)
+        m = p.shape[0]
+        q = fn((p[None] + offsets[:, None]).reshape(-1, 3))
+        tsdf = q["tsdf"].float().reshape(7, m)
+        grad = torch.stack([(tsdf[1 + 2 * a] - tsdf[2 + 2 * a]) / (2 * h) for a in range(3)], -1)
+        d = torch.as_tensor(dirs[s : s + chunk], dtype=torch.float32, device=device)
+        out["slope"][s : s + m] = (truncation * (grad * d).sum(-1)).abs().cpu().numpy()
+        second = sum((tsdf[1 + 2 * a] - 2 * tsdf[0] + tsdf[2 + 2 * a]).abs() for a in range(3))
+        out["curvature"][s : s + m] = (truncation * second / h**2).cpu().numpy()
+        lv = q["tsdf_logvar"].float().reshape(7, m)[0]
+        out["tsdf_var"][s : s + m] = (truncation**2 * torch.exp(lv)).cpu().numpy()
+        if "rgb" in q:
+            rgb = q["rgb"].float().reshape(7, m, -1)
+            g2 = sum(((rgb[1 + 2 * a] - rgb[2 + 2 * a]) / (2 * h)) ** 2 for a in range(3))
+            out["grad_rgb2"][s : s + m] = g2.mean(-1).cpu().numpy()
+            rlv = q["rgb_logvar"].float().reshape(7, m, -1)[0]
+            out["rgb_var"][s : s + m] = torch.exp(rlv).mean(-1).cpu().numpy()
+    return out
+
+
+def combine(
+    terms: Mapping[str, np.ndarray],
+    z: np.ndarray,
+    forward: np.ndarray,
+    *,
+    voxel_size: float,
+    truncation: float,
+    settings: Propagation,
+) -> dict[str, np.ndarray]:
+    """``u_depth`` and ``u_rgb_total`` (``(N,)`` float32 log-variances) from
+    :func:`propagation_terms` at points of z-depth ``z`` whose rays have cosine ``forward``
+    with the camera axis (the module's formulas)."""
+    st = settings
+    z = np.asarray(z, np.float64)
+    sigma = st.depth_noise.a + st.depth_noise.b * np.clip(z - st.depth_noise.z0, 0, None) ** 2
+    sagitta = st.curvature_scale * np.asarray(terms["curvature"], np.float64) * voxel_size**2 / 8
+    sdf_var = sigma**2 + sagitta**2 + st.tsdf_scale * np.asarray(terms["tsdf_var"], np.float64)
+    slope = np.maximum(np.asarray(terms["slope"], np.float64), st.min_slope)
+    var_t = np.maximum(sdf_var, 1e-12) / slope**2
+    u_depth = np.log(var_t * np.asarray(forward, np.float64) ** 2)
+    var_x = (st.position_voxels * voxel_size) ** 2 + np.minimum(var_t, truncation**2)
+    var_c = np.asarray(terms["grad_rgb2"], np.float64) * var_x
+    if st.rgb_scale > 0:
+        var_c = var_c + st.rgb_scale * np.asarray(terms["rgb_var"], np.float64)
+    with np.errstate(invalid="ignore"):
+        u_rgb = np.log(np.maximum(var_c, 1e-12))
+    return {"u_depth": u_depth.astype(np.float32), "u_rgb_total": u_rgb.astype(np.float32)}
+
+
+def propagate(
+    fn: Callable[[Tensor], dict[str, Tensor]],
+    points: np.ndarray,
+    dirs: np.ndarray,
+    z: np.ndarray,
+    forward: np.ndarray,
+    *,
+    voxel_size: float,
+    truncation: float,
+    settings: Propagation,
+    device: torch.device | str = "cpu",
+    chunk: int = 1 << 16,
+) -> dict[str, np.ndarray]:
+    """``u_depth`` and ``u_rgb_total`` (``(N,)`` float32 log-variances) at surface points:
+    :func:`combine` of :func:`propagation_terms` (``u_rgb_total`` is ``nan`` when ``fn`` has
+    no colour)."""
+    kw = dict(voxel_size=voxel_size, truncation=truncation)
+    terms = propagation_terms(fn, points, dirs, device=device, chunk=chunk, **kw)
+    return combine(terms, z, forward, settings=settings, **kw)
+
+
+def propagated_maps(
+    fn: Callable[[Tensor], dict[str, Tensor]],
+    depth: np.ndarray,
+    hit: np.ndarray,
+    camera: Camera,
+    *,
+    voxel_size: float,
+    truncation: float,
+    settings: Propagation,
+    device: torch.device | str = "cpu",
+) -> dict[str, np.ndarray]:
+    """:func:`propagate` over an image: ``(H, W)`` float32 maps of ``u_depth`` and
+    ``u_rgb_total``, :data:`NO_SURFACE_LOGVAR` where ``hit`` is false."""
+    pts, dirs, z, fw = surface_points(depth, hit, camera)
+    vals = propagate(
+        fn,
+        pts,
+        dirs,
+        z,
+        fw,
+        voxel_size=voxel_size,
+        truncation=truncation,
+        settings=settings,
+        device=device,
+    )
+    maps = {}
+    for k, v in vals.items():
+        img = np.full(hit.shape, NO_SURFACE_LOGVAR, np.float32)
+        img[hit] = v
+        maps[k] = img
+    return maps
