@@ -9,7 +9,8 @@ field's propagation terms (:func:`~uniffield.uncertainty.propagation.propagation
 colour and depth errors, and then scores every pair of weights of a grid without rendering
 again (:func:`~uniffield.uncertainty.propagation.combine`): the pooled Spearman correlation of
 ``u_depth`` with the depth error and of ``u_rgb_total`` with the colour error, per sequence.
-It prints both tables and the weights with the best mean over the sequences, and keeps the
+It prints both tables, what each term adds (:data:`ABLATION`) and the weights with the best mean
+over the sequences, and keeps the
 recorded pixels in ``<out>/<sequence>/pixels.npz``.
 
 Calibrate on sequences the checkpoint has not trained on: a network's variance is informative on
@@ -71,7 +72,11 @@ class Recorder:
         heldout.HeldoutScores.add = add_hook
 
     def record(self, view: Any, r: Any) -> None:
-        from uniffield.uncertainty.propagation import propagation_terms, surface_points
+        from uniffield.uncertainty.propagation import (
+            propagation_terms,
+            surface_points,
+            view_depth_variance,
+        )
 
         assert self._last is not None, "a held-out view was scored before it was rendered"
         field, camera = self._last
@@ -88,8 +93,12 @@ class Recorder:
             device=field.device,
         )
         terms["z"], terms["forward"] = z.astype(np.float32), fw.astype(np.float32)
+        terms["view_var"] = view_depth_variance(
+            r.depth, own, camera, field.uncertainty.view_error_deg
+        )[own]
         terms["err_rgb"] = np.abs(np.clip(r.rgb, 0, 1) - view.rgb).mean(-1)[own]
         terms["err_depth"] = np.abs(r.depth - view.depth)[own]
+        terms["u_rgb"], terms["u_tsdf"] = r.u_rgb[own], r.u_tsdf[own]
         self.parts.append(terms)
         self.settings = {"voxel_size": field.grid.voxel_size, "truncation": field.truncation}
 
@@ -123,6 +132,56 @@ def score(data: dict[str, np.ndarray], geometry: dict[str, float], base: Any) ->
     return out
 
 
+#: What each term of ``u_depth`` and ``u_rgb_total`` adds: (label, settings overrides); a
+#: ``min_slope`` of 1 leaves the slope out (every ray counts as one along the normal).
+ABLATION = (
+    ("sensor noise only", {"min_slope": 1.0, "curvature_scale": 0.0}),
+    ("noise / slope", {"curvature_scale": 0.0}),
+    ("sagitta / slope", {"depth_noise": (0.0, 0.0, 0.0)}),
+    ("noise + sagitta, / slope; no view term", {"view_error_deg": 0.0}),
+    ("+ view term (default)", {}),
+    ("default + network TSDF variance", {"tsdf_scale": 1.0}),
+    ("default + network colour variance", {"rgb_scale": 1.0}),
+)
+
+
+def ablation(data: dict[str, np.ndarray], geometry: dict[str, float], base: Any) -> list[tuple]:
+    """Rows ``(label, rho u_depth, rho u_rgb_total)`` of :data:`ABLATION`, then the network's
+    own rendered ``u_tsdf`` and ``u_rgb``."""
+    from dataclasses import replace
+
+    from scipy.stats import spearmanr
+
+    from uniffield.uncertainty.propagation import DepthNoise, combine
+
+    rows = []
+    for label, over in ABLATION:
+        over = dict(over)
+        if "depth_noise" in over:
+            over["depth_noise"] = DepthNoise(*over["depth_noise"])
+        terms = (
+            data
+            if over.get("view_error_deg", 1.0)
+            else {k: v for k, v in data.items() if k != "view_var"}
+        )
+        u = combine(terms, data["z"], data["forward"], settings=replace(base, **over), **geometry)
+        rows.append(
+            (
+                label,
+                spearmanr(u["u_depth"], data["err_depth"]).statistic,
+                spearmanr(u["u_rgb_total"], data["err_rgb"]).statistic,
+            )
+        )
+    rows.append(
+        (
+            "the network's rendered u_tsdf / u_rgb",
+            spearmanr(data["u_tsdf"], data["err_depth"]).statistic,
+            spearmanr(data["u_rgb"], data["err_rgb"]).statistic,
+        )
+    )
+    return rows
+
+
 def main(argv: list[str] | None = None) -> dict[str, float]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="shipped")
@@ -149,13 +208,14 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     rec = Recorder()
     rec.install()
     base = Propagation()
-    tables = {}
+    tables, ablations = {}, {}
     for name in args.sequences:
         print(f"bench/uncertainty_calibration.py: {name} ...", file=sys.stderr, flush=True)
         real.run_one(names[name], args.checkpoint, None, args, out / name)
         data = rec.take()
         np.savez_compressed(out / name / "pixels.npz", **data, **rec.settings)
         tables[name] = score(data, rec.settings, base)
+        ablations[name] = ablation(data, rec.settings, base)
     mean = np.mean([t for t in tables.values()], axis=0)
     for k, what in (
         (0, "u_depth vs depth error: rows tsdf_scale"),
@@ -171,6 +231,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
                 for j in range(len(RGB_SCALES))
             ]
             print(f"  {ts:<6g} " + "  ".join(cells))
+    print(f"\nwhat each term adds (rho u_depth / rho u_rgb_total), per sequence {list(ablations)}:")
+    for k, (label, _, _) in enumerate(next(iter(ablations.values()))):
+        cells = "  ".join(f"{a[k][1]:+.3f} / {a[k][2]:+.3f}" for a in ablations.values())
+        print(f"  {label:40s} {cells}")
     total = mean.sum(-1)
     i, j = np.unravel_index(np.argmax(total), total.shape)
     best = {"tsdf_scale": TSDF_SCALES[i], "rgb_scale": RGB_SCALES[j]}

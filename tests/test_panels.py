@@ -152,6 +152,9 @@ def _setup(h: int, w: int, scale: float = 4.0) -> tuple[_Field, _Scene, _Teacher
         "u_feature": rng.standard_normal((h, w, 1)).astype(np.float32) - 2,
         "opacity": np.ones((h, w, 1), np.float32),
         "feature": scale * emb[labels],
+        # the propagated ones: ranked exactly with the depth error, backwards with nothing
+        "u_depth": np.log((depth - gt_depth) ** 2 + 1e-9)[..., None],
+        "u_rgb_total": rng.standard_normal((h, w, 1)).astype(np.float32) - 4,
     }
     k = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], float)
     return (
@@ -181,8 +184,10 @@ def test_panel_tiles_are_titled_and_colour_mapped_ones_have_bars(
     f, th, tile_h, bh = _cell_geometry(h, w)
     assert f == (1 if h >= MIN_TILE_HEIGHT else 2)
     cell_h, cell_w, gap = th + tile_h + bh, w * f, 2
-    assert img.shape == (3 * cell_h + 2 * gap, 4 * cell_w + 3 * gap, 3)
-    assert img.shape[0] > 3 * h and img.shape[1] >= 4 * w  # more than the bare tile grid
+    assert img.shape == (3 * cell_h + 2 * gap, 5 * cell_w + 4 * gap, 3)
+    assert img.shape[0] > 3 * h and img.shape[1] >= 5 * w  # more than the bare tile grid
+    assert m["uncertainty/spearman_u_depth"] == pytest.approx(1.0)
+    assert abs(m["uncertainty/spearman_u_rgb_total"]) < 0.2
 
     def cell(i: int, j: int) -> np.ndarray:
         y, x = i * (cell_h + gap), j * (cell_w + gap)
@@ -194,7 +199,7 @@ def test_panel_tiles_are_titled_and_colour_mapped_ones_have_bars(
             assert (c[:th].min(-1) < 0.3).sum() > 10, f"tile ({i}, {j}) has no title"
     # the colour-mapped tiles (errors, depth, uncertainties, cosine distance) have bars whose
     # ends are the colour map's ends; the rgb and PCA tiles have none
-    for i, j in [(0, 2), (0, 3), (1, 2), (1, 3), (2, 2), (2, 3)]:
+    for i, j in [(0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (2, 2), (2, 3)]:
         bar = cell(i, j)[th + tile_h :]
         assert np.abs(bar[0, 0] - colormap(np.array([0.0]), 0, 1)[0]).max() < 1.5 / 255
         assert np.abs(bar[0, -1] - colormap(np.array([1.0]), 0, 1)[0]).max() < 1.5 / 255

@@ -250,3 +250,27 @@ def test_propagation_settings_from_config_refuse_bad_values() -> None:
         Propagation(min_slope=0.0)
     with pytest.raises(InputError, match="rgb_scale"):
         Propagation(rgb_scale=-1.0)
+
+
+def test_view_term_is_the_depth_jump_within_the_view_error() -> None:
+    from uniffield.types import Camera
+    from uniffield.uncertainty.propagation import view_depth_variance
+
+    f = 100.0
+    cam = Camera(np.array([[f, 0, 8.0], [0, f, 8.0], [0, 0, 1]]), 16, 16)
+    cols = np.arange(16, dtype=np.float32)
+    depth = np.tile(1.0 + 0.01 * cols, (16, 1))  # a slanted surface: 1 cm a pixel
+    depth[:, 8:] += 2.0  # and a step of 2 m between columns 7 and 8
+    hit = np.ones((16, 16), bool)
+    hit[0, 0] = False
+    deg = np.rad2deg(np.arctan(2.0 / f))  # exactly 2 pixels
+    v = view_depth_variance(depth, hit, cam, deg)
+    for col in (5, 6, 7, 8, 9, 10):  # the jump of 2.01 m within 2 pixels: (2.01 / 2)^2
+        assert v[5, col] == pytest.approx((2.01 / 2) ** 2, rel=1e-5)
+    for col in (0, 4, 11, 15):  # the slope alone: (0.01 / 2)^2
+        assert v[5, col] == pytest.approx(0.005**2, rel=1e-3)
+    assert v[0, 0] == 0.0  # no surface there
+    hole = hit.copy()
+    hole[:, 7] = False  # no surface beside the step: no jump is measured across the hole
+    assert view_depth_variance(depth, hole, cam, deg)[5, 8] == pytest.approx(0.005**2, rel=1e-3)
+    assert not view_depth_variance(depth, hit, cam, 0.0).any()

@@ -27,13 +27,16 @@ from uniffield.commands.common import learned, run_dir, say
 from uniffield.commands.fuse import run_classical, run_learned
 from uniffield.errors import ConfigError
 
-#: (label, metric of the learned field, metric of classical fusion, format)
+#: (label, metric of the learned field, metric of classical fusion or None, format)
 ROWS = (
     ("mesh F-score", "mesh/fscore", "mesh/classical_fscore", "{:.3f}"),
     ("held-out PSNR (dB)", "heldout/psnr", "heldout/classical_psnr", "{:.2f}"),
     ("held-out SSIM", "heldout/ssim", "heldout/classical_ssim", "{:.3f}"),
     ("held-out depth L1 (m)", "heldout/depth_l1", "heldout/classical_depth_l1", "{:.3f}"),
     ("coverage", "heldout/coverage", "heldout/classical_coverage", "{:.2f}"),
+    # the uncertainties (classical fusion has none): rank correlation with the held-out errors
+    ("Spearman u_rgb_total / colour error", "heldout/spearman_u_rgb_total", None, "{:.2f}"),
+    ("Spearman u_depth / depth error", "heldout/spearman_u_depth", None, "{:.2f}"),
 )
 
 
@@ -76,7 +79,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "|---|" + "---|---|" * len(results),
     ]
     for label, ours, base, fmt in ROWS:
-        cells = [f"{_fmt(fmt, r.get(ours))} | {_fmt(fmt, r.get(base))}" for r in results.values()]
+        cells = [
+            f"{_fmt(fmt, r.get(ours))} | {_fmt(fmt, r.get(base) if base else None)}"
+            for r in results.values()
+        ]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     frames = ", ".join(
         f"{n}: {r.get('field/frames')} frames integrated, {r.get('heldout/frames')} held out"
@@ -84,7 +90,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     )
     say(f"uniffield demo: the learned field beside classical fusion of the same frames ({frames})")
     say("\n".join(lines))
-    summary = {n: {k: r.get(k) for _, a, b, _ in ROWS for k in (a, b)} for n, r in results.items()}
+    keys = [k for _, a, b, _ in ROWS for k in (a, b) if k]
+    summary = {n: {k: r.get(k) for k in keys} for n, r in results.items()}
     from uniffield.io_utils import atomic_write_text
 
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from uniffield.commands.common import (
     FrameStream,
@@ -469,10 +469,7 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
         config=module.config,
     )
     field.extend = mesh_extend(cfg.model.get("mesh_extend"), "model.mesh_extend")
-    ucfg = mcfg.get("uncertainty")
-    field.uncertainty = Propagation.from_config(
-        OmegaConf.to_container(ucfg) if isinstance(ucfg, DictConfig) else ucfg
-    )
+    field.uncertainty = Propagation.from_config(mcfg.get("uncertainty"))
     teacher = None
     if model.feature_dim:
         teacher = regs.build("teacher", module.config["teacher"])
@@ -567,6 +564,8 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
         "heldout/classical_depth_l1",
         "heldout/spearman_u_rgb",
         "heldout/spearman_u_tsdf",
+        "heldout/spearman_u_rgb_total",
+        "heldout/spearman_u_depth",
         "render/psnr",
         "render/depth_l1",
         "render/feature_cos_dist",

@@ -212,8 +212,8 @@ def render_panels(
 ) -> dict[str, Any]:
     """Render ``cameras`` and write one PNG panel per view (:func:`compose_panel`):
 
-    - row 1: ground-truth rgb | rendered rgb | rgb error | ``u_rgb``;
-    - row 2: ground-truth depth | rendered depth | depth error | ``u_tsdf``;
+    - row 1: ground-truth rgb | rendered rgb | rgb error | ``u_rgb`` | ``u_rgb_total``;
+    - row 2: ground-truth depth | rendered depth | depth error | ``u_tsdf`` | ``u_depth``;
     - row 3: teacher feature PCA | rendered feature PCA | feature cosine distance | ``u_feature``
 
     each tile titled, each colour-mapped one with a colour bar of its range (metres for depth and
@@ -229,7 +229,7 @@ def render_panels(
 
     mapped, depth_tile = mapped_tile, depth_tile_of
     has_feat = int(field.model.feature_dim) > 0
-    layers = ["rgb", "depth", "u_rgb", "u_tsdf", "opacity"] + (
+    layers = ["rgb", "depth", "u_rgb", "u_tsdf", "opacity", "u_rgb_total", "u_depth"] + (
         ["feature", "u_feature"] if has_feat else []
     )
     acc: dict[str, list[float]] = {}
@@ -257,6 +257,10 @@ def render_panels(
                 pooled.setdefault("u_tsdf", []).append(
                     np.stack([maps["u_tsdf"][..., 0][valid], d_err[valid]])
                 )
+                for name, err in (("u_rgb_total", rgb_err), ("u_depth", d_err)):
+                    pooled.setdefault(name, []).append(
+                        np.stack([maps[name][..., 0][valid], err[valid]])
+                    )
             vmax = float(np.percentile(gt["depth"][gt["depth"] > 0], 99)) if valid.any() else None
             if vmax is None:  # what depth_to_rgb falls back to: the 99th percentile of each
                 vmax = _depth_top(gt["depth"])
@@ -292,6 +296,8 @@ def render_panels(
             )
         rows[0].append(mapped(maps["u_rgb"][..., 0], "u_rgb (log-var)"))
         rows[1].append(mapped(maps["u_tsdf"][..., 0], "u_tsdf (log-var)"))
+        rows[0].append(mapped(maps["u_rgb_total"][..., 0], "u_rgb_total (log-var)"))
+        rows[1].append(mapped(maps["u_depth"][..., 0], "u_depth (log m^2)"))
         if has_feat:
             feat = maps["feature"]
             labels = gt.get("labels") if gt is not None else None

@@ -19,6 +19,7 @@ from omegaconf import DictConfig
 from uniffield.commands.common import load_cameras, load_field, run_dir, say
 from uniffield.commands.panels import colormap_image, feature_pca
 from uniffield.errors import ConfigError
+from uniffield.uncertainty.propagation import Propagation
 
 #: The layers ``FeatureField.render`` gives (``raw`` entries are checked against them).
 KNOWN_LAYERS = (
@@ -30,6 +31,8 @@ KNOWN_LAYERS = (
     "u_tsdf",
     "opacity",
     "depth_variance",
+    "u_depth",
+    "u_rgb_total",
 )
 FEATURE_DTYPES = ("float16", "float32")
 
@@ -73,6 +76,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         )
     out = run_dir(cfg)
     field = load_field(cfg, "render")
+    field.uncertainty = Propagation.from_config(cfg.get("uncertainty"))
     if cfg.camera is None:
         raise ConfigError("uniffield render: camera=<cameras.json[:index]> is required")
     cameras = load_cameras(cfg.camera)

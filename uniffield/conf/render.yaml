@@ -12,16 +12,20 @@ camera: null          # a JSON camera or list of cameras (cameras.json of a fuse
 #   all six: ~15 s (~1.1 s), plus ~0.5 s for the feature PCA picture.
 #   Raw .npy: rgb 3.7 MB (230 kB), each one-channel layer 1.2 MB (77 kB), the feature map
 #   472 MB float32 / 236 MB float16 (29 / 15 MB); a PNG is 90-180 kB (11-21 kB).
-layers: [rgb, depth, feature, u_rgb, u_feature, u_tsdf]
+#   u_depth, u_rgb_total (the propagated uncertainties, docs/uncertainty.md): seven decodes of the
+#   TSDF and colour heads per pixel with a surface, about as much again as rgb and depth.
+layers: [rgb, depth, feature, u_rgb, u_feature, u_tsdf, u_depth, u_rgb_total]
 # layers also written raw, as <layer>_<k>.npy (H x W x C float32; the feature map in
 # feature_dtype): the small ones by default; add
 # `feature` (raw=[rgb,depth,feature], or raw=all) for the H x W x D feature map, [] for none
-raw: [rgb, depth, u_rgb, u_feature, u_tsdf]
+raw: [rgb, depth, u_rgb, u_feature, u_tsdf, u_depth, u_rgb_total]
 feature_dtype: float16  # dtype of feature_<k>.npy: float16 (half the size; <5e-4 relative error,
                         # ample for cosine similarities) or float32 (exactly as rendered)
 width: null           # render at another resolution (intrinsics scaled); null: the camera's
 height: null
 fast: true            # surface-guided rendering (false: the full VolSDF renderer)
+uncertainty: {}       # settings of u_depth / u_rgb_total: the keys of fuse's model.uncertainty
+                      # (a field file does not keep them; unset keys take fuse's defaults)
 device: cpu
 out: runs/render/${now:%Y-%m-%d_%H-%M-%S}
 progress: true

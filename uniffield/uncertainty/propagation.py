@@ -21,6 +21,11 @@ camera, first-order propagation gives:
   min_slope)`` the slope of the signed distance along the ray (1 for a ray along the normal, 0 at a
   grazing ray or a silhouette); ``u_depth = log(var_t * (d . forward)^2)``, the z-depth's
   log-variance, metres squared;
+- the view's error: the rendered camera is itself uncertain (a real frame's pose, its depth's
+  registration to its colour) by about ``view_error_deg``; at a depth discontinuity a slightly
+  different camera sees the other surface, so the largest depth jump between neighbouring pixels
+  within that angle adds ``(jump / 2)^2`` to the z-depth's variance (:func:`view_depth_variance`,
+  image space: it is a property of the view, not of a point);
 - the colour variance: ``rgb_scale * exp(rgb_logvar) + |grad c|^2 / 3 * var_x`` with ``var_x =
   (position_voxels * voxel)^2 + min(var_t, T^2)``: the surface is uncertain sideways by the
   voxel size (the field cannot place a texture edge more finely) and along the ray by ``var_t``
@@ -29,8 +34,9 @@ camera, first-order propagation gives:
 The gradients are central differences of the decoded field at ``p +- voxel / 2`` along the axes
 (seven decodes per pixel of the TSDF and colour heads, not the feature head).
 
-:func:`propagate` is what :meth:`uniffield.field.FeatureField.render` calls for the layers
-``u_depth`` and ``u_rgb_total``; it needs only a function of world points, so any field can use it.
+:func:`propagated_maps` is what :meth:`uniffield.field.FeatureField.render` calls for the layers
+``u_depth`` and ``u_rgb_total``; it needs only a function of world points and the rendered depth,
+so any field can use it. :func:`propagate` gives the point terms alone (no view term).
 """
 
 from __future__ import annotations
@@ -87,6 +93,10 @@ class Propagation:
         min_slope: floor of the signed distance's slope along the ray (bounds ``var_t``).
         curvature_scale: weight of the discretisation error, the sagitta ``kappa voxel^2 / 8``
             of a surface of curvature ``kappa`` over one voxel.
+        view_error_deg: the angle by which the rendered camera may be off (its pose error, the
+            registration of a real frame's depth to its colour), degrees; the largest depth jump
+            between neighbouring pixels within that angle adds ``(jump / 2)^2`` to the depth's
+            variance (:func:`view_depth_variance`; 0: left out).
     """
 
     depth_noise: DepthNoise = field(default_factory=DepthNoise)
@@ -95,9 +105,16 @@ class Propagation:
     position_voxels: float = 1.0
     min_slope: float = 0.02
     curvature_scale: float = 1.0
+    view_error_deg: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("tsdf_scale", "rgb_scale", "position_voxels", "curvature_scale"):
+        for name in (
+            "tsdf_scale",
+            "rgb_scale",
+            "position_voxels",
+            "curvature_scale",
+            "view_error_deg",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
                 raise InputError(f"uncertainty.{name} must be a number >= 0, got {v!r}")
@@ -118,6 +135,7 @@ class Propagation:
             "position_voxels",
             "min_slope",
             "curvature_scale",
+            "view_error_deg",
         }
         unknown = sorted(set(cfg) - known)
         if unknown:
@@ -239,7 +257,8 @@ def combine(
 ) -> dict[str, np.ndarray]:
     """``u_depth`` and ``u_rgb_total`` (``(N,)`` float32 log-variances) from
     :func:`propagation_terms` at points of z-depth ``z`` whose rays have cosine ``forward``
-    with the camera axis (the module's formulas)."""
+    with the camera axis (the module's formulas); ``terms["view_var"]``, when given
+    (:func:`view_depth_variance`), is added to the z-depth's variance."""
     st = settings
     z = np.asarray(z, np.float64)
     sigma = st.depth_noise.a + st.depth_noise.b * np.clip(z - st.depth_noise.z0, 0, None) ** 2
@@ -247,7 +266,10 @@ def combine(
     sdf_var = sigma**2 + sagitta**2 + st.tsdf_scale * np.asarray(terms["tsdf_var"], np.float64)
     slope = np.maximum(np.asarray(terms["slope"], np.float64), st.min_slope)
     var_t = np.maximum(sdf_var, 1e-12) / slope**2
-    u_depth = np.log(var_t * np.asarray(forward, np.float64) ** 2)
+    var_z = var_t * np.asarray(forward, np.float64) ** 2
+    if "view_var" in terms:
+        var_z = var_z + np.asarray(terms["view_var"], np.float64)
+    u_depth = np.log(var_z)
     var_x = (st.position_voxels * voxel_size) ** 2 + np.minimum(var_t, truncation**2)
     var_c = np.asarray(terms["grad_rgb2"], np.float64) * var_x
     if st.rgb_scale > 0:
@@ -278,6 +300,43 @@ def propagate(
     return combine(terms, z, forward, settings=settings, **kw)
 
 
+def view_depth_variance(
+    depth: np.ndarray, hit: np.ndarray, camera: Camera, view_error_deg: float
+) -> np.ndarray:
+    """``(H, W)`` the rendered depth's variance under a camera error of ``view_error_deg``:
+    ``(jump / 2)^2``, the largest depth difference between two neighbouring pixels with a
+    surface (4-neighbours) within ``r = ceil(f tan(view_error))`` pixels (a square window, ``f``
+    the larger focal length); 0 where ``hit`` is false or the error is 0. Large near a depth
+    discontinuity, where a slightly different camera sees the other surface; on a smooth surface
+    only its own per-pixel increment (the range of the depth over the window instead counted
+    every slanted floor as an edge and ranked the kitchen's errors worse, 0.45 against 0.58)."""
+    from scipy import ndimage
+
+    out = np.zeros(hit.shape, np.float32)
+    if view_error_deg <= 0 or not hit.any():
+        return out
+    f = max(camera.fx, camera.fy)
+    r = int(np.ceil(f * np.tan(np.deg2rad(view_error_deg)) - 1e-9))
+    if r < 1:
+        return out
+    d = np.asarray(depth, np.float32)
+    jump = np.zeros(hit.shape, np.float32)
+    for axis in (0, 1):
+        both = np.logical_and(
+            np.take(hit, range(1, hit.shape[axis]), axis),
+            np.take(hit, range(hit.shape[axis] - 1), axis),
+        )
+        diff = np.where(both, np.abs(np.diff(d, axis=axis)), 0.0)
+        lo = [slice(None)] * 2
+        hi = [slice(None)] * 2
+        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+        jump[tuple(lo)] = np.maximum(jump[tuple(lo)], diff)
+        jump[tuple(hi)] = np.maximum(jump[tuple(hi)], diff)
+    near = ndimage.maximum_filter(jump, size=2 * r + 1, mode="nearest")
+    out[hit] = (near[hit] / 2) ** 2
+    return out
+
+
 def propagated_maps(
     fn: Callable[[Tensor], dict[str, Tensor]],
     depth: np.ndarray,
@@ -289,20 +348,15 @@ def propagated_maps(
     settings: Propagation,
     device: torch.device | str = "cpu",
 ) -> dict[str, np.ndarray]:
-    """:func:`propagate` over an image: ``(H, W)`` float32 maps of ``u_depth`` and
-    ``u_rgb_total``, :data:`NO_SURFACE_LOGVAR` where ``hit`` is false."""
+    """The rendered ``u_depth`` and ``u_rgb_total`` of a view: ``(H, W)`` float32 maps,
+    :data:`NO_SURFACE_LOGVAR` where ``hit`` is false; :func:`combine` of
+    :func:`propagation_terms` at the surface points of ``depth`` and of
+    :func:`view_depth_variance`."""
     pts, dirs, z, fw = surface_points(depth, hit, camera)
-    vals = propagate(
-        fn,
-        pts,
-        dirs,
-        z,
-        fw,
-        voxel_size=voxel_size,
-        truncation=truncation,
-        settings=settings,
-        device=device,
-    )
+    kw = dict(voxel_size=voxel_size, truncation=truncation)
+    terms = propagation_terms(fn, pts, dirs, device=device, **kw)
+    terms["view_var"] = view_depth_variance(depth, hit, camera, settings.view_error_deg)[hit]
+    vals = combine(terms, z, fw, settings=settings, **kw)
     maps = {}
     for k, v in vals.items():
         img = np.full(hit.shape, NO_SURFACE_LOGVAR, np.float32)
