@@ -135,11 +135,10 @@ def score(data: dict[str, np.ndarray], geometry: dict[str, float], base: Any) ->
 #: What each term of ``u_depth`` and ``u_rgb_total`` adds: (label, settings overrides); a
 #: ``min_slope`` of 1 leaves the slope out (every ray counts as one along the normal).
 ABLATION = (
-    ("sensor noise only", {"min_slope": 1.0, "curvature_scale": 0.0}),
-    ("noise / slope", {"curvature_scale": 0.0}),
-    ("sagitta / slope", {"depth_noise": (0.0, 0.0, 0.0)}),
-    ("noise + sagitta, / slope; no view term", {"view_error_deg": 0.0}),
-    ("+ view term (default)", {}),
+    ("sensor noise", {"min_slope": 1.0, "curvature_scale": 0.0, "view_error_deg": 0.0}),
+    ("+ slope", {"curvature_scale": 0.0, "view_error_deg": 0.0}),
+    ("+ sagitta", {"view_error_deg": 0.0}),
+    ("+ view term (the default)", {}),
     ("default + network TSDF variance", {"tsdf_scale": 1.0}),
     ("default + network colour variance", {"rgb_scale": 1.0}),
 )
@@ -152,13 +151,10 @@ def ablation(data: dict[str, np.ndarray], geometry: dict[str, float], base: Any)
 
     from scipy.stats import spearmanr
 
-    from uniffield.uncertainty.propagation import DepthNoise, combine
+    from uniffield.uncertainty.propagation import combine
 
     rows = []
     for label, over in ABLATION:
-        over = dict(over)
-        if "depth_noise" in over:
-            over["depth_noise"] = DepthNoise(*over["depth_noise"])
         terms = (
             data
             if over.get("view_error_deg", 1.0)
@@ -190,13 +186,19 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ap.add_argument("--image-scale", type=float, default=0.5)
     ap.add_argument("--data", type=Path, default=real.DATA)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument(
+        "--pixels",
+        type=Path,
+        default=None,
+        help="score the pixels.npz of an earlier run (DIR/<sequence>/pixels.npz), no fuse runs",
+    )
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args(argv)
     names = {s.name: s for s in real.SEQUENCES}
     unknown = sorted(set(args.sequences) - set(names))
     if unknown:
         raise SystemExit(f"bench/uncertainty_calibration.py: unknown sequence(s) {unknown}")
-    if not args.data.is_dir():
+    if args.pixels is None and not args.data.is_dir():
         raise SystemExit(f"bench/uncertainty_calibration.py: no real data at {args.data}")
     from uniffield.uncertainty.propagation import Propagation
 
@@ -206,16 +208,22 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "%Y%m%d_%H%M%S"
     )
     rec = Recorder()
-    rec.install()
+    if args.pixels is None:
+        rec.install()
     base = Propagation()
     tables, ablations = {}, {}
     for name in args.sequences:
-        print(f"bench/uncertainty_calibration.py: {name} ...", file=sys.stderr, flush=True)
-        real.run_one(names[name], args.checkpoint, None, args, out / name)
-        data = rec.take()
-        np.savez_compressed(out / name / "pixels.npz", **data, **rec.settings)
-        tables[name] = score(data, rec.settings, base)
-        ablations[name] = ablation(data, rec.settings, base)
+        if args.pixels is not None:
+            saved = dict(np.load(args.pixels / name / "pixels.npz"))
+            geometry = {k: float(saved.pop(k)) for k in ("voxel_size", "truncation")}
+            data = saved
+        else:
+            print(f"bench/uncertainty_calibration.py: {name} ...", file=sys.stderr, flush=True)
+            real.run_one(names[name], args.checkpoint, None, args, out / name)
+            data, geometry = rec.take(), rec.settings
+            np.savez_compressed(out / name / "pixels.npz", **data, **geometry)
+        tables[name] = score(data, geometry, base)
+        ablations[name] = ablation(data, geometry, base)
     mean = np.mean([t for t in tables.values()], axis=0)
     for k, what in (
         (0, "u_depth vs depth error: rows tsdf_scale"),

@@ -8,8 +8,8 @@ prints the median seconds per view of each and their ratio, at each ``--size``.
 
 Usage::
 
-    OMP_NUM_THREADS=1 python bench/uncertainty_cost.py runs/bench_real/x/shipped_4cm/teddy/field.uff \
-        [--views 3] [--repeats 3] [--size 320x240 --size 640x480]
+    OMP_NUM_THREADS=1 python bench/uncertainty_cost.py RUN/field.uff [--views 3] \
+        [--repeats 3] [--size 320x240 --size 640x480]
 """
 
 from __future__ import annotations

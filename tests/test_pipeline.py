@@ -199,6 +199,13 @@ def test_demo_writes_everything(tmp_path: Path) -> None:
     assert dense["mesh/fscore"] >= dense["mesh/classical_fscore"] - 0.002
     assert dense["heldout/psnr"] >= dense["heldout/classical_psnr"] - 0.1
     assert summary["dense"]["mesh/fscore"] == dense["mesh/fscore"]
+    # the propagated uncertainties rank the held-out errors (measured 0.60 / 0.42 dense, 0.63 /
+    # 0.49 sparse; the network's own u_tsdf: 0.12 dense)
+    for run_metrics in (sparse, dense):
+        assert run_metrics["heldout/spearman_u_rgb_total"] > 0.3
+        assert run_metrics["heldout/spearman_u_depth"] > 0.25
+    assert summary["sparse"]["heldout/spearman_u_depth"] == sparse["heldout/spearman_u_depth"]
+    assert "Spearman u_depth" in r.stdout
     assert dense["render/views"] == 3 and dense["render/psnr"] > 18.0
     assert dense["render/feature_cos_dist"] <= 0.325
     for u in ("u_rgb", "u_tsdf", "u_feature"):  # each uncertainty tracks its error
