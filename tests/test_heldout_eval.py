@@ -86,7 +86,7 @@ def test_ssim_is_one_for_identical_images_and_reads_only_the_mask() -> None:
     b[:, :20] = rng.uniform(0, 1, (40, 20, 3))  # garbage on the left
     assert masked_ssim(b, a) < 0.8
     right = np.zeros((40, 50), bool)
-    right[:, 30:] = True  # 10 columns away from the garbage: the 7x7 windows never reach it
+    right[:, 30:] = True  # 10 columns away from the garbage: the 11x11 windows never reach it
     assert masked_ssim(b, a, right) == pytest.approx(1.0)
 
 

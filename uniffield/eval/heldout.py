@@ -165,26 +165,46 @@ def masked_psnr(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = 
     return float("inf") if mse == 0.0 else float(10.0 * np.log10(1.0 / mse))
 
 
+#: SSIM's Gaussian window (Wang et al. 2004, scikit-image's ``gaussian_weights=True``): its sigma
+#: in pixels and the half-width scikit-image gives it (``int(3.5 sigma + 0.5)``, an 11x11 window).
+SSIM_SIGMA = 1.5
+SSIM_PAD = int(3.5 * SSIM_SIGMA + 0.5)
+
+
 def masked_ssim(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """SSIM (scikit-image ``structural_similarity``, ``data_range=1``, ``channel_axis=-1``, its
-    default 7x7 uniform window) of ``(H, W, 3)`` images averaged over the pixels of ``mask``:
-    both images are set to 0 outside the mask, the SSIM map is computed and its mean over the
-    channels and the masked pixels returned (``nan`` for an empty mask). Images smaller than the
-    window are compared with the largest odd window that fits."""
+    """SSIM of ``(H, W, 3)`` images in ``[0, 1]`` over the pixels of ``mask``: scikit-image's
+    ``structural_similarity`` with the settings of Wang et al. (``data_range=1``,
+    ``gaussian_weights=True``, ``sigma=1.5``, ``use_sample_covariance=False``,
+    ``channel_axis=-1``). Both images are set to 0 outside the mask, the SSIM map is computed,
+    and its mean over the channels and over the masked pixels at least ``SSIM_PAD`` (5) pixels
+    from the image border is returned: without a mask, exactly scikit-image's own mean (which
+    crops that border). ``nan`` for an empty mask or an image narrower than the 11-pixel
+    window."""
     from skimage.metrics import structural_similarity
 
     p = np.asarray(pred, np.float64)
     t = np.asarray(target, np.float64)
     m = np.ones(p.shape[:2], bool) if mask is None else np.asarray(mask, bool)
-    if not m.any():
+    pad = SSIM_PAD
+    if min(p.shape[:2]) < 2 * pad + 1:
+        return float("nan")
+    inner = np.zeros_like(m)
+    inner[pad:-pad, pad:-pad] = True
+    if not (m & inner).any():
         return float("nan")
     p = np.where(m[..., None], p, 0.0)
     t = np.where(m[..., None], t, 0.0)
-    win = min(7, min(p.shape[:2]) - (1 - min(p.shape[:2]) % 2))
-    if win < 3:
-        return float("nan")
-    _, smap = structural_similarity(t, p, data_range=1.0, channel_axis=-1, full=True, win_size=win)
-    return float(smap.mean(axis=-1)[m].mean())
+    _, smap = structural_similarity(
+        t,
+        p,
+        data_range=1.0,
+        channel_axis=-1,
+        full=True,
+        gaussian_weights=True,
+        sigma=SSIM_SIGMA,
+        use_sample_covariance=False,
+    )
+    return float(smap.mean(axis=-1)[m & inner].mean())
 
 
 def spearman(u: np.ndarray, err: np.ndarray, min_pixels: int = 10) -> float | None:

@@ -64,8 +64,10 @@ class DepthNoise:
     ``sigma(z) = a + b * max(z - z0, 0)^2``.
 
     The default is Nguyen, Izadi and Lovell (3DIMPVT 2012)'s axial noise model of the Kinect v1
-    (``0.0012 + 0.0019 (z - 0.4)^2``), the sensor of 7-Scenes and TUM RGB-D; ``a = b = 0`` is a
-    noise-free sensor (then only the network's TSDF variance is propagated)."""
+    (``0.0012 + 0.0019 (z - 0.4)^2``), the sensor of 7-Scenes and TUM RGB-D, and the axial noise
+    the synthetic scenes' sensor model draws (``dataset.sensor=kinect``,
+    :class:`uniffield.data.synthetic.sensor.KinectSensor` ``sigma0`` / ``sigma2``); ``a = b = 0`` is
+    a noise-free sensor."""
 
     a: float = 0.0012
     b: float = 0.0019
@@ -233,13 +235,17 @@ def propagation_terms(
         grad = torch.stack([(tsdf[1 + 2 * a] - tsdf[2 + 2 * a]) / (2 * h) for a in range(3)], -1)
         d = torch.as_tensor(dirs[s : s + chunk], dtype=torch.float32, device=device)
         out["slope"][s : s + m] = (truncation * (grad * d).sum(-1)).abs().cpu().numpy()
-        second = sum((tsdf[1 + 2 * a] - 2 * tsdf[0] + tsdf[2 + 2 * a]).abs() for a in range(3))
+        second = torch.stack(
+            [(tsdf[1 + 2 * a] - 2 * tsdf[0] + tsdf[2 + 2 * a]).abs() for a in range(3)]
+        ).sum(0)
         out["curvature"][s : s + m] = (truncation * second / h**2).cpu().numpy()
         lv = q["tsdf_logvar"].float().reshape(7, m)[0]
         out["tsdf_var"][s : s + m] = (truncation**2 * torch.exp(lv)).cpu().numpy()
         if "rgb" in q:
             rgb = q["rgb"].float().reshape(7, m, -1)
-            g2 = sum(((rgb[1 + 2 * a] - rgb[2 + 2 * a]) / (2 * h)) ** 2 for a in range(3))
+            g2 = torch.stack(
+                [((rgb[1 + 2 * a] - rgb[2 + 2 * a]) / (2 * h)) ** 2 for a in range(3)]
+            ).sum(0)
             out["grad_rgb2"][s : s + m] = g2.mean(-1).cpu().numpy()
             rlv = q["rgb_logvar"].float().reshape(7, m, -1)[0]
             out["rgb_var"][s : s + m] = torch.exp(rlv).mean(-1).cpu().numpy()
@@ -353,10 +359,11 @@ def propagated_maps(
     :func:`propagation_terms` at the surface points of ``depth`` and of
     :func:`view_depth_variance`."""
     pts, dirs, z, fw = surface_points(depth, hit, camera)
-    kw = dict(voxel_size=voxel_size, truncation=truncation)
-    terms = propagation_terms(fn, pts, dirs, device=device, **kw)
+    terms = propagation_terms(
+        fn, pts, dirs, voxel_size=voxel_size, truncation=truncation, device=device
+    )
     terms["view_var"] = view_depth_variance(depth, hit, camera, settings.view_error_deg)[hit]
-    vals = combine(terms, z, fw, settings=settings, **kw)
+    vals = combine(terms, z, fw, voxel_size=voxel_size, truncation=truncation, settings=settings)
     maps = {}
     for k, v in vals.items():
         img = np.full(hit.shape, NO_SURFACE_LOGVAR, np.float32)
