@@ -75,6 +75,19 @@ def test_sampling_is_deterministic() -> None:
     np.testing.assert_array_equal(sample_surface(box(), seed=3), sample_surface(box(), seed=3))
 
 
+def test_sampling_ignores_the_order_of_faces_and_corners() -> None:
+    """The same surface with its faces shuffled and each face's corners rotated (orientation
+    kept) samples the same points: what a multi-threaded fusion's run-to-run order changes."""
+    m = plane(n=4)
+    rng = np.random.default_rng(0)
+    faces = np.roll(m.faces[rng.permutation(len(m.faces))], 1, axis=1)
+    shuffled = Mesh(m.vertices, faces)
+    np.testing.assert_array_equal(sample_surface(m, seed=2), sample_surface(shuffled, seed=2))
+    assert mesh_metrics(shuffled, box()) == mesh_metrics(m, box())
+    # a different seed still draws different points
+    assert not np.array_equal(sample_surface(m, seed=2), sample_surface(m, seed=5))
+
+
 def camera_frame(depth_value: float, pose: np.ndarray | None = None) -> RGBDFrame:
     w, h = 64, 48
     k = Camera.from_fov(w, h, 50.0)

@@ -39,7 +39,11 @@ def face_areas(mesh: Mesh) -> np.ndarray:
 def sample_surface(
     mesh: Mesh, density: float = 1e4, max_points: int = 2_000_000, seed: int = 0
 ) -> np.ndarray:
-    """Points sampled uniformly on a mesh's surface (area weighted), reproducibly.
+    """Points sampled uniformly on a mesh's surface (area weighted), reproducibly: the same
+    surface gives the same points whatever the order of its faces and of each face's vertices
+    (the faces are put in a canonical order first: each face's corners sorted, the faces sorted by
+    their corners), so that meshes built by a multi-threaded fusion (Open3D's, whose triangle
+    order varies from run to run) score the same every time.
 
     Args:
         mesh: the mesh.
@@ -58,13 +62,18 @@ def sample_surface(
     if not total > 0:
         return np.zeros((0, 3))
     n = int(min(max(round(total * density), 1), max_points))
+    corners = mesh.vertices.astype(np.float64)[mesh.faces]  # (F, 3 corners, 3)
+    # canonical order: corners of each face lexicographically (x, then y, then z), then faces
+    within = np.lexsort((corners[..., 2], corners[..., 1], corners[..., 0]), axis=-1)
+    corners = np.take_along_axis(corners, within[..., None], axis=1)
+    keys = corners.reshape(len(corners), 9)
+    order = np.lexsort(keys.T[::-1])
+    corners, areas = corners[order], areas[order]
     rng = np.random.default_rng(seed)
     face = rng.choice(len(areas), size=n, p=areas / total)
     r1 = np.sqrt(rng.random(n))
     r2 = rng.random(n)
-    v = mesh.vertices.astype(np.float64)
-    f = mesh.faces[face]
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    a, b, c = corners[face, 0], corners[face, 1], corners[face, 2]
     return (1 - r1)[:, None] * a + (r1 * (1 - r2))[:, None] * b + (r1 * r2)[:, None] * c
 
 
