@@ -9,9 +9,9 @@ field's propagation terms (:func:`~uniffield.uncertainty.propagation.propagation
 colour and depth errors, and then scores every pair of weights of a grid without rendering
 again (:func:`~uniffield.uncertainty.propagation.combine`): the pooled Spearman correlation of
 ``u_depth`` with the depth error and of ``u_rgb_total`` with the colour error, per sequence.
-It prints both tables, what each term adds (:data:`ABLATION`) and the weights with the best mean
-over the sequences, and keeps the
-recorded pixels in ``<out>/<sequence>/pixels.npz``.
+It prints both tables, ``bench/real.py``'s table of its runs (``<out>/results.jsonl``), what
+each term adds (:data:`ABLATION`) and the weights with the best mean over the sequences, and
+keeps the recorded pixels (and the settings) in ``<out>/<sequence>/pixels.npz``.
 
 Calibrate on sequences the checkpoint has not trained on: a network's variance is informative on
 its own training scans (it was fitted there) and says much less elsewhere, so training scans
@@ -26,6 +26,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -52,6 +53,7 @@ class Recorder:
         self.parts: list[dict[str, np.ndarray]] = []
         self._last: tuple[Any, Any] | None = None
         self.settings: dict[str, float] = {}
+        self.base: Any = None
 
     def install(self) -> None:
         from uniffield.commands import panels
@@ -72,35 +74,17 @@ class Recorder:
         heldout.HeldoutScores.add = add_hook
 
     def record(self, view: Any, r: Any) -> None:
-        from uniffield.uncertainty.propagation import (
-            propagation_terms,
-            surface_points,
-            view_depth_variance,
-        )
-
         assert self._last is not None, "a held-out view was scored before it was rendered"
         field, camera = self._last
-        own = view.valid & r.hit & (r.depth > 0)
-        pts, dirs, z, fw = surface_points(r.depth, own, camera)
-        dec = field._decoder
-        feats = dec.features_fn(field.refined())
-        terms = propagation_terms(
-            lambda p: dec.decode(*feats(p), ["rgb"]),
-            pts,
-            dirs,
-            voxel_size=field.grid.voxel_size,
-            truncation=field.truncation,
-            device=field.device,
-        )
-        terms["z"], terms["forward"] = z.astype(np.float32), fw.astype(np.float32)
-        terms["view_var"] = view_depth_variance(
-            r.depth, own, camera, field.uncertainty.view_error_deg
-        )[own]
+        own = view.valid & r.hit  # the pixels the held-out Spearman ranks
+        # the terms the render's u_depth / u_rgb_total were made of (at the cheap pass's surface)
+        terms = field.propagation_terms(camera, r.surface_depth, r.hit, select=own)
         terms["err_rgb"] = np.abs(np.clip(r.rgb, 0, 1) - view.rgb).mean(-1)[own]
         terms["err_depth"] = np.abs(r.depth - view.depth)[own]
         terms["u_rgb"], terms["u_tsdf"] = r.u_rgb[own], r.u_tsdf[own]
         self.parts.append(terms)
         self.settings = {"voxel_size": field.grid.voxel_size, "truncation": field.truncation}
+        self.base = field.uncertainty
 
     def take(self) -> dict[str, np.ndarray]:
         out = {k: np.concatenate([p[k] for p in self.parts]) for k in self.parts[0]}
@@ -210,18 +194,22 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     rec = Recorder()
     if args.pixels is None:
         rec.install()
-    base = Propagation()
     tables, ablations = {}, {}
+    rows: list[dict[str, Any]] = []
     for name in args.sequences:
         if args.pixels is not None:
             saved = dict(np.load(args.pixels / name / "pixels.npz"))
             geometry = {k: float(saved.pop(k)) for k in ("voxel_size", "truncation")}
+            base = Propagation.from_config(json.loads(str(saved.pop("settings"))))
             data = saved
         else:
             print(f"bench/uncertainty_calibration.py: {name} ...", file=sys.stderr, flush=True)
-            real.run_one(names[name], args.checkpoint, None, args, out / name)
-            data, geometry = rec.take(), rec.settings
-            np.savez_compressed(out / name / "pixels.npz", **data, **geometry)
+            rows.append(real.run_one(names[name], args.checkpoint, None, args, out / name))
+            with (out / "results.jsonl").open("a") as f:
+                f.write(json.dumps(rows[-1]) + "\n")
+            data, geometry, base = rec.take(), rec.settings, rec.base
+            settings = json.dumps(base.to_dict())
+            np.savez_compressed(out / name / "pixels.npz", **data, **geometry, settings=settings)
         tables[name] = score(data, geometry, base)
         ablations[name] = ablation(data, geometry, base)
     mean = np.mean([t for t in tables.values()], axis=0)
@@ -243,6 +231,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     for k, (label, _, _) in enumerate(next(iter(ablations.values()))):
         cells = "  ".join(f"{a[k][1]:+.3f} / {a[k][2]:+.3f}" for a in ablations.values())
         print(f"  {label:40s} {cells}")
+    if rows:  # the runs' bench/real.py table
+        print("\n" + real.table(rows))
     total = mean.sum(-1)
     i, j = np.unravel_index(np.argmax(total), total.shape)
     best = {"tsdf_scale": TSDF_SCALES[i], "rgb_scale": RGB_SCALES[j]}

@@ -435,50 +435,53 @@ def test_renders_draw_no_surface_where_nothing_was_measured(tiny_field) -> None:
 
 
 def test_propagated_uncertainty_layers(tiny_field, scene40) -> None:
-    """``u_depth`` and ``u_rgb_total`` are :func:`propagate` at the rendered surface, the
-    no-surface value elsewhere, from both renderers."""
-    from uniffield.uncertainty.propagation import (
-        NO_SURFACE_LOGVAR,
-        Propagation,
-        propagated_maps,
-    )
+    """``u_depth`` and ``u_rgb_total`` are finite exactly where the render has a surface, and
+    their points lie on the field's surface (both renderers); a noisier sensor and a larger view
+    error raise them; a depth-only request skips the colour head."""
+    from uniffield.field import FeatureField
+    from uniffield.uncertainty.propagation import Propagation, surface_points
 
     cam = scene40.get_frame(5).camera.scaled(24, 18)
-    decoder = tiny_field._decoder
-    feats = decoder.features_fn(tiny_field.refined())
-
-    def colour_field(p):
-        return decoder.decode(*feats(p), ["rgb"])
-
+    layers = ("depth", "opacity", "u_depth", "u_rgb_total")
     for fast in (True, False):
         opts = {"n_samples": 4} if fast else {}
-        maps = tiny_field.render(
-            cam, ("depth", "u_depth", "u_rgb_total", "opacity"), fast=fast, **opts
-        )
+        extra = ("surface_depth",) if fast else ()
+        maps = tiny_field.render(cam, layers + extra, fast=fast, **opts)
         ud, uc = maps["u_depth"][..., 0], maps["u_rgb_total"][..., 0]
-        assert ud.shape == (18, 24) and np.isfinite(ud).all() and np.isfinite(uc).all()
-        hit = ud != NO_SURFACE_LOGVAR
-        assert hit.sum() > 20
-        if not fast:
-            assert (hit == ((maps["opacity"][..., 0] > 0.5) & (maps["depth"][..., 0] > 0))).all()
-        direct = propagated_maps(
-            colour_field,
-            maps["depth"][..., 0],
-            hit,
-            cam,
-            voxel_size=tiny_field.grid.voxel_size,
-            truncation=tiny_field.truncation,
-            settings=tiny_field.uncertainty,
+        hit = np.isfinite(ud)
+        assert hit.sum() > 20 and (np.isfinite(uc) == hit).all()
+        surface, expected = FeatureField.surface_of(
+            {k: v[..., 0] for k, v in maps.items()}, fast, ud.shape
         )
-        np.testing.assert_allclose(direct["u_depth"], ud, atol=1e-5)
-        np.testing.assert_allclose(direct["u_rgb_total"], uc, atol=1e-5)
-    # a noisier sensor raises every pixel's depth variance
-    before = tiny_field.render(cam, ("u_depth",), fast=True, n_samples=4)["u_depth"]
+        assert (hit == expected).all()
+        if fast:
+            assert (hit == (maps["surface_depth"][..., 0] > 0)).all()
+        else:
+            assert (hit == ((maps["opacity"][..., 0] > 0.5) & (maps["depth"][..., 0] > 0))).all()
+        if fast:
+            # the terms are taken at the cheap pass's surface, much closer to the field's zero
+            # crossing than the rendered (expected) depth (measured 0.44 against 1.53 voxels)
+            d = maps["depth"][..., 0]
+            near = []
+            for z in (surface, d):
+                pts, _, _, _ = surface_points(z, hit & (z > 0), cam)
+                tsdf = tiny_field.query(pts.astype(np.float32))["tsdf"][:, 0]
+                near.append(np.median(np.abs(tsdf)) * tiny_field.truncation)
+            assert near[0] < 0.6 * tiny_field.grid.voxel_size and near[0] < 0.5 * near[1]
+        else:
+            assert (surface[hit] >= maps["depth"][..., 0][hit] - 1e-6).all()  # depth / opacity
+    base = tiny_field.render(cam, ("u_depth",), fast=True, n_samples=4)["u_depth"]
+    hit = np.isfinite(base)
     old = tiny_field.uncertainty
     try:
         tiny_field.uncertainty = Propagation.from_config({"depth_noise": [0.05, 0.0019, 0.4]})
-        after = tiny_field.render(cam, ("u_depth",), fast=True, n_samples=4)["u_depth"]
+        noisy = tiny_field.render(cam, ("u_depth",), fast=True, n_samples=4)["u_depth"]
+        tiny_field.uncertainty = Propagation(view_error_deg=5.0)
+        wide = tiny_field.render(cam, ("u_depth",), fast=True, n_samples=4)["u_depth"]
     finally:
         tiny_field.uncertainty = old
-    hit = before != NO_SURFACE_LOGVAR
-    assert (after[hit] > before[hit]).all()
+    assert (noisy[hit] > base[hit]).all()
+    assert (wide[hit] >= base[hit] - 1e-6).all() and (wide[hit] > base[hit] + 1e-3).any()
+    only_depth = tiny_field.render(cam, ("u_depth",), fast=True, n_samples=4)
+    assert set(only_depth) == {"u_depth"}
+    np.testing.assert_allclose(only_depth["u_depth"], base, equal_nan=True)

@@ -225,31 +225,50 @@ def test_surface_points_unproject_through_the_pose() -> None:
     cam = Camera(np.array([[10.0, 0, 2.0], [0, 10.0, 2.0], [0, 0, 1]]), 4, 4, pose)
     depth = np.full((4, 4), 2.0, np.float32)
     hit = np.zeros((4, 4), bool)
-    hit[1, 3] = True  # pixel centre (3.5, 1.5): camera ray (0.15, -0.05, 1)
+    hit[1, 3] = True  # pixel (3, 1), integer coordinates are centres: camera ray (0.1, -0.1, 1)
     p, d, z, fw = surface_points(depth, hit, cam)
-    ray = np.array([0.15, -0.05, 1.0])
+    ray = np.array([0.1, -0.1, 1.0])
     np.testing.assert_allclose(p[0], pose[:3, :3] @ (ray * 2.0) + pose[:3, 3], atol=1e-9)
     np.testing.assert_allclose(d[0], pose[:3, :3] @ (ray / np.linalg.norm(ray)), atol=1e-9)
     assert z[0] == 2.0 and fw[0] == pytest.approx(1 / np.linalg.norm(ray))
     with pytest.raises(InputError, match="depth"):
         surface_points(depth[:2], hit, cam)
+    # the renderers' rays through the same pixels (every pixel of the image)
+    from uniffield.rendering.rays import camera_rays_torch
+
+    rays = camera_rays_torch(cam, dtype=torch.float64)
+    _, d_all, _, _ = surface_points(depth, np.ones((4, 4), bool), cam)
+    np.testing.assert_allclose(d_all, rays.directions.numpy(), atol=1e-9)
 
 
 def test_propagation_settings_from_config_refuse_bad_values() -> None:
+    from uniffield.errors import ConfigError
     from uniffield.uncertainty.propagation import DepthNoise, Propagation
 
     p = Propagation.from_config({"depth_noise": [0.0, 0.001, 0.0], "tsdf_scale": 0.1})
     assert p.depth_noise == DepthNoise(0.0, 0.001, 0.0) and p.tsdf_scale == 0.1
     assert Propagation.from_config(None) == Propagation()
+    assert Propagation.from_config({"tsdf_scale": None, "view_error_deg": None}) == Propagation()
     assert Propagation.from_config({"depth_noise": {"a": 0.01}}).depth_noise.a == 0.01
-    with pytest.raises(InputError, match="unknown"):
-        Propagation.from_config({"tsdf_weight": 1.0})
-    with pytest.raises(InputError, match=r"\[a, b, z0\]"):
-        Propagation.from_config({"depth_noise": [0.1, 0.2]})
+    bad = [
+        ({"tsdf_weight": 1.0}, "model.uncertainty: unknown key"),
+        ({"depth_noise": [0.1, 0.2]}, r"model.uncertainty.depth_noise must be \[a, b, z0\]"),
+        ({"depth_noise": 0.01}, r"depth_noise must be \[a, b, z0\]"),
+        ({"depth_noise": {"a": 0.1, "c": 1}}, r"depth_noise: unknown key\(s\) \['c'\]"),
+        ({"depth_noise": [0.1, "x", 0.4]}, "depth_noise.b must be a number >= 0"),
+        ({"tsdf_scale": "abc"}, "model.uncertainty.tsdf_scale must be a number >= 0"),
+        ({"rgb_scale": -1.0}, "rgb_scale must be a number >= 0"),
+        ({"min_slope": 0.0}, r"min_slope must be a number in \(0, 1\]"),
+        ({"view_error_deg": 90.0}, r"view_error_deg must be a number in \[0, 10\]"),
+        ({"curvature_scale": float("nan")}, "curvature_scale"),
+    ]
+    for cfg, message in bad:
+        with pytest.raises(ConfigError, match=message):
+            Propagation.from_config(cfg)
+    with pytest.raises(ConfigError, match=r"^uncertainty.view_error_deg"):
+        Propagation.from_config({"view_error_deg": -1}, prefix="uncertainty")
     with pytest.raises(InputError, match="min_slope"):
         Propagation(min_slope=0.0)
-    with pytest.raises(InputError, match="rgb_scale"):
-        Propagation(rgb_scale=-1.0)
 
 
 def test_view_term_is_the_depth_jump_within_the_view_error() -> None:

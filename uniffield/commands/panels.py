@@ -258,9 +258,9 @@ def render_panels(
                     np.stack([maps["u_tsdf"][..., 0][valid], d_err[valid]])
                 )
                 for name, err in (("u_rgb_total", rgb_err), ("u_depth", d_err)):
-                    pooled.setdefault(name, []).append(
-                        np.stack([maps[name][..., 0][valid], err[valid]])
-                    )
+                    u = maps[name][..., 0]
+                    sel = valid & np.isfinite(u)  # NaN where the render found no surface
+                    pooled.setdefault(name, []).append(np.stack([u[sel], err[sel]]))
             vmax = float(np.percentile(gt["depth"][gt["depth"] > 0], 99)) if valid.any() else None
             if vmax is None:  # what depth_to_rgb falls back to: the 99th percentile of each
                 vmax = _depth_top(gt["depth"])

@@ -76,7 +76,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         )
     out = run_dir(cfg)
     field = load_field(cfg, "render")
-    field.uncertainty = Propagation.from_config(cfg.get("uncertainty"))
+    field.uncertainty = Propagation.from_config(cfg.get("uncertainty"), prefix="uncertainty")
     if cfg.camera is None:
         raise ConfigError("uniffield render: camera=<cameras.json[:index]> is required")
     cameras = load_cameras(cfg.camera)

@@ -38,7 +38,7 @@ model:                # the learned field (null checkpoint: classical fusion wit
     position_voxels: 1.0  # sideways position error of the surface, voxels
     min_slope: 0.02   # floor of the signed distance's slope along a ray
     curvature_scale: 1.0  # weight of the discretisation error (the sagitta kappa voxel^2 / 8 of a curved surface)
-    view_error_deg: 0.5  # how far off a rendered camera may be, degrees: the depth range within it counts at depth edges
+    view_error_deg: 0.5  # how far off a rendered camera may be, degrees (<= 10): the largest depth jump within it counts
 
 grid:
   voxel_size: 0.04    # metres

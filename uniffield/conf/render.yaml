@@ -13,7 +13,7 @@ camera: null          # a JSON camera or list of cameras (cameras.json of a fuse
 #   Raw .npy: rgb 3.7 MB (230 kB), each one-channel layer 1.2 MB (77 kB), the feature map
 #   472 MB float32 / 236 MB float16 (29 / 15 MB); a PNG is 90-180 kB (11-21 kB).
 #   u_depth, u_rgb_total (the propagated uncertainties, docs/uncertainty.md): seven decodes of the
-#   TSDF and colour heads per pixel with a surface, about as much again as rgb and depth.
+#   TSDF and colour heads per pixel with a surface; 1.1 to 1.2 times the render of the other layers.
 layers: [rgb, depth, feature, u_rgb, u_feature, u_tsdf, u_depth, u_rgb_total]
 # layers also written raw, as <layer>_<k>.npy (H x W x C float32; the feature map in
 # feature_dtype): the small ones by default; add
@@ -24,8 +24,16 @@ feature_dtype: float16  # dtype of feature_<k>.npy: float16 (half the size; <5e-
 width: null           # render at another resolution (intrinsics scaled); null: the camera's
 height: null
 fast: true            # surface-guided rendering (false: the full VolSDF renderer)
-uncertainty: {}       # settings of u_depth / u_rgb_total: the keys of fuse's model.uncertainty
-                      # (a field file does not keep them; unset keys take fuse's defaults)
+uncertainty:          # settings of u_depth / u_rgb_total (docs/uncertainty.md); null: the
+                      # default (fuse.yaml's model.uncertainty lists them); a field file does not
+                      # keep the settings of the fuse run that wrote it
+  depth_noise: null   # [a, b, z0]: sigma(z) = a + b max(z - z0, 0)^2 m
+  tsdf_scale: null
+  rgb_scale: null
+  position_voxels: null
+  min_slope: null
+  curvature_scale: null
+  view_error_deg: null
 device: cpu
 out: runs/render/${now:%Y-%m-%d_%H-%M-%S}
 progress: true

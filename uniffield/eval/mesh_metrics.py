@@ -29,11 +29,15 @@ METRIC_KEYS = (
 )
 
 
+def triangle_areas(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``(M,)`` areas of the triangles with corners ``a``, ``b``, ``c`` ``(M, 3)``."""
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
 def face_areas(mesh: Mesh) -> np.ndarray:
     """``(M,)`` float64 triangle areas, square metres."""
     v = mesh.vertices.astype(np.float64)
-    a, b, c = (v[mesh.faces[:, i]] for i in range(3))
-    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    return triangle_areas(*(v[mesh.faces[:, i]] for i in range(3)))
 
 
 def sample_surface(
@@ -57,23 +61,23 @@ def sample_surface(
     """
     if mesh.is_empty:
         return np.zeros((0, 3))
-    areas = face_areas(mesh)
+    corners = mesh.vertices.astype(np.float64)[mesh.faces]  # (F, 3 corners, 3)
+    # canonical order: corners of each face lexicographically (x, then y, then z), then faces;
+    # the areas from the ordered corners, so that not even their rounding depends on the order
+    within = np.lexsort((corners[..., 2], corners[..., 1], corners[..., 0]), axis=-1)
+    corners = np.take_along_axis(corners, within[..., None], axis=1)
+    corners = corners[np.lexsort(corners.reshape(len(corners), 9).T[::-1])]
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    areas = triangle_areas(a, b, c)
     total = float(areas.sum())
     if not total > 0:
         return np.zeros((0, 3))
     n = int(min(max(round(total * density), 1), max_points))
-    corners = mesh.vertices.astype(np.float64)[mesh.faces]  # (F, 3 corners, 3)
-    # canonical order: corners of each face lexicographically (x, then y, then z), then faces
-    within = np.lexsort((corners[..., 2], corners[..., 1], corners[..., 0]), axis=-1)
-    corners = np.take_along_axis(corners, within[..., None], axis=1)
-    keys = corners.reshape(len(corners), 9)
-    order = np.lexsort(keys.T[::-1])
-    corners, areas = corners[order], areas[order]
     rng = np.random.default_rng(seed)
     face = rng.choice(len(areas), size=n, p=areas / total)
     r1 = np.sqrt(rng.random(n))
     r2 = rng.random(n)
-    a, b, c = corners[face, 0], corners[face, 1], corners[face, 2]
+    a, b, c = a[face], b[face], c[face]
     return (1 - r1)[:, None] * a + (r1 * (1 - r2))[:, None] * b + (r1 * r2)[:, None] * c
 
 

@@ -28,7 +28,7 @@ from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, DecodedTsdfCache, Deco
 from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, MODES, ChunkPlan, RefinedVolume
 from uniffield.field.statistics import InputStatistics, feature_groups
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
-from uniffield.uncertainty.propagation import PROPAGATED_LAYERS, Propagation, propagated_maps
+from uniffield.uncertainty.propagation import PROPAGATED_LAYERS, Propagation, maps_of, view_terms
 
 #: The layers :meth:`FeatureField.render` returns by default.
 RENDER_LAYERS = ("rgb", "depth", "feature", "u_rgb", "u_feature", "u_tsdf")
@@ -513,7 +513,11 @@ class FeatureField:
     def masked_field_fn(self) -> Callable[[Tensor], dict[str, Tensor]]:
         """:attr:`field_fn` with the TSDF +1 (free) at points whose voxel lies outside
         :meth:`surface_mask`: what the reference renderer draws, as the fast one does."""
-        fn, grid = self.field_fn, self.grid
+        return self._masked(self.field_fn)
+
+    def _masked(self, fn: Callable[[Tensor], dict[str, Tensor]]) -> Callable:
+        """``fn`` with its TSDF +1 (free) outside :meth:`surface_mask`."""
+        grid = self.grid
         mask = self.surface_mask().to(self.device)
         dims = torch.tensor(grid.dims, device=self.device)
         lower = torch.as_tensor(grid.lower, dtype=torch.float32, device=self.device)
@@ -608,7 +612,8 @@ class FeatureField:
             options = {**options, "surface_depth": True}
         maps = self._render_maps(camera, fast, options, heads)
         if propagated:
-            maps.update(self._propagated_maps(camera, maps, fast, "rgb" in heads))
+            colour = "u_rgb_total" in propagated
+            maps.update(self._propagated_maps(camera, maps, fast, colour))
         missing = [k for k in layers if k not in maps]
         if missing:
             raise InputError(
@@ -620,36 +625,66 @@ class FeatureField:
             out[k] = v[..., None] if v.ndim == 2 else v
         return out
 
-    def _propagated_maps(
-        self, camera: Camera, maps: dict, fast: bool, rgb: bool
-    ) -> dict[str, np.ndarray]:
-        """``u_depth`` and ``u_rgb_total`` (:mod:`uniffield.uncertainty.propagation`) at the
-        surface of a render: where the fast renderer found one (``surface_depth > 0``), or the
-        reference one's opacity exceeds 0.5; the surface point is the rendered depth's."""
-        depth = np.asarray(maps["depth"], np.float32).reshape(camera.height, camera.width)
+    @staticmethod
+    def surface_of(maps: dict, fast: bool, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """The rendered surface of a view: ``(z-depth, hit)`` ``(H, W)``. Fast renders: the
+        cheap pass's ``surface_depth`` (> 0 where it found a surface); reference renders: the
+        opacity-normalised depth ``depth / opacity`` where the opacity exceeds 0.5 (the expected
+        depth of a ray is pulled towards the camera by its missing opacity)."""
         if fast:
-            hit = np.asarray(maps["surface_depth"]).reshape(depth.shape) > 0
-        else:
-            hit = np.asarray(maps["opacity"]).reshape(depth.shape) > 0.5
-        hit &= depth > 0
+            surface = np.asarray(maps["surface_depth"], np.float32).reshape(shape)
+            return surface, surface > 0
+        depth = np.asarray(maps["depth"], np.float32).reshape(shape)
+        opacity = np.asarray(maps["opacity"], np.float32).reshape(shape)
+        hit = (opacity > 0.5) & (depth > 0)
+        return np.where(hit, depth / np.maximum(opacity, 1e-6), 0.0).astype(np.float32), hit
+
+    def propagation_terms(
+        self,
+        camera: Camera,
+        surface: np.ndarray,
+        hit: np.ndarray,
+        select: np.ndarray | None = None,
+        colour: bool = True,
+    ) -> dict[str, np.ndarray]:
+        """The terms of the propagated uncertainties (:func:`uniffield.uncertainty.propagation.
+        view_terms`) at the pixels ``select`` (default ``hit``) of a view whose surface is at
+        the z-depths ``surface`` where ``hit`` (:meth:`surface_of`): the decoded field (TSDF,
+        and colour when ``colour``), masked like the renders (+1 outside :meth:`surface_mask`),
+        and the view term with :attr:`uncertainty`'s ``view_error_deg``."""
         decoder = self._decoder
         features = decoder.features_fn(self.refined())
-        outputs = ["rgb"] if rgb else []
-
-        def fn(points: torch.Tensor) -> dict[str, torch.Tensor]:
-            return decoder.decode(*features(points), outputs)
-
-        out = propagated_maps(
+        outputs = ["rgb"] if colour else []
+        fn = self._masked(lambda p: decoder.decode(*features(p), outputs))
+        return view_terms(
             fn,
-            depth,
+            surface,
             hit,
             camera,
             voxel_size=self.grid.voxel_size,
             truncation=self.truncation,
-            settings=self.uncertainty,
+            view_error_deg=self.uncertainty.view_error_deg,
+            select=select,
             device=self.device,
         )
-        if not rgb:
+
+    def _propagated_maps(
+        self, camera: Camera, maps: dict, fast: bool, colour: bool
+    ) -> dict[str, np.ndarray]:
+        """``u_depth`` (and, with ``colour``, ``u_rgb_total``) of a render
+        (:mod:`uniffield.uncertainty.propagation`) at its surface (:meth:`surface_of`)."""
+        surface, hit = self.surface_of(maps, fast, (camera.height, camera.width))
+        terms = self.propagation_terms(camera, surface, hit, colour=colour)
+        if colour and np.isnan(terms["grad_rgb2"]).any():
+            raise InputError("FeatureField.render: u_rgb_total needs a field with a colour head")
+        out = maps_of(
+            terms,
+            hit,
+            voxel_size=self.grid.voxel_size,
+            truncation=self.truncation,
+            settings=self.uncertainty,
+        )
+        if not colour:
             out.pop("u_rgb_total")
         return out
 

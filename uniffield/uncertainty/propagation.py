@@ -41,8 +41,9 @@ so any field can use it. :func:`propagate` gives the point terms alone (no view 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -52,10 +53,28 @@ from torch import Tensor
 from uniffield.errors import InputError
 from uniffield.types import Camera
 
-#: Layers :func:`propagate` makes.
+#: Layers :func:`propagated_maps` makes.
 PROPAGATED_LAYERS = ("u_depth", "u_rgb_total")
-#: Log-variance of pixels without a surface (no estimate: the largest uncertainty).
-NO_SURFACE_LOGVAR = float(np.log(1e4))
+#: The maps' value at pixels without a surface (no estimate).
+NO_SURFACE = float("nan")
+
+
+#: Largest ``view_error_deg`` (degrees): beyond it the view term's window is most of the image.
+MAX_VIEW_ERROR_DEG = 10.0
+
+
+def _number(value: Any, key: str, lo: float = 0.0, hi: float = math.inf, lo_open: bool = False):
+    """``value`` as a float in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``), else an
+    :class:`~uniffield.errors.InputError` naming ``key``."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    v = float(value) if ok else math.nan
+    if not (np.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi):
+        if hi == math.inf:
+            rng = f"{'>' if lo_open else '>='} {lo:g}"
+        else:
+            rng = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        raise InputError(f"{key} must be a number {rng}, got {value!r}")
+    return v
 
 
 @dataclass(frozen=True)
@@ -74,31 +93,37 @@ class DepthNoise:
     z0: float = 0.4
 
     def __post_init__(self) -> None:
-        for name in ("a", "b", "z0"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
-                raise InputError(f"uncertainty.depth_noise.{name} must be a number >= 0, got {v!r}")
+        for f in fields(self):
+            object.__setattr__(
+                self, f.name, _number(getattr(self, f.name), f"depth_noise.{f.name}")
+            )
 
-    def sigma(self, z: Tensor) -> Tensor:
-        return self.a + self.b * (z - self.z0).clamp(min=0.0) ** 2
+    def sigma(self, z: np.ndarray) -> np.ndarray:
+        """``sigma(z)`` of ``(N,)`` depths, metres."""
+        return self.a + self.b * np.clip(np.asarray(z, np.float64) - self.z0, 0.0, None) ** 2
 
 
 @dataclass(frozen=True)
 class Propagation:
-    """Settings of :func:`propagate` (``docs/uncertainty.md``; fuse's ``model.uncertainty``).
+    """Settings of :func:`propagated_maps` (``docs/uncertainty.md``; fuse's
+    ``model.uncertainty``, render's ``uncertainty``).
 
     Args:
         depth_noise: the depth sensor's noise model.
         tsdf_scale: weight of the network's TSDF variance in ``sigma_sdf^2``.
         rgb_scale: weight of the network's colour variance in the colour variance.
         position_voxels: sideways position error of the surface, voxels.
-        min_slope: floor of the signed distance's slope along the ray (bounds ``var_t``).
-        curvature_scale: weight of the discretisation error, the sagitta ``kappa voxel^2 / 8``
-            of a surface of curvature ``kappa`` over one voxel.
+        min_slope: floor of the signed distance's slope along the ray (bounds ``var_t``), in
+            ``(0, 1]``.
+        curvature_scale: weight of the discretisation error ``kappa voxel^2 / 8``, ``kappa`` the
+            sum of the TSDF's absolute second derivatives along the axes (the sagitta of an arc
+            of curvature ``kappa`` over one voxel: a cylinder's; twice a sphere's, whose
+            ``kappa`` is ``2 / R``).
         view_error_deg: the angle by which the rendered camera may be off (its pose error, the
-            registration of a real frame's depth to its colour), degrees; the largest depth jump
-            between neighbouring pixels within that angle adds ``(jump / 2)^2`` to the depth's
-            variance (:func:`view_depth_variance`; 0: left out).
+            registration of a real frame's depth to its colour), degrees, at most
+            :data:`MAX_VIEW_ERROR_DEG`; the largest depth jump between neighbouring pixels
+            within that angle adds ``(jump / 2)^2`` to the depth's variance
+            (:func:`view_depth_variance`; 0: left out).
     """
 
     depth_noise: DepthNoise = field(default_factory=DepthNoise)
@@ -110,52 +135,56 @@ class Propagation:
     view_error_deg: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in (
-            "tsdf_scale",
-            "rgb_scale",
-            "position_voxels",
-            "curvature_scale",
-            "view_error_deg",
-        ):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
-                raise InputError(f"uncertainty.{name} must be a number >= 0, got {v!r}")
-        if not (isinstance(self.min_slope, int | float) and 0 < self.min_slope <= 1):
-            raise InputError(f"uncertainty.min_slope must be in (0, 1], got {self.min_slope!r}")
+        if not isinstance(self.depth_noise, DepthNoise):
+            raise InputError(f"depth_noise must be a DepthNoise, got {self.depth_noise!r}")
+        bounds = {"min_slope": (0.0, 1.0, True), "view_error_deg": (0.0, MAX_VIEW_ERROR_DEG, False)}
+        for f in fields(self):
+            if f.name != "depth_noise":
+                lo, hi, lo_open = bounds.get(f.name, (0.0, math.inf, False))
+                v = _number(getattr(self, f.name), f.name, lo, hi, lo_open)
+                object.__setattr__(self, f.name, v)
 
     @classmethod
-    def from_config(cls, cfg: Mapping[str, Any] | None) -> Propagation:
-        """From a config mapping (``model.uncertainty``); missing keys take the defaults,
-        unknown ones are an error. ``depth_noise`` is ``[a, b, z0]`` or ``{a:, b:, z0:}``."""
+    def from_config(
+        cls, cfg: Mapping[str, Any] | None, prefix: str = "model.uncertainty"
+    ) -> Propagation:
+        """From a config mapping (fuse's ``model.uncertainty``, render's ``uncertainty``: name it
+        in ``prefix``); missing keys and keys set to ``null`` take the defaults, unknown ones
+        are an error. ``depth_noise`` is ``[a, b, z0]`` or ``{a:, b:, z0:}``.
+
+        Raises:
+            ConfigError: naming the key and what is wrong with it.
+        """
+        from uniffield.errors import ConfigError
+
         if cfg is None:
             return cls()
-        cfg = dict(cfg)
-        known = {
-            "depth_noise",
-            "tsdf_scale",
-            "rgb_scale",
-            "position_voxels",
-            "min_slope",
-            "curvature_scale",
-            "view_error_deg",
-        }
-        unknown = sorted(set(cfg) - known)
+        if not isinstance(cfg, Mapping):
+            raise ConfigError(f"{prefix} must be a mapping of settings, got {cfg!r}")
+        cfg = {k: v for k, v in dict(cfg).items() if v is not None}
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(cfg) - set(known))
         if unknown:
-            raise InputError(f"model.uncertainty: unknown key(s) {unknown}; known: {sorted(known)}")
-        noise = cfg.pop("depth_noise", None)
-        if noise is None:
-            dn = DepthNoise()
-        elif isinstance(noise, Mapping):
-            dn = DepthNoise(**{k: float(v) for k, v in noise.items()})
-        else:
-            vals = list(noise)
-            if len(vals) != 3:
+            raise ConfigError(f"{prefix}: unknown key(s) {unknown}; known: {known}")
+        try:
+            noise = cfg.pop("depth_noise", None)
+            if noise is None:
+                dn = DepthNoise()
+            elif isinstance(noise, Mapping):
+                bad = sorted(set(noise) - {"a", "b", "z0"})
+                if bad:
+                    raise InputError(f"depth_noise: unknown key(s) {bad}; known: a, b, z0")
+                dn = DepthNoise(**dict(noise))
+            elif isinstance(noise, str) or not hasattr(noise, "__len__") or len(noise) != 3:
                 raise InputError(
-                    f"model.uncertainty.depth_noise must be [a, b, z0] (sigma(z) = a + b max(z - "
-                    f"z0, 0)^2), got {noise!r}"
+                    "depth_noise must be [a, b, z0] (sigma(z) = a + b max(z - z0, 0)^2 metres) "
+                    f"or {{a: .., b: .., z0: ..}}, got {noise!r}"
                 )
-            dn = DepthNoise(*(float(v) for v in vals))
-        return cls(depth_noise=dn, **{k: float(v) for k, v in cfg.items()})
+            else:
+                dn = DepthNoise(*list(noise))
+            return cls(depth_noise=dn, **cfg)
+        except InputError as e:
+            raise ConfigError(f"{prefix}.{e}") from None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -179,8 +208,8 @@ def surface_points(
         )
     v, u = np.nonzero(hit)
     z = depth[v, u].astype(np.float64)
-    x = (u + 0.5 - camera.cx) / camera.fx
-    y = (v + 0.5 - camera.cy) / camera.fy
+    x = (u - camera.cx) / camera.fx  # pixel centres at integer coordinates, as every ray here
+    y = (v - camera.cy) / camera.fy
     dirs_cam = np.stack([x, y, np.ones_like(x)], axis=-1)
     norm = np.linalg.norm(dirs_cam, axis=-1, keepdims=True)
     rot, origin = camera.pose[:3, :3], camera.pose[:3, 3]
@@ -247,8 +276,9 @@ def propagation_terms(
                 [((rgb[1 + 2 * a] - rgb[2 + 2 * a]) / (2 * h)) ** 2 for a in range(3)]
             ).sum(0)
             out["grad_rgb2"][s : s + m] = g2.mean(-1).cpu().numpy()
-            rlv = q["rgb_logvar"].float().reshape(7, m, -1)[0]
-            out["rgb_var"][s : s + m] = torch.exp(rlv).mean(-1).cpu().numpy()
+            if "rgb_logvar" in q:
+                rlv = q["rgb_logvar"].float().reshape(7, m, -1)[0]
+                out["rgb_var"][s : s + m] = torch.exp(rlv).mean(-1).cpu().numpy()
     return out
 
 
@@ -266,8 +296,7 @@ def combine(
     with the camera axis (the module's formulas); ``terms["view_var"]``, when given
     (:func:`view_depth_variance`), is added to the z-depth's variance."""
     st = settings
-    z = np.asarray(z, np.float64)
-    sigma = st.depth_noise.a + st.depth_noise.b * np.clip(z - st.depth_noise.z0, 0, None) ** 2
+    sigma = st.depth_noise.sigma(z)
     sagitta = st.curvature_scale * np.asarray(terms["curvature"], np.float64) * voxel_size**2 / 8
     sdf_var = sigma**2 + sagitta**2 + st.tsdf_scale * np.asarray(terms["tsdf_var"], np.float64)
     slope = np.maximum(np.asarray(terms["slope"], np.float64), st.min_slope)
@@ -343,6 +372,62 @@ def view_depth_variance(
     return out
 
 
+def view_terms(
+    fn: Callable[[Tensor], dict[str, Tensor]],
+    depth: np.ndarray,
+    hit: np.ndarray,
+    camera: Camera,
+    *,
+    voxel_size: float,
+    truncation: float,
+    view_error_deg: float,
+    select: np.ndarray | None = None,
+    device: torch.device | str = "cpu",
+) -> dict[str, np.ndarray]:
+    """Everything :func:`combine` needs for the pixels ``select`` (default ``hit``; a subset of
+    it) of a view whose surface lies at the z-depths ``depth`` where ``hit``: the
+    :func:`propagation_terms` at their surface points, ``view_var``
+    (:func:`view_depth_variance` over the whole ``hit`` image), ``z`` and ``forward``
+    (:func:`surface_points`), each ``(N,)`` in the row-major order of ``select``."""
+    hit = np.asarray(hit, bool)
+    select = hit if select is None else np.asarray(select, bool)
+    if (select & ~hit).any():
+        raise InputError("view_terms: select must be a subset of hit (pixels with a surface)")
+    pts, dirs, z, fw = surface_points(depth, select, camera)
+    terms = propagation_terms(
+        fn, pts, dirs, voxel_size=voxel_size, truncation=truncation, device=device
+    )
+    terms["view_var"] = view_depth_variance(depth, hit, camera, view_error_deg)[select]
+    terms["z"], terms["forward"] = z, fw
+    return terms
+
+
+def maps_of(
+    terms: Mapping[str, np.ndarray],
+    select: np.ndarray,
+    *,
+    voxel_size: float,
+    truncation: float,
+    settings: Propagation,
+) -> dict[str, np.ndarray]:
+    """``(H, W)`` float32 maps of ``u_depth`` and ``u_rgb_total`` from :func:`view_terms` of the
+    pixels ``select`` (:data:`NO_SURFACE`, NaN, elsewhere)."""
+    vals = combine(
+        terms,
+        terms["z"],
+        terms["forward"],
+        voxel_size=voxel_size,
+        truncation=truncation,
+        settings=settings,
+    )
+    maps = {}
+    for k, v in vals.items():
+        img = np.full(select.shape, NO_SURFACE, np.float32)
+        img[select] = v
+        maps[k] = img
+    return maps
+
+
 def propagated_maps(
     fn: Callable[[Tensor], dict[str, Tensor]],
     depth: np.ndarray,
@@ -354,19 +439,11 @@ def propagated_maps(
     settings: Propagation,
     device: torch.device | str = "cpu",
 ) -> dict[str, np.ndarray]:
-    """The rendered ``u_depth`` and ``u_rgb_total`` of a view: ``(H, W)`` float32 maps,
-    :data:`NO_SURFACE_LOGVAR` where ``hit`` is false; :func:`combine` of
-    :func:`propagation_terms` at the surface points of ``depth`` and of
-    :func:`view_depth_variance`."""
-    pts, dirs, z, fw = surface_points(depth, hit, camera)
-    terms = propagation_terms(
-        fn, pts, dirs, voxel_size=voxel_size, truncation=truncation, device=device
+    """The rendered ``u_depth`` and ``u_rgb_total`` of a view of any field ``fn`` whose surface
+    lies at the z-depths ``depth`` where ``hit``: ``(H, W)`` float32 maps, NaN where ``hit`` is
+    false (:func:`view_terms`, :func:`maps_of`)."""
+    kw = {"voxel_size": voxel_size, "truncation": truncation}
+    terms = view_terms(
+        fn, depth, hit, camera, view_error_deg=settings.view_error_deg, device=device, **kw
     )
-    terms["view_var"] = view_depth_variance(depth, hit, camera, settings.view_error_deg)[hit]
-    vals = combine(terms, z, fw, voxel_size=voxel_size, truncation=truncation, settings=settings)
-    maps = {}
-    for k, v in vals.items():
-        img = np.full(hit.shape, NO_SURFACE_LOGVAR, np.float32)
-        img[hit] = v
-        maps[k] = img
-    return maps
+    return maps_of(terms, np.asarray(hit, bool), settings=settings, **kw)
