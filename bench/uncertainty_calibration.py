@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     from uniffield.uncertainty.propagation import Propagation
 
     args.stride_by, args.max_frames_by, args.panels = {}, {}, 0
-    args.train_sequences = []
+    args.train_sequences = ["redkitchen", "teddy"]  # the table's split column, as bench/real.py
     out = args.out or real.REPO / "runs" / "uncertainty_calibration" / time.strftime(
         "%Y%m%d_%H%M%S"
     )

@@ -13,7 +13,7 @@ camera: null          # a JSON camera or list of cameras (cameras.json of a fuse
 #   Raw .npy: rgb 3.7 MB (230 kB), each one-channel layer 1.2 MB (77 kB), the feature map
 #   472 MB float32 / 236 MB float16 (29 / 15 MB); a PNG is 90-180 kB (11-21 kB).
 #   u_depth, u_rgb_total (the propagated uncertainties, docs/uncertainty.md): seven decodes of the
-#   TSDF and colour heads per pixel with a surface; 1.1 to 1.2 times the render of the other layers.
+#   TSDF and colour heads per pixel with a surface; about 1.1 times the render of the other layers.
 layers: [rgb, depth, feature, u_rgb, u_feature, u_tsdf, u_depth, u_rgb_total]
 # layers also written raw, as <layer>_<k>.npy (H x W x C float32; the feature map in
 # feature_dtype): the small ones by default; add

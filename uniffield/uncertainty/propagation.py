@@ -14,8 +14,9 @@ camera, first-order propagation gives:
   voxel^2 / 8)^2 + tsdf_scale T^2 exp(tsdf_logvar)``: the depth sensor's noise at that depth
   (:class:`DepthNoise`; the target of a held-out view is a sensor's depth, so its noise is part
   of what the render cannot know), the discretisation error of a surface of curvature ``kappa``
-  (the sagitta of its arc over one voxel: corners, edges and thin objects, which a grid of that
-  voxel size cannot place exactly) and the network's TSDF variance (``T`` the truncation, metres)
+  (the sagitta of its arc over one voxel, ``kappa`` the sum of the TSDF's absolute second
+  derivatives: corners, edges and thin objects, which a grid of that voxel size cannot place
+  exactly) and the network's TSDF variance (``T`` the truncation, metres)
   weighted by a calibration factor;
 - the ray-depth variance: ``var_t = sigma_sdf^2 / s^2`` with ``s = max(|T grad(tsdf) . d|,
   min_slope)`` the slope of the signed distance along the ray (1 for a ray along the normal, 0 at a
