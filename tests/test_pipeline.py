@@ -199,8 +199,8 @@ def test_demo_writes_everything(tmp_path: Path) -> None:
     assert dense["mesh/fscore"] >= dense["mesh/classical_fscore"] - 0.002
     assert dense["heldout/psnr"] >= dense["heldout/classical_psnr"] - 0.1
     assert summary["dense"]["mesh/fscore"] == dense["mesh/fscore"]
-    # the propagated uncertainties rank the held-out errors (measured 0.60 / 0.42 dense, 0.63 /
-    # 0.49 sparse; the network's own u_tsdf: 0.12 dense)
+    # the propagated uncertainties rank the held-out errors (measured 0.61 / 0.40 dense, 0.64 /
+    # 0.47 sparse; the network's own u_tsdf: 0.12 dense)
     for run_metrics in (sparse, dense):
         assert run_metrics["heldout/spearman_u_rgb_total"] > 0.3
         assert run_metrics["heldout/spearman_u_depth"] > 0.25
