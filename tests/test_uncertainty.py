@@ -293,3 +293,15 @@ def test_view_term_is_the_depth_jump_within_the_view_error() -> None:
     hole[:, 7] = False  # no surface beside the step: no jump is measured across the hole
     assert view_depth_variance(depth, hole, cam, deg)[5, 8] == pytest.approx(0.005**2, rel=1e-3)
     assert not view_depth_variance(depth, hit, cam, 0.0).any()
+
+
+def test_fuse_config_lists_the_propagation_defaults() -> None:
+    """fuse.yaml spells out model.uncertainty; it must say what the code does by default, and
+    render.yaml's nulls must mean the same."""
+    from uniffield.uncertainty.propagation import Propagation
+
+    fuse = OmegaConf.load(CONF / "fuse.yaml")
+    assert Propagation.from_config(fuse.model.uncertainty) == Propagation()
+    render = OmegaConf.load(CONF / "render.yaml")
+    assert set(render.uncertainty) == set(fuse.model.uncertainty)
+    assert Propagation.from_config(render.uncertainty, prefix="uncertainty") == Propagation()
