@@ -93,26 +93,28 @@ class Recorder:
         return {k: v[::step] for k, v in out.items()}
 
 
-def score(data: dict[str, np.ndarray], geometry: dict[str, float], base: Any) -> np.ndarray:
-    """``(len(TSDF_SCALES), len(RGB_SCALES), 2)``: Spearman of ``u_depth`` and ``u_rgb_total``."""
-    from dataclasses import replace
-
+def rhos(data: dict[str, np.ndarray], geometry: dict[str, float], settings: Any) -> tuple:
+    """Spearman of ``u_depth`` with the depth error and of ``u_rgb_total`` with the colour
+    error, the recorded pixels combined with ``settings``."""
     from scipy.stats import spearmanr
 
     from uniffield.uncertainty.propagation import combine
 
+    u = combine(data, settings=settings, **geometry)
+    return (
+        spearmanr(u["u_depth"], data["err_depth"]).statistic,
+        spearmanr(u["u_rgb_total"], data["err_rgb"]).statistic,
+    )
+
+
+def score(data: dict[str, np.ndarray], geometry: dict[str, float], base: Any) -> np.ndarray:
+    """``(len(TSDF_SCALES), len(RGB_SCALES), 2)``: Spearman of ``u_depth`` and ``u_rgb_total``."""
+    from dataclasses import replace
+
     out = np.zeros((len(TSDF_SCALES), len(RGB_SCALES), 2))
     for i, ts in enumerate(TSDF_SCALES):
         for j, rs in enumerate(RGB_SCALES):
-            u = combine(
-                data,
-                data["z"],
-                data["forward"],
-                settings=replace(base, tsdf_scale=ts, rgb_scale=rs),
-                **geometry,
-            )
-            out[i, j, 0] = spearmanr(u["u_depth"], data["err_depth"]).statistic
-            out[i, j, 1] = spearmanr(u["u_rgb_total"], data["err_rgb"]).statistic
+            out[i, j] = rhos(data, geometry, replace(base, tsdf_scale=ts, rgb_scale=rs))
     return out
 
 
@@ -135,23 +137,7 @@ def ablation(data: dict[str, np.ndarray], geometry: dict[str, float], base: Any)
 
     from scipy.stats import spearmanr
 
-    from uniffield.uncertainty.propagation import combine
-
-    rows = []
-    for label, over in ABLATION:
-        terms = (
-            data
-            if over.get("view_error_deg", 1.0)
-            else {k: v for k, v in data.items() if k != "view_var"}
-        )
-        u = combine(terms, data["z"], data["forward"], settings=replace(base, **over), **geometry)
-        rows.append(
-            (
-                label,
-                spearmanr(u["u_depth"], data["err_depth"]).statistic,
-                spearmanr(u["u_rgb_total"], data["err_rgb"]).statistic,
-            )
-        )
+    rows = [(label, *rhos(data, geometry, replace(base, **over))) for label, over in ABLATION]
     rows.append(
         (
             "the network's rendered u_tsdf / u_rgb",

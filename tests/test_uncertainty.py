@@ -206,13 +206,14 @@ def test_curvature_adds_the_sagitta_of_a_sphere() -> None:
     assert np.isnan(terms["grad_rgb2"][0])  # no colour head: no colour terms
     quiet = DepthNoise(0.0, 0.0, 0.0)
     kw = dict(voxel_size=vs, truncation=T)
-    u = combine(terms, np.array([1.0]), np.ones(1), settings=Propagation(depth_noise=quiet), **kw)
+    terms["z"], terms["forward"] = np.array([1.0]), np.ones(1)
+    u = combine(terms, settings=Propagation(depth_noise=quiet), **kw)
     sag = (2 / R) * vs**2 / 8
     assert u["u_depth"][0] == pytest.approx(np.log(sag**2), abs=0.05)
     twice = Propagation(depth_noise=quiet, curvature_scale=2.0)
-    assert combine(terms, np.array([1.0]), np.ones(1), settings=twice, **kw)["u_depth"][
-        0
-    ] == pytest.approx(np.log(4 * sag**2), abs=0.05)
+    assert combine(terms, settings=twice, **kw)["u_depth"][0] == pytest.approx(
+        np.log(4 * sag**2), abs=0.05
+    )
 
 
 def test_surface_points_unproject_through_the_pose() -> None:

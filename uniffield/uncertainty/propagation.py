@@ -285,25 +285,24 @@ def propagation_terms(
 
 def combine(
     terms: Mapping[str, np.ndarray],
-    z: np.ndarray,
-    forward: np.ndarray,
     *,
     voxel_size: float,
     truncation: float,
     settings: Propagation,
 ) -> dict[str, np.ndarray]:
     """``u_depth`` and ``u_rgb_total`` (``(N,)`` float32 log-variances) from
-    :func:`propagation_terms` at points of z-depth ``z`` whose rays have cosine ``forward``
-    with the camera axis (the module's formulas); ``terms["view_var"]``, when given
-    (:func:`view_depth_variance`), is added to the z-depth's variance."""
+    :func:`propagation_terms` at points of z-depth ``terms["z"]`` whose rays have cosine
+    ``terms["forward"]`` with the camera axis (the module's formulas); ``terms["view_var"]``
+    (:func:`view_depth_variance`), when given and ``settings.view_error_deg > 0``, is added to
+    the z-depth's variance."""
     st = settings
-    sigma = st.depth_noise.sigma(z)
+    sigma = st.depth_noise.sigma(terms["z"])
     sagitta = st.curvature_scale * np.asarray(terms["curvature"], np.float64) * voxel_size**2 / 8
     sdf_var = sigma**2 + sagitta**2 + st.tsdf_scale * np.asarray(terms["tsdf_var"], np.float64)
     slope = np.maximum(np.asarray(terms["slope"], np.float64), st.min_slope)
     var_t = np.maximum(sdf_var, 1e-12) / slope**2
-    var_z = var_t * np.asarray(forward, np.float64) ** 2
-    if "view_var" in terms:
+    var_z = var_t * np.asarray(terms["forward"], np.float64) ** 2
+    if "view_var" in terms and st.view_error_deg > 0:
         var_z = var_z + np.asarray(terms["view_var"], np.float64)
     u_depth = np.log(var_z)
     var_x = (st.position_voxels * voxel_size) ** 2 + np.minimum(var_t, truncation**2)
@@ -333,7 +332,8 @@ def propagate(
     no colour)."""
     kw = dict(voxel_size=voxel_size, truncation=truncation)
     terms = propagation_terms(fn, points, dirs, device=device, chunk=chunk, **kw)
-    return combine(terms, z, forward, settings=settings, **kw)
+    terms["z"], terms["forward"] = np.asarray(z), np.asarray(forward)
+    return combine(terms, settings=settings, **kw)
 
 
 def view_depth_variance(
@@ -413,14 +413,7 @@ def maps_of(
 ) -> dict[str, np.ndarray]:
     """``(H, W)`` float32 maps of ``u_depth`` and ``u_rgb_total`` from :func:`view_terms` of the
     pixels ``select`` (:data:`NO_SURFACE`, NaN, elsewhere)."""
-    vals = combine(
-        terms,
-        terms["z"],
-        terms["forward"],
-        voxel_size=voxel_size,
-        truncation=truncation,
-        settings=settings,
-    )
+    vals = combine(terms, voxel_size=voxel_size, truncation=truncation, settings=settings)
     maps = {}
     for k, v in vals.items():
         img = np.full(select.shape, NO_SURFACE, np.float32)
