@@ -52,7 +52,7 @@ def test_every_component_option_instantiates(compose, kind: str, tmp_path) -> No
             overrides += ["dataset.num_frames=2", "dataset.width=64", "dataset.height=48"]
         cfg = (
             compose("fuse", overrides)
-            if kind in ("dataset", "backend", "renderer")
+            if kind in ("dataset", "backend", "renderer", "uncertainty")
             else compose("fuse", [f"+{kind}={option}"])
         )
         extra = RUNTIME_ARGS.get(kind, {})

@@ -13,12 +13,15 @@ from typing import Any
 
 SUBCOMMANDS: dict[str, str] = {
     "demo": "the whole pipeline on an unseen synthetic test scene (the main job)",
+    "eval": "the paper's evaluation: image, feature, geometry and uncertainty metrics of a "
+    "checkpoint and an uncertainty method on unseen synthetic test scenes (tables, plots)",
     "export": "write a scene (default: synthetic) in a real-data layout (scannet, tum, ...)",
     "fuse": "fuse a scene's RGB-D frames into a volume (or, with model.checkpoint, a learned "
     "field), extract and score the mesh",
     "mesh": "the mesh of a saved learned field, coloured by rgb or an uncertainty",
     "plugins": "list registered components by kind, their distributions, and plugin errors",
     "render": "render a saved learned field (rgb, depth, feature, uncertainties) at cameras",
+    "report": "tables (Markdown, CSV) and sparsification plots of an evaluation sweep's runs",
     "train": "train the learned field (Lightning); experiment=synthetic_small on a CPU",
 }
 
@@ -40,6 +43,9 @@ examples:
   uniffield export layout=tum dataset.scene=3 out=runs/export-tum
   uniffield fuse --cfg job          # print the composed config
   uniffield fuse -m grid.voxel_size=0.04,0.08   # a sweep
+  uniffield eval model.checkpoint=shipped eval.scenes=10 uncertainty=mc_dropout out=runs/eval-mc
+  uniffield eval -m uncertainty=heteroscedastic,random eval.m_ref=10,25 out=runs/my-sweep
+  uniffield report runs/my-sweep   # tables and plots of a sweep's metrics.json files
 
 Configuration groups: dataset, backend, encoder, teacher, text_encoder, refiner, head,
 uncertainty, renderer, policy, experiment, trainer, debug (see docs/configuration.md).
@@ -86,6 +92,60 @@ def _plugins_command(args: list[str]) -> int:
         )
         if p.error:
             console.print(f"    error: {p.error}", markup=False, highlight=False)
+    return 0
+
+
+REPORT_DESCRIPTION = """\
+Collects every metrics.json under SWEEP_DIR (the run directories of a sweep, e.g. of
+`uniffield eval -m ...`), writes tables.md, alignment.csv, uncertainty.csv, tsdf3d.csv and
+sparsification_<modality>_mref<M>.png (where curves.json files exist) to --out, and prints the
+Markdown tables and the paths written. Run directories without metrics.json (interrupted runs)
+are skipped and listed. See docs/evaluation.md."""
+
+
+def _report_command(args: list[str]) -> int:
+    import argparse
+    from pathlib import Path
+
+    parser = argparse.ArgumentParser(
+        prog="uniffield report",
+        description=REPORT_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("sweep_dir", type=Path, help="the sweep (or run) folder")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output folder (default: SWEEP_DIR itself)"
+    )
+    try:
+        ns = parser.parse_args(args)
+    except SystemExit as e:  # --help, or a usage error (argparse printed it)
+        return e.code if isinstance(e.code, int) else 2
+    from uniffield.errors import UniFFieldError
+    from uniffield.eval import report
+
+    sweep: Path = ns.sweep_dir
+    if not sweep.is_dir():
+        _error("report", UniFFieldError(f"{sweep} is not a folder"))
+        return 2
+    try:
+        rows = report.collect(sweep)
+        if not rows:
+            _error("report", UniFFieldError(f"no metrics.json under {sweep}"))
+            return 2
+        skipped = report.incomplete_runs(sweep)
+        paths = report.write_report(rows, ns.out or sweep, sweep_dir=sweep, skipped=skipped)
+    except UniFFieldError as e:
+        _error("report", e)
+        return 2
+    if skipped:
+        print(
+            f"uniffield report: skipped {len(skipped)} run(s) without metrics.json: "
+            + ", ".join(skipped),
+            file=sys.stderr,
+        )
+    print(paths["tables"].read_text())
+    for path in paths.values():
+        print(f"wrote {path}")
     return 0
 
 
@@ -217,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if sub == "plugins":
             return _plugins_command(rest)
+        if sub == "report":
+            return _report_command(rest)
         return _hydra_command(sub, rest)
     except BrokenPipeError:  # the output went to `head` or similar, which stopped reading
         import os

@@ -73,9 +73,14 @@ class Head(Protocol):
 
 @runtime_checkable
 class UncertaintyMethod(Protocol):
-    """Turns a plain per-sample loss into the method's training loss."""
+    """An uncertainty method's two roles: the training loss (a plain per-sample loss into the
+    method's loss) and the estimate at inference (the field's outputs at a request, their
+    uncertainties as log-variances; :mod:`uniffield.uncertainty.estimate`, whose
+    :class:`~uniffield.uncertainty.estimate.Estimator` is the base to derive from)."""
 
     def loss(self, plain: torch.Tensor, log_variance: torch.Tensor | None) -> torch.Tensor: ...
+
+    def estimate(self, field: Any, request: Any) -> dict[str, Any]: ...
 
 
 @runtime_checkable

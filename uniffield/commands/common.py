@@ -21,6 +21,7 @@ from omegaconf import DictConfig
 
 from uniffield.data.base import Scene
 from uniffield.errors import ConfigError, InputError
+from uniffield.shipped import checkpoint_path
 from uniffield.types import Camera, RGBDFrame, VoxelGrid
 
 log = logging.getLogger("uniffield")
@@ -316,36 +317,6 @@ def load_cameras(spec: Any) -> list[Camera]:
 # ----------------------------------------------------------------------------- checkpoints
 
 
-#: The checkpoints shipped with the repository, by ``model.checkpoint`` name: folders of
-#: ``checkpoints/`` (each with ``model.ckpt`` and a README of its recipe and quality).
-SHIPPED = {"shipped": "synthetic_small", "shipped_4cm": "mixed_4cm"}
-
-
-def shipped_checkpoint(name: str = "shipped") -> Path:
-    """A checkpoint shipped with the repository (:data:`SHIPPED`; ``shipped``:
-    ``checkpoints/synthetic_small/model.ckpt``)."""
-    import uniffield
-
-    root = Path(uniffield.__file__).resolve().parents[1] / "checkpoints"
-    return root / SHIPPED[name] / "model.ckpt"
-
-
-def checkpoint_path(value: Any) -> Path:
-    """``model.checkpoint``: a path, or the name of a shipped checkpoint (:data:`SHIPPED`:
-    ``shipped`` for 8 cm, ``shipped_4cm``)."""
-    name = str(value)
-    p = shipped_checkpoint(name) if name in SHIPPED else Path(name)
-    if not p.is_file():
-        hint = (
-            " (the shipped checkpoints live in the source repository; run from a clone, or pass "
-            "model.checkpoint=<your .ckpt>)"
-            if name in SHIPPED
-            else f" (or name a shipped one: {', '.join(SHIPPED)})"
-        )
-        raise InputError(f"model.checkpoint: {p} not found{hint}")
-    return p
-
-
 #: The TSDF gate ``model.prior_weight=auto`` gives checkpoints trained before the gate existed
 #: (on the real scans of ``bench/real.py`` it lifts the shipped 8 cm model's mesh F-score above
 #: classical fusion's; their colour stays ungated, which keeps their synthetic PSNR).
@@ -398,6 +369,22 @@ def learned(cfg: DictConfig) -> bool:
     return cfg.get("model") is not None and cfg.model.get("checkpoint") is not None
 
 
+def use_uncertainty(field: Any, cfg: DictConfig) -> Any:
+    """Set ``uncertainty=<method>`` (the config group; :mod:`uniffield.uncertainty.estimate`) as
+    ``field``'s :attr:`~uniffield.field.FeatureField.uncertainty_method`, before any frame is
+    integrated (an ensemble's members follow the field from its first frame); returns it.
+    ``heteroscedastic`` and ``none`` leave the heads' own log-variances (no method)."""
+    from uniffield import plugins
+
+    node = cfg.get("uncertainty")
+    name = None if node is None else (node if isinstance(node, str) else node.get("name"))
+    if name in (None, "none", "heteroscedastic"):
+        return None
+    method = plugins.registries().build("uncertainty", node)
+    field.uncertainty_method = method
+    return method
+
+
 def load_field(cfg: DictConfig, who: str) -> Any:
     from uniffield.field import FeatureField
 
@@ -406,7 +393,9 @@ def load_field(cfg: DictConfig, who: str) -> Any:
     p = Path(str(cfg.field))
     if not p.is_file():
         raise InputError(f"field: {p} not found")
-    return FeatureField.load(p, device=check_device(cfg.device))
+    field = FeatureField.load(p, device=check_device(cfg.device))
+    use_uncertainty(field, cfg)
+    return field
 
 
 def mesh_extend(value: Any, key: str) -> int:

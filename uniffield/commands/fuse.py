@@ -52,6 +52,7 @@ from uniffield.commands.common import (
     say,
     stream_frames,
     summary,
+    use_uncertainty,
 )
 from uniffield.commands.panels import render_panels
 from uniffield.data.base import Scene
@@ -470,6 +471,7 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
     )
     field.extend = mesh_extend(cfg.model.get("mesh_extend"), "model.mesh_extend")
     field.uncertainty = Propagation.from_config(mcfg.get("uncertainty"))
+    use_uncertainty(field, cfg)
     teacher = None
     if model.feature_dim:
         teacher = regs.build("teacher", module.config["teacher"])

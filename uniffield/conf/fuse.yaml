@@ -3,6 +3,7 @@ defaults:
   - dataset: synthetic
   - backend: dense
   - renderer: mesh
+  - uncertainty: heteroscedastic  # the learned field's method: mc_dropout, ensemble, indicator_only, random
   - _self_
   - experiment: null
   - debug: null

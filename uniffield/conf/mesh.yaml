@@ -1,5 +1,6 @@
 # uniffield mesh field=<file.uff> [color=rgb]: the decoded-TSDF mesh of a saved learned field.
 defaults:
+  - uncertainty: heteroscedastic  # mc_dropout, indicator_only, random (ensemble: fuse)
   - _self_
   - override hydra/job_logging: uniffield
 

@@ -1,5 +1,6 @@
 # uniffield render field=<file.uff> camera=<cameras.json[:index]>: render a saved learned field.
 defaults:
+  - uncertainty: heteroscedastic  # mc_dropout, indicator_only, random (ensemble: fuse)
   - _self_
   - override hydra/job_logging: uniffield
 

@@ -28,6 +28,7 @@ from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, DecodedTsdfCache, Deco
 from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, MODES, ChunkPlan, RefinedVolume
 from uniffield.field.statistics import InputStatistics, feature_groups
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
+from uniffield.uncertainty.estimate import Request
 from uniffield.uncertainty.propagation import PROPAGATED_LAYERS, Propagation, maps_of, view_terms
 
 #: The layers :meth:`FeatureField.render` returns by default.
@@ -175,6 +176,7 @@ class FeatureField:
         )
         #: frames integrated so far
         self.frames_integrated = 0
+        self._method: Any = None
 
     def __copy__(self) -> FeatureField:
         """A shallow copy: the volumes are shared, the settings and counters are its own (as
@@ -183,6 +185,53 @@ class FeatureField:
         new.__dict__.update(self.__dict__)
         for k in ("_stats", "_volume", "_cache"):
             setattr(new, k, copy.copy(getattr(self, k)))
+        return new
+
+    # ------------------------------------------------------------------ uncertainty method
+    @property
+    def uncertainty_method(self) -> Any:
+        """The inference role of an uncertainty method (:mod:`uniffield.uncertainty.estimate`)
+        that :meth:`query` and :meth:`render` go through; ``None`` (the default): the heads'
+        own log-variances, as ``heteroscedastic`` gives them. Setting it binds the method to
+        this field (an ensemble builds its members' fields: set it before integrating)."""
+        return self._method
+
+    @uncertainty_method.setter
+    def uncertainty_method(self, method: Any) -> None:
+        if method is not None:
+            if not callable(getattr(method, "estimate", None)):
+                raise InputError(
+                    f"FeatureField.uncertainty_method: {type(method).__name__} has no estimate() "
+                    "(the inference role of uniffield.interfaces.UncertaintyMethod)"
+                )
+            bind = getattr(method, "bind", None)
+            if bind is not None:
+                bind(self)
+        self._method = method
+
+    def realisation(self, refine: Any = None, volume: Tensor | None = None) -> FeatureField:
+        """This field with another ``V_psi``: refined from the same input volumes by ``refine``
+        (e.g. with dropout on, :func:`uniffield.uncertainty.sampling.mc_dropout_refine`), or
+        ``volume`` ``(C_psi, X, Y, Z)`` as it is. The statistics and settings are shared (read
+        them, do not integrate into the realisation); the decoded-TSDF cache is its own; it has
+        no uncertainty method (its outputs are its heads'). What a sampling method's
+        realisations are."""
+        if (refine is None) == (volume is None):
+            raise InputError("FeatureField.realisation: give either refine or volume")
+        self.refined()  # up to date: the copy then sees no dirty input block
+        if volume is None:
+            volume = self._plan.refine_volume(
+                self._stats.input_volumes,
+                refine,
+                int(self.model.field_channels),
+                dtype=self.refined_dtype,
+                device=self.device,
+            )
+        new = copy.copy(self)
+        new._volume.volume = volume
+        new._volume.pending = []
+        new._cache = DecodedTsdfCache(new._decoder, new._plan)
+        new._method = None
         return new
 
     # ------------------------------------------------------------------ construction
@@ -415,6 +464,8 @@ class FeatureField:
         self.frames_integrated += 1
         if self.mode == "average":
             self._refreshed(self._volume.add(prep))
+        if self._method is not None:
+            self._method.integrate(self, frame)
 
     def input_volumes(
         self, lo: Sequence[int] | None = None, hi: Sequence[int] | None = None
@@ -549,7 +600,18 @@ class FeatureField:
             InputError: when ``points`` is not ``(N, 3)`` or holds non-finite values.
         """
         p, as_numpy = self._decoder.check_points(points)  # before refining
-        return self._decoder.evaluate(self.field_fn, p, as_numpy, self.query_chunk)
+
+        def run(field: FeatureField, keys: Any) -> dict[str, Any]:
+            return field._decoder.evaluate(field.field_fn, p, False, field.query_chunk)
+
+        out = self._estimate(Request("points", run, points=p))
+        return {k: v.cpu().numpy() for k, v in out.items()} if as_numpy else out
+
+    def _estimate(self, request: Request) -> dict[str, Any]:
+        """``request`` through :attr:`uncertainty_method` (one plain pass without one)."""
+        if self._method is None:
+            return request.run(self, request.keys)
+        return self._method.estimate(self, request)
 
     # ------------------------------------------------------------------ rendering
     def _render_maps(
@@ -606,9 +668,19 @@ class FeatureField:
         if not isinstance(camera, Camera):
             raise InputError(f"FeatureField.render: expected a Camera, got {type(camera).__name__}")
         layers = [layers] if isinstance(layers, str) else list(layers)
+
+        def run(field: FeatureField, keys: Any) -> dict[str, Any]:
+            return field._render(camera, keys, fast, options)
+
+        return self._estimate(Request("render", run, layers, camera=camera, fast=fast))
+
+    def _render(
+        self, camera: Camera, layers: Sequence[str], fast: bool, options: dict[str, Any]
+    ) -> dict[str, np.ndarray]:
+        """One plain render of this field's heads (:meth:`render` without the method)."""
         heads = sorted({HEAD_OF_LAYER[k] for k in layers if k in HEAD_OF_LAYER})
         propagated = [k for k in layers if k in PROPAGATED_LAYERS]
-        if propagated and fast:
+        if fast and (propagated or "surface_depth" in layers):
             options = {**options, "surface_depth": True}
         maps = self._render_maps(camera, fast, options, heads)
         if propagated:

@@ -24,12 +24,14 @@ import torch
 from torch import Tensor
 
 from uniffield.errors import ConfigError, InputError
+from uniffield.uncertainty.estimate import Estimator
 
 __all__ = [
     "Heteroscedastic",
     "PlainLoss",
     "bernoulli_blend",
     "heteroscedastic_loss",
+    "inference_loss",
     "reduce_loss",
 ]
 
@@ -122,10 +124,11 @@ def reduce_loss(loss: Tensor, reduction: str = "mean") -> Tensor:
     raise ConfigError(f"loss reduction must be one of {REDUCTIONS}, got {reduction!r}")
 
 
-class Heteroscedastic:
+class Heteroscedastic(Estimator):
     """Uncertainty method ``heteroscedastic``: the heteroscedastic loss, Bernoulli(p)-blended.
 
-    Implements :class:`~uniffield.interfaces.UncertaintyMethod`.
+    Implements :class:`~uniffield.interfaces.UncertaintyMethod`. At inference
+    (:class:`~uniffield.uncertainty.estimate.Estimator`) the heads' own log-variances, one pass.
 
     Args:
         p: per-sample probability of the heteroscedastic loss (else the plain loss);
@@ -185,7 +188,7 @@ class Heteroscedastic:
         return f"Heteroscedastic(p={self.p}, reduction={self.reduction!r}, seed={self.seed})"
 
 
-class PlainLoss:
+class PlainLoss(Estimator):
     """The plain loss: the reduction of ``plain``; any log-variance is ignored.
 
     What the model uses when the uncertainty component is ``None`` (``uncertainty=none``, whose
@@ -207,3 +210,10 @@ class PlainLoss:
 
     def __repr__(self) -> str:
         return f"PlainLoss(reduction={self.reduction!r})"
+
+
+def inference_loss(p: float) -> Heteroscedastic:
+    """The training role of an inference-time method (MC dropout, ensembles, the baselines):
+    the heteroscedastic loss with ``p``, so that one trained model serves every method, its
+    aleatoric part included."""
+    return Heteroscedastic(p=p)

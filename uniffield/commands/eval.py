@@ -1,0 +1,322 @@
+"""``uniffield eval``: the paper's evaluation of a checkpoint and an uncertainty method.
+
+On ``eval.scenes`` unseen synthetic test scenes: ``eval.m_ref`` reference frames (evenly spaced
+along the scan) are integrated into a :class:`~uniffield.field.FeatureField` with the method of
+``uncertainty=<name>`` (:mod:`uniffield.uncertainty.estimate`); ``eval.targets`` of the other
+frames are rendered and scored against their ground truth (colour, exact depth, the teacher's
+features) by :mod:`uniffield.eval.suite`; the mesh is scored against the scene's mesh culled to
+what the references saw, and the decoded TSDF and its uncertainty at every voxel against the
+exact TSDF (observed voxels and all voxels). ``model.depth_guidance=false`` needs a checkpoint
+trained so (the ablation).
+
+Outputs in ``out``: ``scenes/<name>.json`` (one per scene, written as it finishes: a run started
+again skips the scenes done), ``metrics.json`` (flat keys, ``docs/evaluation.md``),
+``curves.json`` (the mean sparsification curves), ``tables.md`` and the CSVs of
+:func:`uniffield.eval.report.write_report`, and pictures: ``sparsification.png``,
+``error_uncertainty.png`` (the first scene's views), ``tsdf_slice.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from uniffield.commands.common import (
+    check_device,
+    load_learned,
+    run_dir,
+    say,
+    use_uncertainty,
+)
+from uniffield.errors import ConfigError
+
+#: The render layers of a target view (those the model has).
+LAYERS = ("rgb", "depth", "opacity", "u_rgb", "u_tsdf", "feature", "u_feature")
+
+
+def _int(e: Any, key: str, default: int, minimum: int) -> int:
+    v = e.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+        raise ConfigError(f"eval.{key} must be an integer >= {minimum}, got {v!r}")
+    return int(v)
+
+
+def settings(cfg: DictConfig) -> dict[str, Any]:
+    """The checked ``eval.*`` settings of ``uniffield eval``."""
+    e = cfg.get("eval") or {}
+    return {
+        "scenes": _int(e, "scenes", 10, 1),
+        "first_scene": _int(e, "first_scene", 0, 0),
+        "m_ref": _int(e, "m_ref", 10, 1),
+        "targets": _int(e, "targets", 3, 1),
+        "pictures": _int(e, "pictures", 3, 0),
+        "fast": bool(e.get("fast", True)),
+        "resume": bool(e.get("resume", True)),
+        "volume": bool(e.get("volume", True)),
+    }
+
+
+def _command_line_keys() -> set[str]:
+    """The ``dataset.*`` keys given on the command line (they win over ``eval.synthetic``)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        task = HydraConfig.get().overrides.task
+    except Exception:  # not run through Hydra (tests calling run() directly)
+        return set()
+    keys = set()
+    for o in task:
+        k = str(o).split("=", 1)[0].lstrip("+~")
+        if k.startswith("dataset."):
+            keys.add(k.split(".", 1)[1])
+    return keys
+
+
+def scene_configs(cfg: DictConfig, ev: dict[str, Any]) -> list[dict[str, Any]]:
+    """The dataset config of each scene evaluated: synthetic scenes ``first_scene`` ..
+    ``first_scene + scenes - 1`` of ``dataset.split`` with ``eval.synthetic`` applied (keys not
+    given on the command line)."""
+    base = OmegaConf.to_container(cfg.dataset, resolve=True)
+    assert isinstance(base, dict)
+    if base.get("name") != "synthetic":
+        raise ConfigError(
+            f"uniffield eval: dataset={base.get('name')}: only synthetic scenes are evaluated "
+            "with ground truth so far; real scans: uniffield fuse eval.holdout_every=5 and "
+            "python bench/real.py (docs/evaluation.md)"
+        )
+    syn = OmegaConf.to_container(cfg.eval.get("synthetic") or {}, resolve=True)
+    given = _command_line_keys()
+    assert isinstance(syn, dict)
+    base.update({k: v for k, v in syn.items() if k not in given})
+    first = ev["first_scene"]
+    return [{**base, "scene": first + i} for i in range(ev["scenes"])]
+
+
+def split_frames(n: int, m_ref: int, targets: int) -> tuple[list[int], list[int]]:
+    """Reference and target frame indices of a scene of ``n`` frames: ``m_ref`` evenly spaced
+    references (``linspace(0, n - 1)`` rounded) and ``targets`` evenly spaced among the rest.
+
+    Raises:
+        ConfigError: when the scene has too few frames.
+    """
+    if m_ref + targets > n:
+        raise ConfigError(
+            f"eval.m_ref={m_ref} + eval.targets={targets} frames exceed the scene's {n} "
+            "(set dataset.num_frames higher)"
+        )
+    ref = sorted({int(i) for i in np.linspace(0, n - 1, m_ref).round()})
+    free = [i for i in range(n) if i not in set(ref)]
+    tgt = sorted({free[int(k)] for k in np.linspace(0, len(free) - 1, targets).round()})
+    return ref, tgt
+
+
+def _ground_truth_scene(regs: Any, dcfg: dict[str, Any]) -> Any:
+    """The scene with exact depth for the targets (the same scene without sensor noise)."""
+    if not (dcfg.get("noise") or dcfg.get("sensor")):
+        return None
+    return regs.build("dataset", {**dcfg, "noise": False, "sensor": None})
+
+
+def _teacher(module: Any, regs: Any, scene: Any) -> Any:
+    if not module.model.feature_dim:
+        return None
+    teacher = regs.build("teacher", module.config["teacher"])
+    names = scene.class_names()
+    if teacher is not None and names and hasattr(teacher, "set_class_names"):
+        teacher.set_class_names(names)
+    return teacher
+
+
+def evaluate_scene(
+    cfg: DictConfig,
+    ev: dict[str, Any],
+    module: Any,
+    dcfg: dict[str, Any],
+    regs: Any,
+    pictures: Path | None = None,
+) -> dict[str, Any]:
+    """Every score of one scene (:mod:`uniffield.eval.suite`), JSON-able."""
+    import torch
+
+    from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
+    from uniffield.eval.suite import score_view, score_volume
+    from uniffield.field import FeatureField
+    from uniffield.training.data import scene_grid
+
+    device = check_device(cfg.device)
+    model = module.model
+    scene = regs.build("dataset", dcfg)
+    truth = _ground_truth_scene(regs, dcfg)
+    ref_idx, tgt_idx = split_frames(len(scene), ev["m_ref"], ev["targets"])
+    vs = cfg.model.get("voxel_size")
+    voxel = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
+    grid = scene_grid(scene, voxel, int(getattr(model.refiner, "multiple_of", 1)))
+    field = FeatureField(model, grid, device=device, config=module.config)
+    method = use_uncertainty(field, cfg)
+    teacher = _teacher(module, regs, scene)
+    refs = [scene.get_frame(i) for i in ref_idx]
+    t0 = time.perf_counter()
+    for f in refs:
+        field.integrate(f)
+    field.refined()
+    integrate_s = time.perf_counter() - t0
+    layers = [k for k in LAYERS if model.feature_dim or "feature" not in k]
+    views: list[dict[str, Any]] = []
+    shown: list[dict[str, Any]] = []
+    render_s = []
+    for i in tgt_idx:
+        frame = (truth or scene).get_frame(i)
+        cam = frame.camera
+        t0 = time.perf_counter()
+        maps = field.render(cam, layers, fast=ev["fast"])
+        render_s.append(time.perf_counter() - t0)
+        hit = maps["opacity"][..., 0] > 0.5  # the render has a surface there
+        rgb = frame.rgb.astype(np.float32) / 255.0
+        feat = None
+        if teacher is not None and frame.labels is not None:
+            t = teacher.upsample(teacher.features(frame), (cam.height, cam.width))
+            feat = np.moveaxis(np.asarray(t, np.float32), 0, -1)
+        row = score_view(maps, rgb, frame.depth, hit, feat)
+        row["frame"] = int(i)
+        views.append(row)
+        if pictures is not None and len(shown) < ev["pictures"]:
+            valid = hit & (frame.depth > 0)
+            shown.append(
+                {
+                    "target": rgb,
+                    "rgb": np.clip(maps["rgb"], 0, 1),
+                    "error": np.abs(np.clip(maps["rgb"], 0, 1) - rgb).mean(-1),
+                    "uncertainty": maps["u_rgb"][..., 0],
+                    "valid": valid,
+                }
+            )
+    out: dict[str, Any] = {
+        "scene": scene.name,
+        "references": ref_idx,
+        "targets": tgt_idx,
+        "views": views,
+    }
+    mesh = field.mesh(color=None)
+    if hasattr(scene, "gt_mesh"):
+        m = cfg.metrics
+        gt = cull_mesh_to_observed(scene.gt_mesh(), refs)
+        mm = mesh_metrics(mesh, gt, float(m.threshold), float(m.sample_spacing))
+        out["mesh"] = {k: mm[f"mesh/{k}"] for k in ("fscore", "precision", "recall")}
+    if ev["volume"] and hasattr(scene, "gt_tsdf"):
+        centres = torch.from_numpy(grid.voxel_centers().reshape(-1, 3)).float().to(device)
+        q = field.query(centres)
+        pred = q["tsdf"].reshape(grid.dims).cpu().numpy()
+        logvar = q["tsdf_logvar"].reshape(grid.dims).cpu().numpy()
+        exact = scene.gt_tsdf(grid, field.truncation)
+        observed = field.observed().cpu().numpy()
+        out["volume"] = score_volume(pred, exact, logvar, observed)
+        if pictures is not None:
+            _tsdf_picture(pictures / "tsdf_slice.png", pred, exact, logvar, observed, voxel)
+    cost = {"cost/integrate_s": integrate_s, "cost/render_s": float(np.median(render_s))}
+    if method is not None:
+        cost.update({f"cost/{k}": v for k, v in method.stats().items()})
+    out["cost"] = cost
+    if pictures is not None and shown:
+        from uniffield.eval.plots import plot_error_uncertainty
+
+        plot_error_uncertainty(shown, pictures / "error_uncertainty.png")
+    return out
+
+
+def _tsdf_picture(
+    path: Path,
+    pred: np.ndarray,
+    exact: np.ndarray,
+    logvar: np.ndarray,
+    observed: np.ndarray,
+    voxel: float,
+) -> None:
+    from uniffield.eval.plots import plot_tsdf_slice
+
+    plot_tsdf_slice(np.abs(pred - exact), logvar, path, observed=observed, voxel_size=voxel)
+
+
+def meta(cfg: DictConfig, ev: dict[str, Any], module: Any) -> dict[str, Any]:
+    """The ``meta/*`` keys of ``metrics.json`` (what :mod:`uniffield.eval.report` groups by)."""
+    node = cfg.get("uncertainty")
+    name = "heteroscedastic" if node is None else str(node.get("name"))
+    return {
+        "meta/uncertainty": name,
+        "meta/m_ref": ev["m_ref"],
+        "meta/depth_guidance": bool(module.model.depth_guidance),
+        "meta/checkpoint": str(cfg.model.checkpoint),
+        "meta/dataset": str(cfg.dataset.name),
+        "meta/split": str(cfg.dataset.get("split", "")),
+        "meta/scenes": ev["scenes"],
+        "meta/targets": ev["targets"],
+        "meta/fast": ev["fast"],
+    }
+
+
+def run(cfg: DictConfig) -> dict[str, Any]:
+    """``uniffield eval``: see the module docstring."""
+    from rich.progress import Progress
+
+    from uniffield import plugins
+    from uniffield.eval.suite import summarize
+    from uniffield.io_utils import atomic_write_text, write_metrics
+
+    if cfg.model.get("checkpoint") is None:
+        raise ConfigError("uniffield eval: model.checkpoint=<.ckpt or shipped> is required")
+    ev = settings(cfg)
+    out = run_dir(cfg)
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    _, module = load_learned(cfg.model)
+    regs = plugins.registries()
+    configs = scene_configs(cfg, ev)
+    results = []
+    with Progress(disable=not bool(cfg.get("progress", True))) as bar:
+        task = bar.add_task("uniffield eval: scenes", total=len(configs))
+        for k, dcfg in enumerate(configs):
+            path = out / "scenes" / f"{dcfg['split']}-{dcfg['scene']:04d}.json"
+            if ev["resume"] and path.is_file():
+                try:
+                    results.append(json.loads(path.read_text()))
+                    bar.advance(task)
+                    continue
+                except json.JSONDecodeError:
+                    say(f"uniffield eval: {path} is unreadable; evaluating the scene again")
+            pictures = out if k == 0 else None
+            res = evaluate_scene(cfg, ev, module, dcfg, regs, pictures)
+            atomic_write_text(path, json.dumps(res, allow_nan=True))
+            results.append(res)
+            bar.advance(task)
+    metrics, curves = summarize(results)
+    metrics = {**meta(cfg, ev, module), **metrics}
+    write_metrics(out / "metrics.json", metrics)
+    atomic_write_text(out / "curves.json", json.dumps(curves, indent=1))
+    _pictures_and_tables(out, metrics, curves)
+    keys = ("psnr", "fscore", "ause_mae/rgb", "spearman/rgb", "spearman/tsdf", "spearman/feature")
+    shown = ", ".join(f"{k}={metrics[k]:.4g}" for k in keys if k in metrics)
+    say(f"uniffield eval: {metrics['meta/uncertainty']}, {len(results)} scenes: {shown}")
+    say(f"uniffield eval: outputs in {out.resolve()}")
+    return metrics
+
+
+def _pictures_and_tables(out: Path, metrics: dict[str, Any], curves: dict[str, Any]) -> None:
+    """``sparsification.png`` (oracle against the method, per modality) and the tables."""
+    if curves:
+        from uniffield.eval.plots import plot_sparsification
+
+        name = str(metrics["meta/uncertainty"])
+        plot_sparsification(
+            {mod: {name: c} for mod, c in curves.items()},
+            out / "sparsification.png",
+            title=f"{name}, M_ref {metrics['meta/m_ref']}",
+        )
+    try:
+        from uniffield.eval.report import write_report
+    except ImportError:  # pragma: no cover - the report module ships with the package
+        return
+    rows = [{**metrics, "meta/run": "."}]
+    write_report(rows, out)
