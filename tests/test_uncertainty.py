@@ -267,7 +267,7 @@ def test_propagation_settings_from_config_refuse_bad_values() -> None:
         with pytest.raises(ConfigError, match=message):
             Propagation.from_config(cfg)
     with pytest.raises(ConfigError, match=r"^uncertainty.view_error_deg"):
-        Propagation.from_config({"view_error_deg": -1}, prefix="uncertainty")
+        Propagation.from_config({"view_error_deg": -1}, prefix="uncertainty")  # any prefix
     with pytest.raises(InputError, match="min_slope"):
         Propagation(min_slope=0.0)
 
@@ -304,5 +304,7 @@ def test_fuse_config_lists_the_propagation_defaults() -> None:
     fuse = OmegaConf.load(CONF / "fuse.yaml")
     assert Propagation.from_config(fuse.model.uncertainty) == Propagation()
     render = OmegaConf.load(CONF / "render.yaml")
-    assert set(render.uncertainty) == set(fuse.model.uncertainty)
-    assert Propagation.from_config(render.uncertainty, prefix="uncertainty") == Propagation()
+    assert set(render.model.uncertainty) == set(fuse.model.uncertainty)
+    assert Propagation.from_config(render.model.uncertainty, prefix="model.uncertainty") == (
+        Propagation()
+    )

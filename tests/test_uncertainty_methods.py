@@ -433,25 +433,7 @@ def ens_perturbed(member_ckpts: dict[str, Path], ship_grid: Any, scene: Any) -> 
     return _ship_field(CKPT, ship_grid, scene, method)
 
 
-@pytest.fixture
-def fixed_bytes(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Work around the bug of ``test_ensemble_estimate_runs`` (``memory_bytes`` is a property,
-    ``Ensemble.bytes_per_realisation`` calls it) so the other ensemble tests see the outputs."""
-
-    def bytes_per_realisation(self: Ensemble, field: Any) -> int:
-        return int(self._fields[0].memory_bytes) if self._fields else 0
-
-    monkeypatch.setattr(Ensemble, "bytes_per_realisation", bytes_per_realisation)
-
-
 @needs_ckpt
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="uniffield/uncertainty/sampling.py:234 Ensemble.bytes_per_realisation calls "
-    "self._fields[0].memory_bytes() but FeatureField.memory_bytes is a property (an int): "
-    "every ensemble query/render raises TypeError: 'int' object is not callable",
-)
 def test_ensemble_estimate_runs(ens_same: FeatureField, ship_pts: np.ndarray) -> None:
     out = ens_same.query(ship_pts[:10])
     assert out["tsdf"].shape == (10, 1)
@@ -460,7 +442,6 @@ def test_ensemble_estimate_runs(ens_same: FeatureField, ship_pts: np.ndarray) ->
 
 
 @needs_ckpt
-@pytest.mark.usefixtures("fixed_bytes")
 def test_ensemble_identical_members_equal_the_single_field(
     ens_same: FeatureField, ship_grid: Any, scene: Any, ship_pts: np.ndarray, cam: Camera
 ) -> None:
@@ -491,7 +472,6 @@ def test_ensemble_identical_members_equal_the_single_field(
 
 
 @needs_ckpt
-@pytest.mark.usefixtures("fixed_bytes")
 def test_ensemble_perturbed_member(
     ens_perturbed: FeatureField,
     member_ckpts: dict[str, Path],
@@ -604,15 +584,13 @@ def test_indicator_only_more_frames_less_uncertain() -> None:
     assert outside == pytest.approx(math.log(var))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="uniffield/uncertainty/baselines.py module docstring: 'An unobserved point has "
-    "u = log(s0^2), the highest'; but an observed voxel with s^2 > n * s0^2 has "
-    "log(s^2 + s0^2) - log1p(n) > log(s0^2) (about 9% of the tiny field's observed voxels)",
-)
-def test_indicator_only_unobserved_is_the_most_uncertain(tiny_field: FeatureField) -> None:
+def test_indicator_only_unobserved_voxels_take_the_outside_value(tiny_field: FeatureField) -> None:
+    """An unobserved voxel is ``log(s0^2)``, the value outside the grid; voxels seen by few
+    disagreeing frames may rank above it (the docstring says so)."""
     u, outside = IndicatorOnly.volume(tiny_field)
-    assert float(u.max()) <= outside + 1e-6
+    unseen = tiny_field.statistics.count == 0
+    assert bool(unseen.any())
+    np.testing.assert_allclose(u[unseen].numpy(), outside, atol=1e-5)
 
 
 @pytest.mark.parametrize("fast", [True, False])

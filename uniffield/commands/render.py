@@ -76,7 +76,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         )
     out = run_dir(cfg)
     field = load_field(cfg, "render")
-    field.uncertainty = Propagation.from_config(cfg.get("uncertainty"), prefix="uncertainty")
+    field.uncertainty = Propagation.from_config(
+        (cfg.get("model") or {}).get("uncertainty"), prefix="model.uncertainty"
+    )
     if cfg.camera is None:
         raise ConfigError("uniffield render: camera=<cameras.json[:index]> is required")
     cameras = load_cameras(cfg.camera)

@@ -25,16 +25,17 @@ feature_dtype: float16  # dtype of feature_<k>.npy: float16 (half the size; <5e-
 width: null           # render at another resolution (intrinsics scaled); null: the camera's
 height: null
 fast: true            # surface-guided rendering (false: the full VolSDF renderer)
-uncertainty:          # settings of u_depth / u_rgb_total (docs/uncertainty.md); null: the
-                      # default (fuse.yaml's model.uncertainty lists them); a field file does not
-                      # keep the settings of the fuse run that wrote it
-  depth_noise: null   # [a, b, z0]: sigma(z) = a + b max(z - z0, 0)^2 m
-  tsdf_scale: null
-  rgb_scale: null
-  position_voxels: null
-  min_slope: null
-  curvature_scale: null
-  view_error_deg: null
+model:
+  uncertainty:        # settings of u_depth / u_rgb_total (docs/uncertainty.md), as in fuse;
+                      # null: the default (fuse.yaml's model.uncertainty lists them); a field
+                      # file does not keep the settings of the fuse run that wrote it
+    depth_noise: null # [a, b, z0]: sigma(z) = a + b max(z - z0, 0)^2 m
+    tsdf_scale: null
+    rgb_scale: null
+    position_voxels: null
+    min_slope: null
+    curvature_scale: null
+    view_error_deg: null
 device: cpu
 out: runs/render/${now:%Y-%m-%d_%H-%M-%S}
 progress: true

@@ -9,7 +9,8 @@
 
   the log-variance of a mean of ``n`` observations of spread ``s`` with a prior spread ``s0``
   (``s0^2``: the mean ``s^2`` over the observed voxels, so that it is scale-free). An
-  unobserved point has ``u = log(s0^2)``, the highest. Every modality gets the same value; a
+  unobserved point has ``u = log(s0^2)``; a voxel seen by few frames that disagree (``s^2 >
+  n s0^2``) ranks above it. Every modality gets the same value; a
   render gets it at the surface point of each pixel (``FeatureField.surface_of``), and
   ``log(s0^2)`` where the ray found no surface.
 - :class:`RandomUncertainty` (``uncertainty=random``): independent uniform noise in ``[0, 1)``

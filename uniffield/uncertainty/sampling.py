@@ -231,7 +231,7 @@ class Ensemble(SamplingEstimator):
     def bytes_per_realisation(self, field: Any) -> int:
         if not self._fields:
             return 0
-        return int(self._fields[0].memory_bytes())
+        return int(self._fields[0].memory_bytes)
 
     def __repr__(self) -> str:
         return (
