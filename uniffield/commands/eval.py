@@ -58,6 +58,7 @@ def settings(cfg: DictConfig) -> dict[str, Any]:
         "fast": bool(e.get("fast", True)),
         "resume": bool(e.get("resume", True)),
         "volume": bool(e.get("volume", True)),
+        "propagated": bool(e.get("propagated", True)),
     }
 
 
@@ -166,6 +167,8 @@ def evaluate_scene(
     field.refined()
     integrate_s = time.perf_counter() - t0
     layers = [k for k in LAYERS if model.feature_dim or "feature" not in k]
+    if ev["propagated"]:
+        layers += ["u_depth", "u_rgb_total"]
     views: list[dict[str, Any]] = []
     shown: list[dict[str, Any]] = []
     render_s = []

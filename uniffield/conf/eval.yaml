@@ -26,6 +26,7 @@ eval:
   fast: true          # surface-guided render (19x faster; false: the model's VolSDF renderer, docs/evaluation.md)
   pictures: 3         # error / uncertainty maps of the first scene's first views (0: none)
   volume: true        # score the decoded TSDF and its uncertainty at every voxel (3D)
+  propagated: true    # also score the propagated u_rgb_total and u_depth (docs/uncertainty.md)
   resume: true        # skip the scenes whose scenes/<name>.json exists
   synthetic:          # the synthetic scenes as the shipped checkpoints trained on them; a
     num_frames: 60    # dataset.<key>=... on the command line wins over these

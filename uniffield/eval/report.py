@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 #: Uncertainty methods in the order the tables list them; others follow alphabetically.
 METHOD_ORDER = ("heteroscedastic", "mc_dropout", "ensemble", "indicator_only", "random")
 #: Modalities of the uncertainty table, in order.
-MODALITIES = ("rgb", "feature", "tsdf")
+MODALITIES = ("rgb", "feature", "tsdf", "rgb_total", "depth")
 #: Columns of the alignment table.
 ALIGNMENT_COLUMNS = (
     "psnr",

@@ -21,6 +21,9 @@ Conventions (``docs/metrics.md``, "Uncertainty metrics"):
 - the NLL of ``tsdf`` is that of the 3D TSDF at the observed voxels under ``tsdf_logvar`` (the
   rendered ``u_tsdf`` of a single-pass method is in TSDF units, of a sampling method in m^2:
   the ranks are comparable, a likelihood of the depth is not);
+- ``rgb_total`` and ``depth``: the propagated ``u_rgb_total`` and ``u_depth``
+  (:mod:`uniffield.uncertainty.propagation`) against the colour and depth errors, where the
+  render has them (``eval.propagated``);
 - ``corr/u_rgb_u_tsdf``: the mean per-view Spearman correlation of the two rendered maps with
   each other (how much of each is specific to its modality).
 """
@@ -40,6 +43,10 @@ __all__ = ["MODALITIES", "score_view", "score_volume", "summarize"]
 
 #: The modalities an uncertainty is scored for, and the rendered layer of each.
 MODALITIES = {"rgb": "u_rgb", "feature": "u_feature", "tsdf": "u_tsdf"}
+#: The propagated uncertainties (:mod:`uniffield.uncertainty.propagation`), scored against the
+#: same errors as ``rgb`` and ``tsdf``: ``rgb_total`` (``u_rgb_total``) and ``depth``
+#: (``u_depth``), where the render has them.
+PROPAGATED = {"rgb_total": "u_rgb_total", "depth": "u_depth"}
 #: Curves kept per view (MAE, normalised), for the mean sparsification plots.
 CURVE_METRIC = "mae"
 
@@ -118,6 +125,15 @@ def score_view(
         u = np.asarray(maps["u_tsdf"], np.float64)[..., 0]
         m = valid & np.isfinite(u)
         mods["tsdf"] = (d, np.asarray(depth, np.float64), u, m)
+    for name, layer in PROPAGATED.items():
+        if layer not in maps:
+            continue
+        u = np.asarray(maps[layer], np.float64)[..., 0]
+        m = valid & np.isfinite(u)
+        if name == "depth":
+            mods[name] = (d, np.asarray(depth, np.float64), u, m)
+        else:
+            mods[name] = (pred, np.asarray(rgb, np.float64), u, m)
     if feature is not None and "feature" in maps:
         f = np.asarray(maps["feature"], np.float64)
         g = np.asarray(feature, np.float64)
@@ -193,7 +209,7 @@ def summarize(scenes: Sequence[Mapping[str, Any]]) -> tuple[dict[str, Any], dict
     ):
         metrics["corr/u_rgb_u_tsdf" if k == "corr" else k] = _mean([v.get(k) for v in views])
     curves: dict[str, Any] = {}
-    for mod in MODALITIES:
+    for mod in [*MODALITIES, *PROPAGATED]:
         rows = [v[mod] for v in views if mod in v]
         if not rows:
             continue
@@ -209,7 +225,7 @@ def summarize(scenes: Sequence[Mapping[str, Any]]) -> tuple[dict[str, Any], dict
             metrics[f"spearman_significant/{mod}"] = sig / len(scored)
         metrics[f"spearman_views/{mod}"] = len(scored)
         metrics[f"miscalibration/{mod}"] = _mean([r["miscalibration"] for r in rows])
-        if mod != "tsdf":
+        if mod != "tsdf":  # u_depth is a depth variance (m^2): its NLL is the depth's
             metrics[f"nll/{mod}"] = _mean([r["nll"] for r in rows])
         else:
             metrics["nll_depth/tsdf"] = _mean([r["nll"] for r in rows])
