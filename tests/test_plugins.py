@@ -6,6 +6,7 @@ import sys
 import types
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 from uniffield import PLUGIN_API_VERSION, plugins
@@ -127,3 +128,57 @@ def test_installed_example_plugin_is_found() -> None:
     assert spec.source == "uniffield-example"
     assert "pkg://uniffield_example.conf" in rep.searchpath
     assert "uniffield_example" in sys.modules or spec.factory is not None
+
+
+def test_a_plugin_uncertainty_method_runs_through_the_field() -> None:
+    """docs/plugins.md's example method, registered by a fake entry point, built from its
+    config and used by a FeatureField's query."""
+    import torch
+
+    from uniffield.field import FeatureField
+    from uniffield.model import build_model
+    from uniffield.types import VoxelGrid
+    from uniffield.uncertainty.estimate import Estimator
+    from uniffield.uncertainty.heteroscedastic import Heteroscedastic
+
+    from .test_field import TINY
+
+    class FusionWeight(Estimator):
+        name = "fusion_weight"
+
+        def __init__(self, p: float = 0.5) -> None:
+            self._loss = Heteroscedastic(p=p)
+
+        def loss(self, plain, log_variance):
+            return self._loss.loss(plain, log_variance)
+
+        def estimate(self, field, request):
+            out = request.run(field, request.keys)
+            if request.kind != "points":
+                return out
+            grid, w = field.grid, field.statistics.weight
+            ijk = ((request.points - torch.as_tensor(grid.lower)) / grid.voxel_size).floor().long()
+            ijk = torch.minimum(ijk.clamp(min=0), torch.tensor(grid.dims) - 1)
+            u = -torch.log1p(w[ijk[:, 0], ijk[:, 1], ijk[:, 2]])[:, None]
+            for key in request.pairs:
+                if key in out:
+                    out[key] = u
+            return out
+
+    def register(r):
+        r.uncertainty.register("fusion_weight", lambda **kw: FusionWeight(**kw))
+
+    ep = FakeEntryPoint("fw", "fw_mod", _module("fw", register=register))
+    rep = plugins.load(autoload=True, entry_points=[ep])
+    assert not rep.failures
+    method = rep.registries.build("uncertainty", {"name": "fusion_weight", "p": 0.5})
+    model = build_model(TINY, 4).eval()
+    grid = VoxelGrid.from_bounds([0, 0, 0], [1.0, 1.0, 0.5], 0.12, model.refiner.multiple_of)
+    field = FeatureField(model, grid, config=TINY)
+    field.uncertainty_method = method
+    with torch.no_grad():
+        field.statistics.weight[0, 0, 0] = 4.0
+    out = field.query(grid.voxel_centers().reshape(-1, 3)[:2])
+    assert out["tsdf_logvar"][0, 0] == pytest.approx(-float(np.log1p(4.0)), abs=1e-6)
+    assert out["tsdf_logvar"][1, 0] == pytest.approx(0.0, abs=1e-6)
+    assert out["rgb_logvar"][0, 0] == out["tsdf_logvar"][0, 0]

@@ -9,6 +9,16 @@ what the references saw, and the decoded TSDF and its uncertainty at every voxel
 exact TSDF (observed voxels and all voxels). ``model.depth_guidance=false`` needs a checkpoint
 trained so (the ablation).
 
+On a recorded scan (any other ``dataset``: ``sevenscenes``, ``tum``, ``scannet``, ``folder``...;
+no labels, no exact geometry) the run is one scene, :func:`evaluate_real`: the frames of the
+stream (``stride``, ``max_frames``) are split by ``eval.holdout_every`` as ``uniffield fuse``
+splits them; the integrated frames go into the field, at most ``eval.targets_real`` of the
+held-out frames (evenly spaced) are rendered at ``eval.image_scale`` and scored against their
+real colour and depth (no features); the mesh is scored against the Open3D fusion of all frames
+of the stream (``metrics.reference_weight_threshold``), and the classical fusion of the same
+integrated frames at the same voxel size (``eval.baseline``) is scored beside it
+(``classical_*`` keys). There is no 3D TSDF score on real data (no exact TSDF).
+
 Outputs in ``out``: ``scenes/<name>.json`` (one per scene, written as it finishes: a run started
 again skips the scenes done), ``metrics.json`` (flat keys, ``docs/evaluation.md``),
 ``curves.json`` (the mean sparsification curves), ``tables.md`` and the CSVs of
@@ -20,7 +30,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -33,7 +45,7 @@ from uniffield.commands.common import (
     say,
     use_uncertainty,
 )
-from uniffield.errors import ConfigError
+from uniffield.errors import ConfigError, InputError
 
 #: The render layers of a target view (those the model has).
 LAYERS = ("rgb", "depth", "opacity", "u_rgb", "u_tsdf", "feature", "u_feature")
@@ -46,9 +58,30 @@ def _int(e: Any, key: str, default: int, minimum: int) -> int:
     return int(v)
 
 
+def _optional_int(e: Any, key: str, default: int | None, minimum: int) -> int | None:
+    if e.get(key, default) is None:
+        return None
+    return _int(e, key, 0 if default is None else default, minimum)
+
+
 def settings(cfg: DictConfig) -> dict[str, Any]:
-    """The checked ``eval.*`` settings of ``uniffield eval``."""
+    """The checked ``eval.*`` settings of ``uniffield eval`` (the real-data ones, ``holdout_every``
+    ... ``baseline``, checked as ``uniffield fuse`` checks them; the synthetic path ignores
+    them)."""
+    from uniffield.eval.heldout import (
+        check_holdout_every,
+        check_image_scale,
+        check_reference_every,
+    )
+
     e = cfg.get("eval") or {}
+    real = {
+        "holdout_every": check_holdout_every(e.get("holdout_every", 5)),
+        "image_scale": check_image_scale(e.get("image_scale", 0.5)),
+        "targets_real": _optional_int(e, "targets_real", 20, 1),
+        "reference_every": check_reference_every(e.get("reference_every", 0)),
+        "baseline": bool(e.get("baseline", True)),
+    }
     return {
         "scenes": _int(e, "scenes", 10, 1),
         "first_scene": _int(e, "first_scene", 0, 0),
@@ -59,6 +92,7 @@ def settings(cfg: DictConfig) -> dict[str, Any]:
         "resume": bool(e.get("resume", True)),
         "volume": bool(e.get("volume", True)),
         "propagated": bool(e.get("propagated", True)),
+        **real,
     }
 
 
@@ -86,9 +120,9 @@ def scene_configs(cfg: DictConfig, ev: dict[str, Any]) -> list[dict[str, Any]]:
     assert isinstance(base, dict)
     if base.get("name") != "synthetic":
         raise ConfigError(
-            f"uniffield eval: dataset={base.get('name')}: only synthetic scenes are evaluated "
-            "with ground truth so far; real scans: uniffield fuse eval.holdout_every=5 and "
-            "python bench/real.py (docs/evaluation.md)"
+            f"uniffield eval: dataset={base.get('name')}: only synthetic scenes have scene "
+            "configs; a recorded scan is one scene with held-out targets (real_scene, "
+            "evaluate_real)"
         )
     syn = OmegaConf.to_container(cfg.eval.get("synthetic") or {}, resolve=True)
     given = _command_line_keys()
@@ -188,16 +222,7 @@ def evaluate_scene(
         row["frame"] = int(i)
         views.append(row)
         if pictures is not None and len(shown) < ev["pictures"]:
-            valid = hit & (frame.depth > 0)
-            shown.append(
-                {
-                    "target": rgb,
-                    "rgb": np.clip(maps["rgb"], 0, 1),
-                    "error": np.abs(np.clip(maps["rgb"], 0, 1) - rgb).mean(-1),
-                    "uncertainty": maps["u_rgb"][..., 0],
-                    "valid": valid,
-                }
-            )
+            shown.append(_shown(maps, rgb, hit & (frame.depth > 0)))
     out: dict[str, Any] = {
         "scene": scene.name,
         "references": ref_idx,
@@ -229,6 +254,233 @@ def evaluate_scene(
 
         plot_error_uncertainty(shown, pictures / "error_uncertainty.png")
     return out
+
+
+def _shown(maps: dict[str, np.ndarray], rgb: np.ndarray, valid: np.ndarray) -> dict[str, Any]:
+    """One view of ``error_uncertainty.png`` (:func:`uniffield.eval.plots.
+    plot_error_uncertainty`)."""
+    pred = np.clip(maps["rgb"], 0, 1)
+    return {
+        "target": rgb,
+        "rgb": pred,
+        "error": np.abs(pred - rgb).mean(-1),
+        "uncertainty": maps["u_rgb"][..., 0],
+        "valid": valid,
+    }
+
+
+# ----------------------------------------------------------------------------- real scans
+#: Keys of :meth:`uniffield.eval.heldout.HeldoutScores.metrics` (learned ``learned`` and
+#: ``classical`` methods) kept in a real scene's ``classical`` part, and their names there.
+#: All are on the common pixels (a real depth and a surface in both renders), so
+#: ``psnr_common`` is the learned field's PSNR on the pixels ``classical_psnr`` is of;
+#: ``coverage``: the share of the real depth pixels a method renders a surface at.
+HELDOUT_KEYS = {
+    "heldout/psnr": "psnr_common",
+    "heldout/ssim": "ssim_common",
+    "heldout/depth_l1": "depth_l1_common",
+    "heldout/coverage": "coverage",
+    "heldout/classical_psnr": "classical_psnr",
+    "heldout/classical_ssim": "classical_ssim",
+    "heldout/classical_depth_l1": "classical_depth_l1",
+    "heldout/classical_coverage": "classical_coverage",
+}
+
+
+def real_data(cfg: DictConfig) -> bool:
+    """Whether ``dataset`` is a recorded scan (any reader but ``synthetic``), evaluated as one
+    scene with held-out targets (:func:`evaluate_real`)."""
+    return str(cfg.dataset.get("name")) != "synthetic"
+
+
+def scene_file(name: str) -> str:
+    """The ``scenes/`` file name of a scene: its name with anything but letters, digits, ``.``,
+    ``-`` and ``_`` as ``_``."""
+    safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in name).strip(".")
+    return f"{safe or 'scene'}.json"
+
+
+def real_scene(cfg: DictConfig) -> tuple[Any, Any]:
+    """``(scene, frames)``: the reader ``dataset`` builds and the frames of its stream
+    (``stride``, ``max_frames``; :func:`uniffield.commands.common.open_frames`)."""
+    from uniffield.commands.common import open_frames
+
+    return open_frames(cfg)
+
+
+def pick_targets(indices: list[int], count: int | None) -> list[int]:
+    """At most ``count`` of ``indices`` (all when ``None``), evenly spaced (the first and the
+    last among them)."""
+    if count is None or count >= len(indices):
+        return list(indices)
+    return [indices[int(k)] for k in np.unique(np.linspace(0, len(indices) - 1, count).round())]
+
+
+def learned_grid(cfg: DictConfig, module: Any, scene: Any, frames: Any) -> Any:
+    """The field's grid as ``uniffield fuse`` builds it on the learned path: ``grid`` fitted to
+    the frames (:func:`~uniffield.commands.common.resolve_grid`) at ``model.voxel_size`` (null:
+    the checkpoint's), dims a multiple of the refiner's down-sampling, depth to the model's
+    ``depth_max``."""
+    from uniffield.commands.common import resolve_grid
+
+    model = module.model
+    vs = cfg.model.get("voxel_size")
+    gcfg = cfg.grid.copy()
+    gcfg.voxel_size = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
+    gcfg.multiple_of = int(getattr(model.refiner, "multiple_of", 1))
+    return resolve_grid(gcfg, scene, frames, float(model.depth_max))
+
+
+def _indexed(frames: Any) -> Iterator[tuple[int, Any]]:
+    """``(index, frame)`` of each readable frame of a :class:`~uniffield.commands.common.
+    FrameStream` (a bad one is skipped and recorded as the stream skips it, or raises when
+    strict)."""
+    from uniffield.commands.common import FrameStream
+
+    for i in frames.indices:
+        for frame in FrameStream(frames.scene, [i], frames.strict, frames.skipped):
+            yield int(i), frame
+
+
+def evaluate_real(
+    cfg: DictConfig,
+    ev: dict[str, Any],
+    module: Any,
+    scene: Any,
+    frames: Any,
+    out: Path,
+    pictures: Path | None = None,
+) -> dict[str, Any]:
+    """Every score of a recorded scan (the module docstring), JSON-able: the ``views`` of the
+    targets (:func:`~uniffield.eval.suite.score_view` against the real colour and depth, plus
+    the ``classical_*`` scores of the classical mesh's ray-cast on the common pixels), the
+    ``mesh`` F-score against the Open3D fusion of all frames, the ``classical`` part
+    (:data:`HELDOUT_KEYS`, ``classical_fscore`` ...) and the ``cost``.
+
+    Raises:
+        ConfigError: ``eval.holdout_every`` (or ``eval.reference_every``) holds out no frame.
+        InputError: no frame could be integrated.
+    """
+    from uniffield.commands.common import FrameStream, stream_frames
+    from uniffield.commands.fuse import FuseResult, _baseline_backend, score_mesh, split_holdout
+    from uniffield.commands.panels import render_mesh_view
+    from uniffield.eval.heldout import HeldoutScores, Render, target_view
+    from uniffield.eval.suite import score_view
+    from uniffield.field import FeatureField
+    from uniffield.uncertainty.propagation import Propagation
+
+    if ev["holdout_every"] == 0 and not ev["reference_every"]:
+        raise ConfigError(
+            "uniffield eval: eval.holdout_every=0 holds out no frame of a real scan, and its "
+            "targets are held-out frames; set eval.holdout_every=k >= 2 (default 5)"
+        )
+    device = check_device(cfg.device)
+    model = module.model
+    integrated, held = split_holdout(frames, ev["holdout_every"], ev["reference_every"])
+    assert held is not None
+    grid = learned_grid(cfg, module, scene, integrated)
+    field = FeatureField(model, grid, device=device, config=module.config)
+    field.uncertainty = Propagation.from_config(cfg.model.get("uncertainty"))
+    method = use_uncertainty(field, cfg)
+    baseline = _baseline_backend(cfg, model, grid, device) if ev["baseline"] else None
+    t_base = [0.0]
+
+    def classical(frame: Any) -> None:
+        if baseline is not None:
+            t0 = time.perf_counter()
+            baseline.integrate(frame)
+            t_base[0] += time.perf_counter() - t0
+
+    n, integrate_s = stream_frames(
+        integrated, field.integrate, bool(cfg.strict), False, "integrating", classical
+    )
+    if n == 0:
+        raise InputError(
+            f"{scene.name}: no frame could be integrated ({len(integrated.skipped)} skipped)"
+        )
+    t0 = time.perf_counter()
+    field.refined()
+    integrate_s += time.perf_counter() - t0
+    mesh = field.mesh(color=None)
+    classical_mesh = baseline.extract_mesh() if baseline is not None else None
+    caster = None
+    if classical_mesh is not None and not classical_mesh.is_empty:
+        from uniffield.rendering.mesh_raycast import MeshRaycaster
+
+        caster = MeshRaycaster(classical_mesh)
+
+    tgt_idx = pick_targets(list(held.indices), ev["targets_real"])
+    targets = FrameStream(scene, tgt_idx, held.strict, {})
+    layers = [k for k in LAYERS if "feature" not in k]  # real frames have no teacher features
+    if ev["propagated"]:
+        layers += ["u_depth", "u_rgb_total"]
+    methods = ["learned"] + (["classical"] if baseline is not None else [])
+    scores = HeldoutScores(methods)
+    views: list[dict[str, Any]] = []
+    shown: list[dict[str, Any]] = []
+    render_s = []
+    for i, frame in _indexed(targets):
+        view = target_view(frame, ev["image_scale"])
+        t0 = time.perf_counter()
+        maps = field.render(view.camera, layers, fast=ev["fast"])
+        render_s.append(time.perf_counter() - t0)
+        hit = maps["opacity"][..., 0] > 0.5  # the render has a surface there
+        row = score_view(maps, view.rgb, view.depth, hit)
+        renders = {"learned": Render(np.clip(maps["rgb"], 0, 1), maps["depth"][..., 0], hit)}
+        if baseline is not None:
+            renders["classical"] = render_mesh_view(caster, view.camera)
+        both = scores.add(view, renders)
+        row.update({HELDOUT_KEYS[k]: v for k, v in both.items() if k in HELDOUT_KEYS})
+        row["frame"], row["frame_id"] = int(i), view.frame_id
+        views.append(row)
+        if pictures is not None and len(shown) < ev["pictures"]:
+            shown.append(_shown(maps, view.rgb, hit & view.valid))
+    if not views:
+        raise InputError(f"{scene.name}: no held-out target frame could be read")
+
+    # the reference is fused (fuse's _reference) at the model's truncation and depth range
+    fused = SimpleNamespace(truncation=model.truncation, depth_max=model.depth_max)
+    res = FuseResult(scene, grid, fused, mesh, integrated, {}, out, held)
+    part: dict[str, Any] = {}
+    if not mesh.is_empty:
+        score_mesh(cfg, res)
+    if classical_mesh is not None and not classical_mesh.is_empty:
+        score_mesh(cfg, res, classical_mesh, prefix="classical_")
+    m = res.metrics
+    result: dict[str, Any] = {
+        "scene": scene.name,
+        "references": [int(i) for i in integrated.indices if i not in integrated.skipped],
+        "targets": [int(v["frame"]) for v in views],
+        "integrated": n,
+        "heldout": len(held.indices),
+        "image_scale": ev["image_scale"],
+        "views": views,
+        "reference": {
+            "kind": m.get("mesh/reference"),
+            "frames": m.get("mesh/reference_frames"),
+            "weight_threshold": m.get("mesh/reference_weight_threshold"),
+        },
+    }
+    if "mesh/fscore" in m:
+        result["mesh"] = {k: m[f"mesh/{k}"] for k in ("fscore", "precision", "recall")}
+    if baseline is not None:
+        hs = scores.metrics()
+        part = {HELDOUT_KEYS[k]: v for k, v in hs.items() if k in HELDOUT_KEYS}
+        for k in ("fscore", "precision", "recall"):
+            if f"mesh/classical_{k}" in m:
+                part[f"classical_{k}"] = m[f"mesh/classical_{k}"]
+        result["classical"] = part
+    cost = {"cost/integrate_s": integrate_s, "cost/render_s": float(np.median(render_s))}
+    if baseline is not None:
+        cost["cost/classical_integrate_s"] = t_base[0]
+    if method is not None:
+        cost.update({f"cost/{k}": v for k, v in method.stats().items()})
+    result["cost"] = cost
+    if pictures is not None and shown:
+        from uniffield.eval.plots import plot_error_uncertainty
+
+        plot_error_uncertainty(shown, pictures / "error_uncertainty.png")
+    return result
 
 
 def _tsdf_picture(
