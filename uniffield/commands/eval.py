@@ -30,7 +30,8 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from functools import partial
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -300,6 +301,19 @@ def scene_file(name: str) -> str:
     return f"{safe or 'scene'}.json"
 
 
+def check_real(ev: dict[str, Any]) -> None:
+    """Refuse real-data settings that leave no target (before a checkpoint is loaded).
+
+    Raises:
+        ConfigError: ``eval.holdout_every=0`` without ``eval.reference_every``.
+    """
+    if ev["holdout_every"] == 0 and not ev["reference_every"]:
+        raise ConfigError(
+            "uniffield eval: eval.holdout_every=0 holds out no frame of a recorded scan, and "
+            "its targets are held-out frames; set eval.holdout_every=k >= 2 (default 5)"
+        )
+
+
 def real_scene(cfg: DictConfig) -> tuple[Any, Any]:
     """``(scene, frames)``: the reader ``dataset`` builds and the frames of its stream
     (``stride``, ``max_frames``; :func:`uniffield.commands.common.open_frames`)."""
@@ -369,11 +383,7 @@ def evaluate_real(
     from uniffield.field import FeatureField
     from uniffield.uncertainty.propagation import Propagation
 
-    if ev["holdout_every"] == 0 and not ev["reference_every"]:
-        raise ConfigError(
-            "uniffield eval: eval.holdout_every=0 holds out no frame of a real scan, and its "
-            "targets are held-out frames; set eval.holdout_every=k >= 2 (default 5)"
-        )
+    check_real(ev)
     device = check_device(cfg.device)
     model = module.model
     integrated, held = split_holdout(frames, ev["holdout_every"], ev["reference_every"])
@@ -441,7 +451,6 @@ def evaluate_real(
     # the reference is fused (fuse's _reference) at the model's truncation and depth range
     fused = SimpleNamespace(truncation=model.truncation, depth_max=model.depth_max)
     res = FuseResult(scene, grid, fused, mesh, integrated, {}, out, held)
-    part: dict[str, Any] = {}
     if not mesh.is_empty:
         score_mesh(cfg, res)
     if classical_mesh is not None and not classical_mesh.is_empty:
@@ -496,21 +505,58 @@ def _tsdf_picture(
     plot_tsdf_slice(np.abs(pred - exact), logvar, path, observed=observed, voxel_size=voxel)
 
 
-def meta(cfg: DictConfig, ev: dict[str, Any], module: Any) -> dict[str, Any]:
-    """The ``meta/*`` keys of ``metrics.json`` (what :mod:`uniffield.eval.report` groups by)."""
+def meta(
+    cfg: DictConfig,
+    ev: dict[str, Any],
+    module: Any,
+    results: list[dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """The ``meta/*`` keys of ``metrics.json`` (what :mod:`uniffield.eval.report` groups by).
+    On a recorded scan (``results``: its one scene) ``meta/m_ref`` is the number of frames
+    integrated, ``meta/targets`` the number scored, and ``meta/holdout_every``,
+    ``meta/image_scale`` say how the targets were chosen and rendered."""
     node = cfg.get("uncertainty")
     name = "heteroscedastic" if node is None else str(node.get("name"))
-    return {
+    split = cfg.dataset.get("split")
+    out = {
         "meta/uncertainty": name,
         "meta/m_ref": ev["m_ref"],
         "meta/depth_guidance": bool(module.model.depth_guidance),
         "meta/checkpoint": str(cfg.model.checkpoint),
         "meta/dataset": str(cfg.dataset.name),
-        "meta/split": str(cfg.dataset.get("split", "")),
+        "meta/split": "" if split is None else str(split),
         "meta/scenes": ev["scenes"],
         "meta/targets": ev["targets"],
         "meta/fast": ev["fast"],
     }
+    if real_data(cfg):
+        first = (results or [{}])[0]
+        out.update(
+            {
+                "meta/m_ref": first.get("integrated"),
+                "meta/scenes": len(results or []),
+                "meta/targets": len(first.get("targets", [])),
+                "meta/scene": first.get("scene"),
+                "meta/holdout_every": ev["holdout_every"],
+                "meta/image_scale": ev["image_scale"],
+            }
+        )
+        if ev["reference_every"]:
+            out["meta/reference_every"] = ev["reference_every"]
+    return out
+
+
+def _part_means(results: list[dict[str, Any]], part: str) -> dict[str, float]:
+    """The mean over the scenes that have it of each key of their ``part`` (NaNs left out, as
+    :func:`uniffield.eval.suite.summarize` does for ``mesh``)."""
+    rows = [r[part] for r in results if r.get(part)]
+    out = {}
+    for k in sorted({k for r in rows for k in r}):
+        v = [float(r[k]) for r in rows if isinstance(r.get(k), int | float)]
+        v = [x for x in v if np.isfinite(x)]
+        if v:
+            out[k] = float(np.mean(v))
+    return out
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
@@ -524,16 +570,34 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     if cfg.model.get("checkpoint") is None:
         raise ConfigError("uniffield eval: model.checkpoint=<.ckpt or shipped> is required")
     ev = settings(cfg)
+    if real_data(cfg):
+        check_real(ev)
     out = run_dir(cfg)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     _, module = load_learned(cfg.model)
     regs = plugins.registries()
-    configs = scene_configs(cfg, ev)
+    scenes: list[tuple[str, Callable[[Path | None], dict[str, Any]]]]
+    if real_data(cfg):  # one recorded scan, held-out targets
+        scene, frames = real_scene(cfg)
+        scenes = [
+            (
+                scene_file(scene.name),
+                lambda pictures: evaluate_real(cfg, ev, module, scene, frames, out, pictures),
+            )
+        ]
+    else:
+        scenes = [
+            (
+                f"{dcfg['split']}-{dcfg['scene']:04d}.json",
+                partial(evaluate_scene, cfg, ev, module, dcfg, regs),
+            )
+            for dcfg in scene_configs(cfg, ev)
+        ]
     results = []
     with Progress(disable=not bool(cfg.get("progress", True))) as bar:
-        task = bar.add_task("uniffield eval: scenes", total=len(configs))
-        for k, dcfg in enumerate(configs):
-            path = out / "scenes" / f"{dcfg['split']}-{dcfg['scene']:04d}.json"
+        task = bar.add_task("uniffield eval: scenes", total=len(scenes))
+        for k, (name, evaluate) in enumerate(scenes):
+            path = out / "scenes" / name
             if ev["resume"] and path.is_file():
                 try:
                     results.append(json.loads(path.read_text()))
@@ -542,16 +606,27 @@ def run(cfg: DictConfig) -> dict[str, Any]:
                 except json.JSONDecodeError:
                     say(f"uniffield eval: {path} is unreadable; evaluating the scene again")
             pictures = out if k == 0 else None
-            res = evaluate_scene(cfg, ev, module, dcfg, regs, pictures)
+            res = evaluate(pictures)
             atomic_write_text(path, json.dumps(res, allow_nan=True))
             results.append(res)
             bar.advance(task)
     metrics, curves = summarize(results)
-    metrics = {**meta(cfg, ev, module), **metrics}
+    metrics = {**meta(cfg, ev, module, results), **metrics, **_part_means(results, "classical")}
     write_metrics(out / "metrics.json", metrics)
     atomic_write_text(out / "curves.json", json.dumps(curves, indent=1))
     _pictures_and_tables(out, metrics, curves)
-    keys = ("psnr", "fscore", "ause_mae/rgb", "spearman/rgb", "spearman/tsdf", "spearman/feature")
+    keys = (
+        "psnr",
+        "classical_psnr",
+        "depth_l1",
+        "classical_depth_l1",
+        "fscore",
+        "classical_fscore",
+        "ause_mae/rgb",
+        "spearman/rgb",
+        "spearman/tsdf",
+        "spearman/feature",
+    )
     shown = ", ".join(f"{k}={metrics[k]:.4g}" for k in keys if k in metrics)
     say(f"uniffield eval: {metrics['meta/uncertainty']}, {len(results)} scenes: {shown}")
     say(f"uniffield eval: outputs in {out.resolve()}")
