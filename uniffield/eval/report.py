@@ -56,6 +56,15 @@ ALIGNMENT_COLUMNS = (
     "depth_delta1",
     "fscore",
 )
+#: Columns of real-data runs (``uniffield eval`` on a scan): the classical fusion of the same
+#: frames, and the learned field on the pixels both render; shown where a run has them.
+CLASSICAL_COLUMNS = (
+    "psnr_common",
+    "classical_psnr",
+    "depth_l1_common",
+    "classical_depth_l1",
+    "classical_fscore",
+)
 #: Per-modality columns of the uncertainty table (``<metric>/<modality>`` keys).
 UNCERTAINTY_METRICS = (
     "ause_mae",
@@ -89,6 +98,11 @@ _HEADERS = {
     "depth_rmse": "depth RMSE \u2193",
     "depth_delta1": "\u03b4 < 1.25 \u2191",
     "fscore": "F-score \u2191",
+    "psnr_common": "PSNR, shared pixels \u2191",
+    "classical_psnr": "classical PSNR",
+    "depth_l1_common": "depth L1, shared pixels \u2193",
+    "classical_depth_l1": "classical depth L1",
+    "classical_fscore": "classical F-score",
     "ause_mae": "AUSE MAE \u2193",
     "ause_mse": "AUSE MSE \u2193",
     "ause_rmse": "AUSE RMSE \u2193",
@@ -333,13 +347,14 @@ def alignment_table(rows: Sequence[Mapping[str, Any]]) -> Table:
         return [r for r in members if r.get(METHOD) == members[0].get(METHOD)]  # method order
 
     keys = _key_columns(rows, (GUIDANCE, M_REF))
+    columns = [*ALIGNMENT_COLUMNS, *(c for c in CLASSICAL_COLUMNS if any(c in r for r in rows))]
     table, chosen = _build(
         "alignment",
         "Visual, semantic and geometry alignment",
         rows,
         keys,
-        ALIGNMENT_COLUMNS,
-        [_HEADERS[c] for c in ALIGNMENT_COLUMNS],
+        columns,
+        [_HEADERS[c] for c in columns],
         first_method,
     )
     at = len(keys)  # the method each row comes from, after the key columns
