@@ -184,3 +184,31 @@ def test_train_depth_guidance_sweep_runs(tmp_path: Path) -> None:
         cfg = (sweep / job / ".hydra" / "config.yaml").read_text()
         assert f"depth_guidance: {str(value).lower()}" in cfg
         assert list((sweep / job).rglob("last.ckpt")), f"job {job} wrote no checkpoint"
+
+
+def test_calibrated_nll_is_the_nll_of_the_rescaled_variance() -> None:
+    """nll_calibrated: each scene's views under the variance scale fitted on the other scenes
+    (the mean squared standardised error), equal to gaussian_nll of u + log a computed
+    directly."""
+    from uniffield.eval import uncertainty_metrics as um
+
+    scenes, raw = [], []
+    for s in range(3):
+        views = []
+        for i in range(2):
+            maps, gt, depth, hit = _view(10 * s + i, True)
+            maps["u_rgb"] = maps["u_rgb"] - 3.0 - 0.1 * s  # overconfident, all about alike
+            views.append(score_view(maps, gt, depth, hit))
+            raw.append((s, maps, gt))
+        scenes.append({"views": views})
+    metrics, _ = summarize(scenes)
+    want = []
+    for s in range(3):
+        others = [(m, g) for t, m, g in raw if t != s]
+        z = np.concatenate([((g - m["rgb"]) ** 2 / np.exp(m["u_rgb"])).ravel() for m, g in others])
+        a = z.mean()
+        for t, m, g in raw:
+            if t == s:
+                want.append(um.gaussian_nll(g, m["rgb"], m["u_rgb"][..., 0] + np.log(a)))
+    assert metrics["nll_calibrated/rgb"] == pytest.approx(np.mean(want), rel=1e-5)
+    assert metrics["nll_calibrated/rgb"] < metrics["nll/rgb"]

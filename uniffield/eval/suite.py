@@ -72,6 +72,12 @@ def _uncertainty_scores(
     r = um.spearman_image(u, err, valid)
     out["rho"], out["p"] = (math.nan, math.nan) if r is None else (float(r[0]), float(r[1]))
     out["nll"] = um.gaussian_nll(gt, pred, u, valid)
+    # mean of the squared standardised error over the NLL's elements (what a variance scale
+    # needs: summarize's calibrated NLL)
+    uu = np.clip(u, -60.0, 60.0)
+    z2 = (gt - pred) ** 2 / np.exp(uu if pred.ndim == u.ndim else uu[..., None])
+    out["z2"] = float(z2[valid].mean())
+    out["elements"] = int(z2[valid].size)
     sigma = np.exp(np.clip(u, -60.0, 60.0) / 2.0)
     cal = um.calibration(gt, pred, sigma, valid)
     out["miscalibration"] = cal.area
@@ -178,6 +184,35 @@ def _mean(values: Sequence[float]) -> float:
     return float(np.mean(v)) if v else math.nan
 
 
+def _calibrated_nll(scenes: Sequence[Mapping[str, Any]], mod: str) -> dict[str, float]:
+    """The NLL of ``mod`` after one scale ``a`` of its variances, fitted on the *other* scenes
+    (leave one scene out; the maximum-likelihood scale is the mean squared standardised error
+    ``z^2``): ``nll_calibrated/<mod>`` (mean over views) and ``variance_scale/<mod>`` (the scale
+    fitted on all scenes). ``NLL(u + log a) = NLL(u) + 0.5 log a + 0.5 (1 / a - 1) z^2`` per
+    view, exact. Empty with fewer than two scenes."""
+    per = []
+    for s in scenes:
+        rows = [v[mod] for v in s.get("views", []) if mod in v and "z2" in v[mod]]
+        per.append(rows)
+    if sum(1 for rows in per if rows) < 2:
+        return {}
+    tot = [
+        (sum(r["z2"] * r["elements"] for r in rows), sum(r["elements"] for r in rows))
+        for rows in per
+    ]
+    all_z, all_n = sum(t[0] for t in tot), sum(t[1] for t in tot)
+    values = []
+    for (z, n), rows in zip(tot, per):
+        if not rows or all_n - n <= 0:
+            continue
+        a = max((all_z - z) / (all_n - n), 1e-12)
+        values += [r["nll"] + 0.5 * math.log(a) + 0.5 * (1.0 / a - 1.0) * r["z2"] for r in rows]
+    return {
+        f"nll_calibrated/{mod}": _mean(values),
+        f"variance_scale/{mod}": all_z / max(all_n, 1),
+    }
+
+
 def summarize(scenes: Sequence[Mapping[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
     """The flat metrics and the mean curves of a run.
 
@@ -229,6 +264,7 @@ def summarize(scenes: Sequence[Mapping[str, Any]]) -> tuple[dict[str, Any], dict
             metrics[f"nll/{mod}"] = _mean([r["nll"] for r in rows])
         else:
             metrics["nll_depth/tsdf"] = _mean([r["nll"] for r in rows])
+        metrics.update(_calibrated_nll(scenes, mod))
         oracle = np.mean([r["curve_oracle"] for r in rows], axis=0)
         prediction = np.mean([r["curve_prediction"] for r in rows], axis=0)
         fractions = um.DEFAULT_FRACTIONS
