@@ -28,6 +28,28 @@ def test_shipped_checkpoint_is_small_and_documented(ckpt) -> None:
     assert metrics["val/feature_cos_dist"] <= 0.325  # the paper's MaskCLIP figure on ScanNet
 
 
+@pytest.mark.parametrize("name", ["ensemble_1", "ensemble_2"])
+def test_ensemble_members_are_small_documented_and_of_the_same_architecture(name) -> None:
+    """The members of ``uncertainty=ensemble`` (``checkpoints/ensemble_*``): shipped by name,
+    small, documented, and of the 8 cm checkpoint's architecture and voxel size (so that they
+    build fields on its grid)."""
+    from uniffield.shipped import checkpoint_path
+    from uniffield.training.checkpoint import read_checkpoint
+
+    path = checkpoint_path(name)
+    assert path.stat().st_size < 20e6
+    folder = path.parent
+    for f in ("config.yaml", "metrics.json", "training_log.csv"):
+        assert (folder / f).exists(), f
+    assert (folder.parent / "ensemble_1" / "README.md").exists()
+    member = read_checkpoint(path)["hyper_parameters"]["config"]
+    base = read_checkpoint(CKPT)["hyper_parameters"]["config"]
+    for key in ("encoder", "refiner", "head", "renderer"):
+        assert member[key] == base[key], key
+    assert member["data"]["voxel_size"] == base["data"]["voxel_size"]
+    assert member["seed"] != base["seed"]
+
+
 def test_shipped_4cm_is_selected_by_name_with_its_settings() -> None:
     """``model.checkpoint=shipped_4cm``: the 4 cm checkpoint, trained on synthetic and real scans
     at 160x120 with the gate; ``auto`` / ``trained`` give it its own settings, and the 8 cm one
