@@ -517,6 +517,8 @@ def meta(
     ``meta/image_scale`` say how the targets were chosen and rendered."""
     node = cfg.get("uncertainty")
     name = "heteroscedastic" if node is None else str(node.get("name"))
+    if node is not None and node.get("include_aleatoric") is False:
+        name += "_epistemic"  # a sampling method's spread alone: its own rows in the report
     split = cfg.dataset.get("split")
     out = {
         "meta/uncertainty": name,

@@ -42,7 +42,15 @@ from uniffield.io_utils import atomic_write, atomic_write_text
 log = logging.getLogger(__name__)
 
 #: Uncertainty methods in the order the tables list them; others follow alphabetically.
-METHOD_ORDER = ("heteroscedastic", "mc_dropout", "ensemble", "indicator_only", "random")
+METHOD_ORDER = (
+    "heteroscedastic",
+    "mc_dropout",
+    "mc_dropout_epistemic",
+    "ensemble",
+    "ensemble_epistemic",
+    "indicator_only",
+    "random",
+)
 #: Modalities of the uncertainty table, in order.
 MODALITIES = ("rgb", "feature", "tsdf", "rgb_total", "depth")
 #: Columns of the alignment table.
