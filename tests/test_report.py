@@ -133,7 +133,9 @@ def test_sort_rows_puts_methods_in_the_papers_order() -> None:
         "random",
         "alpha",
         "indicator_only",
+        "ensemble_epistemic",
         "ensemble",
+        "mc_dropout_epistemic",
         "mc_dropout",
         "heteroscedastic",
     ]
