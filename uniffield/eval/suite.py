@@ -25,7 +25,8 @@ Conventions (``docs/metrics.md``, "Uncertainty metrics"):
   (:mod:`uniffield.uncertainty.propagation`) against the colour and depth errors, where the
   render has them (``eval.propagated``);
 - ``corr/u_rgb_u_tsdf``: the mean per-view Spearman correlation of the two rendered maps with
-  each other (how much of each is specific to its modality).
+  each other (how much of each is specific to its modality); ``corr/u_rgb_total_u_depth`` the
+  same of the propagated pair.
 """
 
 from __future__ import annotations
@@ -159,10 +160,11 @@ def score_view(
             continue
         err = np.abs(p - g).mean(axis=-1) if p.ndim == 3 else np.abs(p - g)
         out[name] = _uncertainty_scores(p, g, u, m, err)
-    if "u_rgb" in maps and "u_tsdf" in maps:
-        both = valid & np.isfinite(mods["rgb"][2]) & np.isfinite(mods["tsdf"][2])
-        r = um.spearman_image(mods["rgb"][2], mods["tsdf"][2], both)
-        out["corr"] = math.nan if r is None else float(r[0])
+    for key, a, b in (("corr", "rgb", "tsdf"), ("corr_total", "rgb_total", "depth")):
+        if a in mods and b in mods:
+            both = valid & np.isfinite(mods[a][2]) & np.isfinite(mods[b][2])
+            r = um.spearman_image(mods[a][2], mods[b][2], both)
+            out[key] = math.nan if r is None else float(r[0])
     return out
 
 
@@ -241,8 +243,10 @@ def summarize(scenes: Sequence[Mapping[str, Any]]) -> tuple[dict[str, Any], dict
         "feature_mse",
         "feature_rmse",
         "corr",
+        "corr_total",
     ):
-        metrics["corr/u_rgb_u_tsdf" if k == "corr" else k] = _mean([v.get(k) for v in views])
+        name = {"corr": "corr/u_rgb_u_tsdf", "corr_total": "corr/u_rgb_total_u_depth"}.get(k, k)
+        metrics[name] = _mean([v.get(k) for v in views])
     curves: dict[str, Any] = {}
     for mod in [*MODALITIES, *PROPAGATED]:
         rows = [v[mod] for v in views if mod in v]
