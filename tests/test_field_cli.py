@@ -157,3 +157,58 @@ def test_a_damaged_field_file_is_refused_by_name(fused: Path, tmp_path: Path) ->
     assert str(bad) in r.stderr and "checksum" in r.stderr
     r = run(["render", f"field={fused / 'field.uff'}", f"camera={tmp_path / 'none.json'}"])
     assert r.returncode == 1 and "none.json not found" in r.stderr
+
+
+def test_uncertainty_methods_through_fuse_render_and_mesh(
+    tiny_checkpoint: Path, fused: Path, tmp_path: Path
+) -> None:
+    """``uncertainty=<method>`` with one override: fuse (an ensemble of the tiny checkpoint
+    with itself), render and mesh of the saved field (MC dropout, random); an ensemble of a
+    saved field is refused with a message."""
+    out = tmp_path / "fuse-ens"
+    r = run(
+        [
+            "fuse",
+            f"model.checkpoint={tiny_checkpoint}",
+            "model.voxel_size=0.16",
+            "dataset.num_frames=6",
+            "dataset.width=64",
+            "dataset.height=48",
+            "uncertainty=ensemble",
+            f"uncertainty.members=[{tiny_checkpoint}]",
+            f"out={out}",
+            "progress=false",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert (out / "mesh_u_tsdf.ply").is_file()
+    for method in ("mc_dropout", "random"):
+        rend = tmp_path / f"render-{method}"
+        args = [f"field={fused / 'field.uff'}", f"camera={fused / 'cameras.json'}:1"]
+        r = run(["render", *args, "width=32", "height=24", f"uncertainty={method}", f"out={rend}"])
+        assert r.returncode == 0, r.stderr[-4000:]
+        u = np.load(rend / "u_tsdf_00.npy")
+        assert u.shape == (24, 32, 1)
+        if method == "random":
+            assert (u >= 0).all() and (u < 1).all()
+        mesh = tmp_path / f"mesh-{method}"
+        r = run(
+            [
+                "mesh",
+                f"field={fused / 'field.uff'}",
+                "color=u_tsdf",
+                f"uncertainty={method}",
+                f"out={mesh}",
+            ]
+        )
+        assert r.returncode == 0, r.stderr[-4000:]
+    r = run(
+        [
+            "render",
+            f"field={fused / 'field.uff'}",
+            f"camera={fused / 'cameras.json'}:1",
+            "uncertainty=ensemble",
+            f"out={tmp_path / 'bad'}",
+        ]
+    )
+    assert r.returncode != 0 and "set the method before integrating" in r.stderr, r.stderr[-2000:]
