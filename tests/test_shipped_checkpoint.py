@@ -28,11 +28,12 @@ def test_shipped_checkpoint_is_small_and_documented(ckpt) -> None:
     assert metrics["val/feature_cos_dist"] <= 0.325  # the paper's MaskCLIP figure on ScanNet
 
 
-@pytest.mark.parametrize("name", ["ensemble_1", "ensemble_2"])
+@pytest.mark.parametrize("name", ["ensemble_1", "ensemble_2", "no_guidance"])
 def test_ensemble_members_are_small_documented_and_of_the_same_architecture(name) -> None:
-    """The members of ``uncertainty=ensemble`` (``checkpoints/ensemble_*``): shipped by name,
-    small, documented, and of the 8 cm checkpoint's architecture and voxel size (so that they
-    build fields on its grid)."""
+    """The members of ``uncertainty=ensemble`` (``checkpoints/ensemble_*``) and the
+    depth-guidance ablation (``checkpoints/no_guidance``): shipped by name, small, documented,
+    and of the 8 cm checkpoint's architecture and voxel size (members build fields on its
+    grid); the ablation differs in ``model.depth_guidance`` alone."""
     from uniffield.shipped import checkpoint_path
     from uniffield.training.checkpoint import read_checkpoint
 
@@ -41,13 +42,17 @@ def test_ensemble_members_are_small_documented_and_of_the_same_architecture(name
     folder = path.parent
     for f in ("config.yaml", "metrics.json", "training_log.csv"):
         assert (folder / f).exists(), f
-    assert (folder.parent / "ensemble_1" / "README.md").exists()
+    readme = "README.md" if name == "no_guidance" else "../ensemble_1/README.md"
+    assert (folder / readme).exists()
     member = read_checkpoint(path)["hyper_parameters"]["config"]
     base = read_checkpoint(CKPT)["hyper_parameters"]["config"]
     for key in ("encoder", "refiner", "head", "renderer"):
         assert member[key] == base[key], key
     assert member["data"]["voxel_size"] == base["data"]["voxel_size"]
-    assert member["seed"] != base["seed"]
+    if name == "no_guidance":
+        assert member["model"]["depth_guidance"] is False and base["model"]["depth_guidance"]
+    else:
+        assert member["seed"] != base["seed"]
 
 
 def test_shipped_4cm_is_selected_by_name_with_its_settings() -> None:

@@ -17,6 +17,7 @@ SHIPPED = {
     "shipped_4cm": "mixed_4cm",
     "ensemble_1": "ensemble_1",  # the other members of uncertainty=ensemble (8 cm, seeds 1, 2)
     "ensemble_2": "ensemble_2",
+    "no_guidance": "no_guidance",  # the depth-guidance ablation (model.depth_guidance=false, 8 cm)
 }
 
 
