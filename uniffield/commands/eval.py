@@ -6,8 +6,8 @@ along the scan) are integrated into a :class:`~uniffield.field.FeatureField` wit
 frames are rendered and scored against their ground truth (colour, exact depth, the teacher's
 features) by :mod:`uniffield.eval.suite`; the mesh is scored against the scene's mesh culled to
 what the references saw, and the decoded TSDF and its uncertainty at every voxel against the
-exact TSDF (observed voxels and all voxels). ``model.depth_guidance=false`` needs a checkpoint
-trained so (the ablation).
+exact TSDF (observed voxels and all voxels). The depth-guidance ablation is a checkpoint trained
+without it (``model.checkpoint=no_guidance``).
 
 On a recorded scan (any other ``dataset``: ``sevenscenes``, ``tum``, ``scannet``, ``folder``...;
 no labels, no exact geometry) the run is one scene, :func:`evaluate_real`: the frames of the
