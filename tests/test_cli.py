@@ -128,3 +128,29 @@ def test_fuse_with_plugin_backend_from_command_line(tmp_path: Path) -> None:
     assert metrics["backend/name"] == "example"
     assert metrics["fuse/frames_integrated"] < metrics["fuse/frames"]  # key frames only
     assert metrics["mesh/fscore"] > 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["basic", "local_parallel"])
+def test_a_failed_sweep_job_fails_the_sweep(launcher: str, tmp_path: Path) -> None:
+    """Every job of a sweep runs, and a failed one makes the sweep exit non-zero, whichever
+    launcher ran it (joblib's workers are other processes)."""
+    sweep = tmp_path / "sweep"
+    r = run(
+        [
+            "fuse",
+            "-m",
+            f"hydra/launcher={launcher}",
+            "dataset.scene=-1,0",
+            "dataset.width=64",
+            "dataset.height=48",
+            "dataset.num_frames=4",
+            "metrics.reference=none",
+            "progress=false",
+            f"out={sweep}",
+        ],
+        cwd=tmp_path,
+    )
+    assert r.returncode == 1, r.stderr[-3000:]
+    assert "uniffield fuse: error: dataset.scene: must be >= 0, got -1" in r.stdout + r.stderr
+    assert (sweep / "1" / "metrics.json").is_file()  # the good job still ran

@@ -185,6 +185,8 @@ def _hydra_command(name: str, args: list[str]) -> int:
             logging.getLogger("uniffield.file").error("uniffield %s: error: %s", name, e)
             result["error"] = e
             _remove_if_empty()
+            if _in_multirun():  # a launcher's job (maybe another process): Hydra reports it
+                raise
         finally:
             logging.captureWarnings(False)
 
@@ -199,6 +201,17 @@ def _hydra_command(name: str, args: list[str]) -> int:
     finally:
         sys.argv = argv
     return 1 if "error" in result else 0
+
+
+def _in_multirun() -> bool:
+    """Whether the running Hydra job is one of a sweep (``-m``)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        return HydraConfig.get().mode == RunMode.MULTIRUN
+    except Exception:
+        return False
 
 
 def _error(name: str, e: BaseException) -> None:
