@@ -330,21 +330,6 @@ def pick_targets(indices: list[int], count: int | None) -> list[int]:
     return [indices[int(k)] for k in np.unique(np.linspace(0, len(indices) - 1, count).round())]
 
 
-def learned_grid(cfg: DictConfig, module: Any, scene: Any, frames: Any) -> Any:
-    """The field's grid as ``uniffield fuse`` builds it on the learned path: ``grid`` fitted to
-    the frames (:func:`~uniffield.commands.common.resolve_grid`) at ``model.voxel_size`` (null:
-    the checkpoint's), dims a multiple of the refiner's down-sampling, depth to the model's
-    ``depth_max``."""
-    from uniffield.commands.common import resolve_grid
-
-    model = module.model
-    vs = cfg.model.get("voxel_size")
-    gcfg = cfg.grid.copy()
-    gcfg.voxel_size = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
-    gcfg.multiple_of = int(getattr(model.refiner, "multiple_of", 1))
-    return resolve_grid(gcfg, scene, frames, float(model.depth_max))
-
-
 def _indexed(frames: Any) -> Iterator[tuple[int, Any]]:
     """``(index, frame)`` of each readable frame of a :class:`~uniffield.commands.common.
     FrameStream` (a bad one is skipped and recorded as the stream skips it, or raises when
@@ -376,7 +361,13 @@ def evaluate_real(
         InputError: no frame could be integrated.
     """
     from uniffield.commands.common import FrameStream, stream_frames
-    from uniffield.commands.fuse import FuseResult, _baseline_backend, score_mesh, split_holdout
+    from uniffield.commands.fuse import (
+        FuseResult,
+        _baseline_backend,
+        learned_grid,
+        score_mesh,
+        split_holdout,
+    )
     from uniffield.commands.panels import render_mesh_view
     from uniffield.eval.heldout import HeldoutScores, Render, target_view
     from uniffield.eval.suite import score_view

@@ -433,6 +433,18 @@ def _baseline_backend(cfg: DictConfig, model: Any, grid: VoxelGrid, device: str)
     return plugins.registries().build("backend", bcfg, grid=grid, device=device)
 
 
+def learned_grid(cfg: DictConfig, module: Any, scene: Scene, frames: Any) -> VoxelGrid:
+    """The learned field's grid: ``grid`` fitted to the frames (:func:`resolve_grid`) at
+    ``model.voxel_size`` (null: the checkpoint's), dims a multiple of the refiner's
+    down-sampling, depth to the model's ``depth_max``."""
+    model = module.model
+    vs = cfg.model.get("voxel_size")
+    gcfg = cfg.grid.copy()
+    gcfg.voxel_size = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
+    gcfg.multiple_of = int(getattr(model.refiner, "multiple_of", 1))
+    return resolve_grid(gcfg, scene, frames, float(model.depth_max))
+
+
 def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) -> dict[str, Any]:
     """Stream the configured scene into a learned field of ``model.checkpoint``; save it, mesh
     it (coloured by rgb and by each uncertainty), score the mesh, render novel views; into
@@ -454,12 +466,7 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
     ev = eval_settings(cfg)
     scene, frames = open_frames(cfg)
     frames, held = split_holdout(frames, *_holdout(ev))
-    vs = mcfg.get("voxel_size")
-    voxel_size = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
-    gcfg = cfg.grid.copy()
-    gcfg.voxel_size = voxel_size
-    gcfg.multiple_of = int(getattr(model.refiner, "multiple_of", 1))
-    grid = resolve_grid(gcfg, scene, frames, float(model.depth_max))
+    grid = learned_grid(cfg, module, scene, frames)
     dtype = getattr(torch, str(mcfg.get("dtype", "float32")))
     field = FeatureField(
         model,
