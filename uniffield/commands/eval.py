@@ -52,6 +52,21 @@ from uniffield.errors import ConfigError, InputError
 LAYERS = ("rgb", "depth", "opacity", "u_rgb", "u_tsdf", "feature", "u_feature")
 
 
+class ViewProgress:
+    """The progress bar of the target views of the scene being evaluated (a second task under
+    the scenes' bar of :func:`run`)."""
+
+    def __init__(self, bar: Any) -> None:
+        self.bar = bar
+        self.task = bar.add_task("  target views", total=None)
+
+    def start(self, total: int | None) -> None:
+        self.bar.reset(self.task, total=total)
+
+    def advance(self) -> None:
+        self.bar.advance(self.task)
+
+
 def _int(e: Any, key: str, default: int, minimum: int) -> int:
     v = e.get(key, default)
     if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
@@ -175,8 +190,10 @@ def evaluate_scene(
     dcfg: dict[str, Any],
     regs: Any,
     pictures: Path | None = None,
+    progress: ViewProgress | None = None,
 ) -> dict[str, Any]:
-    """Every score of one scene (:mod:`uniffield.eval.suite`), JSON-able."""
+    """Every score of one scene (:mod:`uniffield.eval.suite`), JSON-able; ``progress`` follows
+    the target views."""
     import torch
 
     from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
@@ -207,6 +224,8 @@ def evaluate_scene(
     views: list[dict[str, Any]] = []
     shown: list[dict[str, Any]] = []
     render_s = []
+    if progress is not None:
+        progress.start(len(tgt_idx))
     for i in tgt_idx:
         frame = (truth or scene).get_frame(i)
         cam = frame.camera
@@ -222,6 +241,8 @@ def evaluate_scene(
         row = score_view(maps, rgb, frame.depth, hit, feat)
         row["frame"] = int(i)
         views.append(row)
+        if progress is not None:
+            progress.advance()
         if pictures is not None and len(shown) < ev["pictures"]:
             shown.append(_shown(maps, rgb, hit & (frame.depth > 0)))
     out: dict[str, Any] = {
@@ -349,6 +370,7 @@ def evaluate_real(
     frames: Any,
     out: Path,
     pictures: Path | None = None,
+    progress: ViewProgress | None = None,
 ) -> dict[str, Any]:
     """Every score of a recorded scan (the module docstring), JSON-able: the ``views`` of the
     targets (:func:`~uniffield.eval.suite.score_view` against the real colour and depth, plus
@@ -420,6 +442,8 @@ def evaluate_real(
     views: list[dict[str, Any]] = []
     shown: list[dict[str, Any]] = []
     render_s = []
+    if progress is not None:
+        progress.start(len(getattr(targets, "indices", [])) or None)
     for i, frame in _indexed(targets):
         view = target_view(frame, ev["image_scale"])
         t0 = time.perf_counter()
@@ -434,6 +458,8 @@ def evaluate_real(
         row.update({HELDOUT_KEYS[k]: v for k, v in both.items() if k in HELDOUT_KEYS})
         row["frame"], row["frame_id"] = int(i), view.frame_id
         views.append(row)
+        if progress is not None:
+            progress.advance()
         if pictures is not None and len(shown) < ev["pictures"]:
             shown.append(_shown(maps, view.rgb, hit & view.valid))
     if not views:
@@ -569,13 +595,13 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     _, module = load_learned(cfg.model)
     regs = plugins.registries()
-    scenes: list[tuple[str, Callable[[Path | None], dict[str, Any]]]]
+    scenes: list[tuple[str, Callable[..., dict[str, Any]]]]
     if real_data(cfg):  # one recorded scan, held-out targets
         scene, frames = real_scene(cfg)
         scenes = [
             (
                 scene_file(scene.name),
-                lambda pictures: evaluate_real(cfg, ev, module, scene, frames, out, pictures),
+                partial(evaluate_real, cfg, ev, module, scene, frames, out),
             )
         ]
     else:
@@ -589,6 +615,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     results = []
     with Progress(disable=not bool(cfg.get("progress", True))) as bar:
         task = bar.add_task("uniffield eval: scenes", total=len(scenes))
+        view_bar = ViewProgress(bar)
         for k, (name, evaluate) in enumerate(scenes):
             path = out / "scenes" / name
             if ev["resume"] and path.is_file():
@@ -599,7 +626,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
                 except json.JSONDecodeError:
                     say(f"uniffield eval: {path} is unreadable; evaluating the scene again")
             pictures = out if k == 0 else None
-            res = evaluate(pictures)
+            res = evaluate(pictures, progress=view_bar)
             atomic_write_text(path, json.dumps(res, allow_nan=True))
             results.append(res)
             bar.advance(task)
