@@ -27,6 +27,7 @@ from uniffield.field import fileformat
 from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, DecodedTsdfCache, Decoder
 from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, MODES, ChunkPlan, RefinedVolume
 from uniffield.field.statistics import InputStatistics, feature_groups
+from uniffield.networks.sampling import voxel_of
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
 from uniffield.uncertainty.estimate import Request
 from uniffield.uncertainty.propagation import PROPAGATED_LAYERS, Propagation, maps_of, view_terms
@@ -575,8 +576,7 @@ class FeatureField:
 
         def masked(points: Tensor) -> dict[str, Tensor]:
             out = fn(points)
-            ijk = ((points.float() - lower) / grid.voxel_size).floor().long()
-            ijk = torch.minimum(ijk.clamp(min=0), dims - 1)
+            ijk, _ = voxel_of(points, lower, grid.voxel_size, dims)
             keep = mask[ijk[:, 0], ijk[:, 1], ijk[:, 2]].reshape(-1, 1)
             out["tsdf"] = torch.where(keep, out["tsdf"], torch.ones_like(out["tsdf"]))
             return out

@@ -77,3 +77,15 @@ def sample_volume(
     if padding_mode == "zeros":
         values = values * valid.unsqueeze(-1).to(values.dtype)
     return VolumeSample(values, valid)
+
+
+def voxel_of(
+    points: torch.Tensor, lower: torch.Tensor, voxel_size: float, dims: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(ijk, inside)``: the ``(P, 3)`` long index of the voxel holding each world point,
+    clamped into the grid, and ``(P,)`` whether the point lies inside it (``lower`` the grid's
+    lower corner, ``dims`` its ``(3,)`` long dims, on the points' device)."""
+    ijk = ((points.float() - lower) / voxel_size).floor().long()
+    inside = ((ijk >= 0) & (ijk < dims)).all(dim=-1)
+    return torch.minimum(ijk.clamp(min=0), dims - 1), inside
+

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from uniffield.networks.sampling import voxel_of
 from uniffield.uncertainty.estimate import Estimator, Request
 from uniffield.uncertainty.heteroscedastic import inference_loss
 
@@ -69,10 +70,8 @@ class IndicatorOnly(Estimator):
         u, outside = IndicatorOnly.volume(field)
         grid = field.grid
         lower = torch.as_tensor(grid.lower, dtype=torch.float32, device=points.device)
-        ijk = ((points.float() - lower) / grid.voxel_size).floor().long()
         dims = torch.tensor(grid.dims, device=points.device)
-        inside = ((ijk >= 0) & (ijk < dims)).all(dim=-1)
-        ijk = torch.minimum(ijk.clamp(min=0), dims - 1)
+        ijk, inside = voxel_of(points, lower, grid.voxel_size, dims)
         u = u.to(points.device)[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
         return torch.where(inside, u, torch.full_like(u, outside))[:, None]
 
