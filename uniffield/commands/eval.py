@@ -44,7 +44,6 @@ from uniffield.commands.common import (
     load_learned,
     run_dir,
     say,
-    use_uncertainty,
 )
 from uniffield.errors import ConfigError, InputError
 
@@ -173,16 +172,6 @@ def _ground_truth_scene(regs: Any, dcfg: dict[str, Any]) -> Any:
     return regs.build("dataset", {**dcfg, "noise": False, "sensor": None})
 
 
-def _teacher(module: Any, regs: Any, scene: Any) -> Any:
-    if not module.model.feature_dim:
-        return None
-    teacher = regs.build("teacher", module.config["teacher"])
-    names = scene.class_names()
-    if teacher is not None and names and hasattr(teacher, "set_class_names"):
-        teacher.set_class_names(names)
-    return teacher
-
-
 def evaluate_scene(
     cfg: DictConfig,
     ev: dict[str, Any],
@@ -196,9 +185,9 @@ def evaluate_scene(
     the target views."""
     import torch
 
+    from uniffield.commands.fuse import learned_field, learned_voxel_size, scene_teacher
     from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
     from uniffield.eval.suite import score_view, score_volume
-    from uniffield.field import FeatureField
     from uniffield.training.data import scene_grid
 
     device = check_device(cfg.device)
@@ -206,21 +195,17 @@ def evaluate_scene(
     scene = regs.build("dataset", dcfg)
     truth = _ground_truth_scene(regs, dcfg)
     ref_idx, tgt_idx = split_frames(len(scene), ev["m_ref"], ev["targets"])
-    vs = cfg.model.get("voxel_size")
-    voxel = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
+    voxel = learned_voxel_size(cfg, module)
     grid = scene_grid(scene, voxel, int(getattr(model.refiner, "multiple_of", 1)))
-    field = FeatureField(model, grid, device=device, config=module.config)
-    method = use_uncertainty(field, cfg)
-    teacher = _teacher(module, regs, scene)
+    field = learned_field(cfg, module, grid)
+    teacher = scene_teacher(module, scene)
     refs = [scene.get_frame(i) for i in ref_idx]
     t0 = time.perf_counter()
     for f in refs:
         field.integrate(f)
     field.refined()
     integrate_s = time.perf_counter() - t0
-    layers = [k for k in LAYERS if model.feature_dim or "feature" not in k]
-    if ev["propagated"]:
-        layers += ["u_depth", "u_rgb_total"]
+    layers = _layers(ev, bool(model.feature_dim))
     views: list[dict[str, Any]] = []
     shown: list[dict[str, Any]] = []
     render_s = []
@@ -267,15 +252,35 @@ def evaluate_scene(
         out["volume"] = score_volume(pred, exact, logvar, observed)
         if pictures is not None:
             _tsdf_picture(pictures / "tsdf_slice.png", pred, exact, logvar, observed, voxel)
-    cost = {"cost/integrate_s": integrate_s, "cost/render_s": float(np.median(render_s))}
-    if method is not None:
-        cost.update({f"cost/{k}": v for k, v in method.stats().items()})
-    out["cost"] = cost
+    out["cost"] = _finish(field, integrate_s, render_s, shown, pictures)
+    return out
+
+
+def _layers(ev: dict[str, Any], features: bool) -> list[str]:
+    """The render layers of a target view: :data:`LAYERS` (less the feature ones without
+    ``features``) and, with ``eval.propagated``, ``u_depth`` and ``u_rgb_total``."""
+    layers = [k for k in LAYERS if features or "feature" not in k]
+    return layers + (["u_depth", "u_rgb_total"] if ev["propagated"] else [])
+
+
+def _finish(
+    field: Any,
+    integrate_s: float,
+    render_s: list[float],
+    shown: list[dict[str, Any]],
+    pictures: Path | None,
+) -> dict[str, float]:
+    """A scene's ``cost`` part (integration, median render and the method's figures), after
+    drawing ``error_uncertainty.png`` of its ``shown`` views into ``pictures``."""
     if pictures is not None and shown:
         from uniffield.eval.plots import plot_error_uncertainty
 
         plot_error_uncertainty(shown, pictures / "error_uncertainty.png")
-    return out
+    cost = {"cost/integrate_s": integrate_s, "cost/render_s": float(np.median(render_s))}
+    method = field.uncertainty_method
+    if method is not None:
+        cost.update({f"cost/{k}": v for k, v in method.stats().items()})
+    return cost
 
 
 def _shown(maps: dict[str, np.ndarray], rgb: np.ndarray, valid: np.ndarray) -> dict[str, Any]:
@@ -386,6 +391,7 @@ def evaluate_real(
     from uniffield.commands.fuse import (
         FuseResult,
         _baseline_backend,
+        learned_field,
         learned_grid,
         score_mesh,
         split_holdout,
@@ -393,8 +399,6 @@ def evaluate_real(
     from uniffield.commands.panels import render_mesh_view
     from uniffield.eval.heldout import HeldoutScores, Render, target_view
     from uniffield.eval.suite import score_view
-    from uniffield.field import FeatureField
-    from uniffield.uncertainty.propagation import Propagation
 
     check_real(ev)
     device = check_device(cfg.device)
@@ -402,9 +406,7 @@ def evaluate_real(
     integrated, held = split_holdout(frames, ev["holdout_every"], ev["reference_every"])
     assert held is not None
     grid = learned_grid(cfg, module, scene, integrated)
-    field = FeatureField(model, grid, device=device, config=module.config)
-    field.uncertainty = Propagation.from_config(cfg.model.get("uncertainty"))
-    method = use_uncertainty(field, cfg)
+    field = learned_field(cfg, module, grid)
     baseline = _baseline_backend(cfg, model, grid, device) if ev["baseline"] else None
     t_base = [0.0]
 
@@ -434,9 +436,7 @@ def evaluate_real(
 
     tgt_idx = pick_targets(list(held.indices), ev["targets_real"])
     targets = FrameStream(scene, tgt_idx, held.strict, {})
-    layers = [k for k in LAYERS if "feature" not in k]  # real frames have no teacher features
-    if ev["propagated"]:
-        layers += ["u_depth", "u_rgb_total"]
+    layers = _layers(ev, False)  # real frames have no teacher features
     methods = ["learned"] + (["classical"] if baseline is not None else [])
     scores = HeldoutScores(methods)
     views: list[dict[str, Any]] = []
@@ -496,16 +496,9 @@ def evaluate_real(
             if f"mesh/classical_{k}" in m:
                 part[f"classical_{k}"] = m[f"mesh/classical_{k}"]
         result["classical"] = part
-    cost = {"cost/integrate_s": integrate_s, "cost/render_s": float(np.median(render_s))}
+    result["cost"] = _finish(field, integrate_s, render_s, shown, pictures)
     if baseline is not None:
-        cost["cost/classical_integrate_s"] = t_base[0]
-    if method is not None:
-        cost.update({f"cost/{k}": v for k, v in method.stats().items()})
-    result["cost"] = cost
-    if pictures is not None and shown:
-        from uniffield.eval.plots import plot_error_uncertainty
-
-        plot_error_uncertainty(shown, pictures / "error_uncertainty.png")
+        result["cost"]["cost/classical_integrate_s"] = t_base[0]
     return result
 
 

@@ -433,26 +433,64 @@ def _baseline_backend(cfg: DictConfig, model: Any, grid: VoxelGrid, device: str)
     return plugins.registries().build("backend", bcfg, grid=grid, device=device)
 
 
+def learned_voxel_size(cfg: DictConfig, module: Any) -> float:
+    """``model.voxel_size``, or (null) the checkpoint's training voxel size, metres."""
+    vs = cfg.model.get("voxel_size")
+    return float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
+
+
 def learned_grid(cfg: DictConfig, module: Any, scene: Scene, frames: Any) -> VoxelGrid:
     """The learned field's grid: ``grid`` fitted to the frames (:func:`resolve_grid`) at
-    ``model.voxel_size`` (null: the checkpoint's), dims a multiple of the refiner's
-    down-sampling, depth to the model's ``depth_max``."""
+    :func:`learned_voxel_size`, dims a multiple of the refiner's down-sampling, depth to the
+    model's ``depth_max``."""
     model = module.model
-    vs = cfg.model.get("voxel_size")
     gcfg = cfg.grid.copy()
-    gcfg.voxel_size = float(vs) if vs is not None else float(module.config["data"]["voxel_size"])
+    gcfg.voxel_size = learned_voxel_size(cfg, module)
     gcfg.multiple_of = int(getattr(model.refiner, "multiple_of", 1))
     return resolve_grid(gcfg, scene, frames, float(model.depth_max))
+
+
+def learned_field(cfg: DictConfig, module: Any, grid: VoxelGrid) -> Any:
+    """A :class:`~uniffield.field.FeatureField` of the checkpoint's model on ``grid`` with the
+    ``model`` settings (``mode``, ``dtype``, ``mesh_extend``, the propagated uncertainties'
+    ``model.uncertainty``) and the ``uncertainty=<method>`` set before any frame."""
+    import torch
+
+    from uniffield.field import FeatureField
+
+    mcfg = cfg.model
+    field = FeatureField(
+        module.model,
+        grid,
+        mode=str(mcfg.get("mode", "lazy")),
+        dtype=getattr(torch, str(mcfg.get("dtype", "float32"))),
+        device=check_device(cfg.device),
+        config=module.config,
+    )
+    field.extend = mesh_extend(mcfg.get("mesh_extend"), "model.mesh_extend")
+    field.uncertainty = Propagation.from_config(mcfg.get("uncertainty"))
+    use_uncertainty(field, cfg)
+    return field
+
+
+def scene_teacher(module: Any, scene: Scene) -> Any:
+    """The checkpoint's teacher with the scene's class names (``None`` without a feature
+    head)."""
+    from uniffield import plugins
+
+    if not module.model.feature_dim:
+        return None
+    teacher = plugins.registries().build("teacher", module.config["teacher"])
+    names = scene.class_names()
+    if teacher is not None and names and hasattr(teacher, "set_class_names"):
+        teacher.set_class_names(names)
+    return teacher
 
 
 def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) -> dict[str, Any]:
     """Stream the configured scene into a learned field of ``model.checkpoint``; save it, mesh
     it (coloured by rgb and by each uncertainty), score the mesh, render novel views; into
     ``out`` (default: the run directory)."""
-    import torch
-
-    from uniffield import plugins
-    from uniffield.field import FeatureField
     from uniffield.io_utils import atomic_write_text, write_metrics
 
     device = check_device(cfg.device)
@@ -462,29 +500,12 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
     mcfg = cfg.model
     ckpt, module = load_learned(mcfg)
     model = module.model
-    regs = plugins.registries()
     ev = eval_settings(cfg)
     scene, frames = open_frames(cfg)
     frames, held = split_holdout(frames, *_holdout(ev))
     grid = learned_grid(cfg, module, scene, frames)
-    dtype = getattr(torch, str(mcfg.get("dtype", "float32")))
-    field = FeatureField(
-        model,
-        grid,
-        mode=str(mcfg.get("mode", "lazy")),
-        dtype=dtype,
-        device=device,
-        config=module.config,
-    )
-    field.extend = mesh_extend(cfg.model.get("mesh_extend"), "model.mesh_extend")
-    field.uncertainty = Propagation.from_config(mcfg.get("uncertainty"))
-    use_uncertainty(field, cfg)
-    teacher = None
-    if model.feature_dim:
-        teacher = regs.build("teacher", module.config["teacher"])
-        names = scene.class_names()
-        if teacher is not None and names and hasattr(teacher, "set_class_names"):
-            teacher.set_class_names(names)
+    field = learned_field(cfg, module, grid)
+    teacher = scene_teacher(module, scene)
     cams: list[dict[str, Any]] = []
     baseline = _baseline_backend(cfg, model, grid, device) if ev["baseline"] else None
     t_base = [0.0]

@@ -88,4 +88,3 @@ def voxel_of(
     ijk = ((points.float() - lower) / voxel_size).floor().long()
     inside = ((ijk >= 0) & (ijk < dims)).all(dim=-1)
     return torch.minimum(ijk.clamp(min=0), dims - 1), inside
-
