@@ -11,6 +11,14 @@ import pytest
 
 from .test_cli import run
 
+#: A small learned fuse: six 64x48 frames into 16 cm voxels.
+TINY_SCENE = [
+    "model.voxel_size=0.16",
+    "dataset.num_frames=6",
+    "dataset.width=64",
+    "dataset.height=48",
+]
+
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -36,10 +44,7 @@ def fused(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
         [
             "fuse",
             f"model.checkpoint={tiny_checkpoint}",
-            "model.voxel_size=0.16",
-            "dataset.num_frames=6",
-            "dataset.width=64",
-            "dataset.height=48",
+            *TINY_SCENE,
             "render.views=1",
             f"out={out}",
             "progress=false",
@@ -170,10 +175,7 @@ def test_uncertainty_methods_through_fuse_render_and_mesh(
         [
             "fuse",
             f"model.checkpoint={tiny_checkpoint}",
-            "model.voxel_size=0.16",
-            "dataset.num_frames=6",
-            "dataset.width=64",
-            "dataset.height=48",
+            *TINY_SCENE,
             "uncertainty=ensemble",
             f"uncertainty.members=[{tiny_checkpoint}]",
             f"out={out}",
