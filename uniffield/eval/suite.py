@@ -79,7 +79,7 @@ def _uncertainty_scores(
     z2 = (gt - pred) ** 2 / np.exp(uu if pred.ndim == u.ndim else uu[..., None])
     out["z2"] = float(z2[valid].mean())
     out["elements"] = int(z2[valid].size)
-    sigma = np.exp(np.clip(u, -60.0, 60.0) / 2.0)
+    sigma = np.exp(uu / 2.0)
     cal = um.calibration(gt, pred, sigma, valid)
     out["miscalibration"] = cal.area
     out["calibration"] = cal.observed.tolist()

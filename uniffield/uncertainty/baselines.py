@@ -65,9 +65,10 @@ class IndicatorOnly(Estimator):
         return u.float(), float(np.log(s0))
 
     @staticmethod
-    def at_points(field: Any, points: Tensor) -> Tensor:
-        """``(P, 1)`` ``u`` of the voxel of each point (``log(s0^2)`` outside the grid)."""
-        u, outside = IndicatorOnly.volume(field)
+    def at_points(field: Any, points: Tensor, volume: tuple[Tensor, float] | None = None) -> Tensor:
+        """``(P, 1)`` ``u`` of the voxel of each point (``log(s0^2)`` outside the grid);
+        ``volume``: :meth:`volume` of the field when the caller has it."""
+        u, outside = IndicatorOnly.volume(field) if volume is None else volume
         grid = field.grid
         lower = torch.as_tensor(grid.lower, dtype=torch.float32, device=points.device)
         dims = torch.tensor(grid.dims, device=points.device)
@@ -95,12 +96,12 @@ class IndicatorOnly(Estimator):
         surface, hit = field.surface_of(maps, request.fast, (cam.height, cam.width))
         from uniffield.uncertainty.propagation import surface_points
 
-        _, outside = self.volume(field)
-        u = np.full((cam.height, cam.width, 1), outside, dtype=np.float32)
+        volume = self.volume(field)
+        u = np.full((cam.height, cam.width, 1), volume[1], dtype=np.float32)
         if hit.any():
             pts = surface_points(surface, hit, cam)[0]
             p = torch.as_tensor(pts, dtype=torch.float32, device=field.device)
-            u[hit, 0] = self.at_points(field, p)[:, 0].cpu().numpy()
+            u[hit, 0] = self.at_points(field, p, volume)[:, 0].cpu().numpy()
         out = {k: v for k, v in maps.items() if k in keys}
         for k in wanted:
             out[k] = u.copy()
