@@ -55,4 +55,19 @@ say "installing uniffield and its first-party plugins (editable) with dev tools"
 "${PIP[@]}" install -e ".[dev]" -e plugins/uniffield-example
 
 .venv/bin/uniffield --version >/dev/null || die "the uniffield command does not run"
+
+# The export scripts' environment (contrib/README.md): open-clip-torch and timm need a torchvision
+# built for their torch, which the CPU torch above has none of, so they get their own venv.
+# The tests of contrib/ run the scripts in it. UNIFFIELD_CONTRIB=0 skips it (about 6 GB).
+if [ "${UNIFFIELD_CONTRIB:-1}" != 0 ]; then
+  CPY=.venv-contrib/bin/python
+  if [ -x "$CPY" ] && "$CPY" -c 'import open_clip, timm, onnx, onnxruntime, transformers' >/dev/null 2>&1; then
+    say "export environment .venv-contrib already set up"
+  else
+    say "creating .venv-contrib, the environment of contrib/'s export scripts (UNIFFIELD_CONTRIB=0 skips it)"
+    [ -x "$CPY" ] || "$PY" -m venv .venv-contrib || die "could not create .venv-contrib"
+    "$CPY" -m pip --disable-pip-version-check -q install -r contrib/requirements.txt \
+      || die "could not install contrib/requirements.txt into .venv-contrib (UNIFFIELD_CONTRIB=0 skips it)"
+  fi
+fi
 say "done. Activate with 'source .venv/bin/activate', then run 'uniffield demo'."

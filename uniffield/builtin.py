@@ -193,31 +193,82 @@ def _label_embedding(registry: Registries) -> Any:
     return label_embedding
 
 
-def _maskclip_onnx(
-    path: str | None = None,
-    input_size: list[int] | None = None,
-    mean: list[float] | None = None,
-    std: list[float] | None = None,
-    output: str | None = None,
-    dim: int | None = 512,
-    multiple: int = 16,
-    threads: int | None = None,
-    providers: list[str] | None = None,
+def _onnx_teacher(
+    name: str,
+    mean: tuple[float, ...],
+    std: tuple[float, ...],
+    multiple: int,
+    dim: int | None,
+    space: str,
+    doc: str,
 ) -> Any:
-    """MaskCLIP dense features from a user's ONNX image model (CLIP normalisation, patch 16)."""
-    from uniffield.teachers.onnx_teacher import CLIP_MEAN, CLIP_STD, OnnxTeacher
+    """A factory of :class:`~uniffield.teachers.onnx_teacher.OnnxTeacher` with a preset's
+    defaults (normalisation, patch, feature size, embedding space)."""
 
-    return OnnxTeacher(
-        path,
-        input_size,
-        mean if mean is not None else CLIP_MEAN,
-        std if std is not None else CLIP_STD,
-        output=output,
-        dim=dim,
-        multiple=multiple,
-        threads=threads,
-        providers=providers,
-    )
+    def factory(
+        path: str | None = None,
+        input_size: list[int] | None = None,
+        mean: list[float] | None = None,
+        std: list[float] | None = None,
+        output: str | None = None,
+        dim: int | None = dim,
+        multiple: int = multiple,
+        threads: int | None = None,
+        providers: list[str] | None = None,
+        tile: bool = False,
+        tile_overlap: float = 0.25,
+        space: str | None = None,
+    ) -> Any:
+        from uniffield.teachers.onnx_teacher import OnnxTeacher
+
+        return OnnxTeacher(
+            path,
+            input_size,
+            mean if mean is not None else preset_mean,
+            std if std is not None else preset_std,
+            output=output,
+            dim=dim,
+            multiple=multiple,
+            threads=threads,
+            providers=providers,
+            tile=tile,
+            tile_overlap=tile_overlap,
+            space=space,
+            default_space=default_space,
+            name=name,
+        )
+
+    preset_mean, preset_std, default_space = mean, std, space
+    factory.__doc__ = doc
+    return factory
+
+
+def _onnx_presets() -> dict[str, Any]:
+    from uniffield.teachers.onnx_teacher import CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD
+
+    return {
+        "onnx": _onnx_teacher(
+            "onnx", (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), 1, None, "onnx",
+            "Dense features from any ONNX image model (set mean/std/multiple/space for it).",
+        ),
+        "maskclip_onnx": _onnx_teacher(
+            "maskclip_onnx", CLIP_MEAN, CLIP_STD, 16, 512, "clip-vit-b16",
+            "MaskCLIP dense features from an ONNX file (CLIP normalisation, patch 16; "
+            "contrib/export_maskclip_onnx.py).",
+        ),
+        "dino_onnx": _onnx_teacher(
+            "dino_onnx", IMAGENET_MEAN, IMAGENET_STD, 14, 384, "dino-vits14",
+            "DINO(v2) patch features from an ONNX file (ImageNet normalisation, patch 14; "
+            "visual-only; contrib/export_dino_onnx.py).",
+        ),
+    }  # fmt: skip
+
+
+def _onnx_clip_text(**kw: Any) -> Any:
+    """CLIP's text tower exported to ONNX (contrib/export_maskclip_onnx.py), with its tokenizer."""
+    from uniffield.text.onnx_clip import OnnxClipTextEncoder
+
+    return OnnxClipTextEncoder(**kw)
 
 
 def _hashing(**kw: Any) -> Any:
@@ -248,7 +299,9 @@ def uniffield_register(registry: Registries) -> None:
     registry.text_encoder.register("hashing", _hashing)
     registry.text_encoder.register("minilm", _minilm)
     registry.teacher.register("label_embedding", _label_embedding(registry))
-    registry.teacher.register("maskclip_onnx", _maskclip_onnx)
+    for name, factory in _onnx_presets().items():
+        registry.teacher.register(name, factory)
+    registry.text_encoder.register("onnx_clip_text", _onnx_clip_text)
     registry.renderer.register("mesh", _mesh_renderer)
     registry.renderer.register("volsdf", _volsdf)
     registry.uncertainty.register("heteroscedastic", _heteroscedastic)

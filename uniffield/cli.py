@@ -20,6 +20,8 @@ SUBCOMMANDS: dict[str, str] = {
     "field), extract and score the mesh",
     "mesh": "the mesh of a saved learned field, coloured by rgb or an uncertainty",
     "plugins": "list registered components by kind, their distributions, and plugin errors",
+    "query": "where is it? a language query of a saved field: relevancy at its surface, the top "
+    "3D clusters, 2D relevancy maps",
     "render": "render a saved learned field (rgb, depth, feature, uncertainties) at cameras",
     "report": "tables (Markdown, CSV) and sparsification plots of an evaluation sweep's runs",
     "train": "train the learned field (Lightning); experiment=synthetic_small on a CPU",
@@ -40,6 +42,7 @@ examples:
   uniffield fuse model.checkpoint=shipped dataset.width=160 dataset.height=120 out=runs/field
   uniffield render field=runs/field/field.uff camera=runs/field/cameras.json:0
   uniffield mesh field=runs/field/field.uff color=u_tsdf
+  uniffield query "bottle on the shelf" field=runs/field/field.uff
   uniffield export layout=tum dataset.scene=3 out=runs/export-tum
   uniffield fuse --cfg job          # print the composed config
   uniffield fuse -m grid.voxel_size=0.04,0.08   # a sweep
@@ -271,6 +274,31 @@ def _explain_missing_config(rep: Any) -> None:
         )
 
 
+def hydra_quote(text: str) -> str:
+    """``text`` as a quoted Hydra override value (any characters)."""
+    return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def query_arguments(args: list[str]) -> list[str]:
+    """``uniffield query "a red mug" key=value ...``: the first argument that is neither an
+    override nor an option is the query (``text=...``)."""
+    takes_value = {
+        "--cfg", "-c", "--package", "-p", "--info", "-i", "--config-path", "-cp",
+        "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun",
+    }  # fmt: skip
+    skip = False
+    for i, a in enumerate(args):
+        if skip:
+            skip = False
+            continue
+        if a in takes_value:
+            skip = True
+            continue
+        if "=" not in a and not a.startswith("-"):
+            return [*args[:i], "text=" + hydra_quote(a), *args[i + 1 :]]
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``uniffield`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
@@ -292,6 +320,8 @@ def main(argv: list[str] | None = None) -> int:
             return _plugins_command(rest)
         if sub == "report":
             return _report_command(rest)
+        if sub == "query":
+            rest = query_arguments(rest)
         return _hydra_command(sub, rest)
     except BrokenPipeError:  # the output went to `head` or similar, which stopped reading
         import os

@@ -33,7 +33,11 @@ class Encoder(Protocol):
 
 @runtime_checkable
 class Teacher(Protocol):
-    """A distillation teacher: per-pixel features of a frame, ``(dim, h, w)`` float32."""
+    """A distillation teacher: per-pixel features of a frame, ``(dim, h, w)`` float32.
+
+    Optionally ``space``: the name of the features' embedding space (``minilm-l6``,
+    ``clip-vit-b16``, ``dino-vits14``); a text query needs a text encoder of the same space
+    (:mod:`uniffield.search.space`). Without it the space is the teacher's class name."""
 
     dim: int
 
@@ -42,7 +46,9 @@ class Teacher(Protocol):
 
 @runtime_checkable
 class TextEncoder(Protocol):
-    """Encodes text queries into the teacher's feature space: ``(N, dim)``, L2-normalised."""
+    """Encodes text queries into the teacher's feature space: ``(N, dim)``, L2-normalised.
+
+    Optionally ``space``: the embedding space it encodes into (see :class:`Teacher`)."""
 
     dim: int
 
@@ -119,12 +125,37 @@ def interface_of(kind: str) -> type | None:
     }.get(kind)
 
 
+def protocol_members(iface: type) -> set[str]:
+    """The attributes and methods a structural protocol asks for."""
+    members = set(getattr(iface, "__annotations__", {}))
+    for n, v in vars(iface).items():
+        if callable(v) and (not n.startswith("_") or n == "__call__"):
+            members.add(n)
+    return members
+
+
+def implements(obj: Any, iface: type) -> bool:
+    """``isinstance(obj, iface)``, but protocol members are looked up statically
+    (:func:`inspect.getattr_static`): a property such as an ONNX teacher's ``dim``, which opens
+    the model file, is not evaluated just to check that it exists."""
+    import inspect
+
+    if not getattr(iface, "_is_protocol", False):
+        return isinstance(obj, iface)
+    for m in protocol_members(iface):
+        try:
+            inspect.getattr_static(obj, m)
+        except AttributeError:
+            return False
+    return True
+
+
 def check(kind: str, name: str, obj: Any) -> Any:
     """Return ``obj`` if it implements ``kind``'s interface (``None`` means "switched off")."""
     from uniffield.errors import RegistryError
 
     iface = interface_of(kind)
-    if obj is None or iface is None or isinstance(obj, iface):
+    if obj is None or iface is None or implements(obj, iface):
         return obj
     raise RegistryError(
         f"{kind}={name} built a {type(obj).__module__}.{type(obj).__qualname__}, which does not "

@@ -73,6 +73,8 @@ loss:
 optim:
   lr: 1.0e-3
   weight_decay: 0.0
+  trainable: null        # module prefixes to train, the rest frozen (and in eval mode); e.g.
+                         # [heads.feature]: the feature head alone (colour and TSDF unchanged)
 
 grid:                  # kept so that debug configs compose; training uses data.voxel_size
   voxel_size: 0.08

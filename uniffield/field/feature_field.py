@@ -613,6 +613,37 @@ class FeatureField:
             return request.run(self, request.keys)
         return self._method.estimate(self, request)
 
+    def query_text(self, text: str, **kw: Any) -> Any:
+        """Where is ``text`` in this field? Relevancy at the surface and the top 3D clusters.
+
+        Args:
+            text: the query ("bottle on the shelf").
+            kw: :func:`uniffield.search.query.query_text`'s keywords: ``text_encoder`` (default
+                the teacher's own), ``settings`` (a
+                :class:`~uniffield.search.query.QuerySettings`: negatives, temperature,
+                uncertainty weighting, clustering), ``points`` (score these instead of the
+                surface).
+
+        Returns:
+            A :class:`~uniffield.search.query.QueryResult`: per-point ``relevancy`` and
+            ``score``, ``clusters`` (centre, box, score, uncertainty), best first.
+
+        Raises:
+            InputError: an empty query, a field without a feature head, a visual-only teacher.
+            ConfigError: a text encoder of another embedding space than the teacher's.
+        """
+        from uniffield.search.query import query_text
+
+        return query_text(self, text, **kw)
+
+    def query_example(self, point: Sequence[float], **kw: Any) -> Any:
+        """Where else is what is at ``point``? Query by example: the field's feature there is
+        the query (any teacher, visual-only ones included); see
+        :func:`uniffield.search.query.query_example`."""
+        from uniffield.search.query import query_example
+
+        return query_example(self, point, **kw)
+
     # ------------------------------------------------------------------ rendering
     def _render_maps(
         self,

@@ -318,6 +318,12 @@ class LabelEmbeddingTeacher:
         """The feature grid ``(ceil(height / patch), ceil(width / patch))``."""
         return patch_grid(height, width, self.patch)
 
+    @property
+    def space(self) -> str:
+        """The embedding space of the features: its text encoder's (text queries need one of
+        the same space)."""
+        return str(getattr(self.text_encoder, "space", None) or type(self.text_encoder).__name__)
+
     def features_from_labels(self, labels: np.ndarray) -> np.ndarray:
         """``(dim, h, w)`` float32 features of an ``(H, W)`` label image (-1 = none)."""
         return label_features(labels, self.table(), self.patch, self.unlabeled, self.normalize)

@@ -27,6 +27,8 @@ class HashingTextEncoder:
             raise ConfigError(f"text_encoder: dim must be >= 2 and ngram >= 1, got {dim}, {ngram}")
         self.dim = int(dim)
         self.ngram = int(ngram)
+        #: the embedding space: one per (dim, ngram)
+        self.space = f"hashing-{self.dim}-{self.ngram}"
 
     def _grams(self, text: str) -> list[str]:
         t = f" {text.lower().strip()} "

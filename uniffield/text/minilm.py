@@ -95,6 +95,8 @@ class MiniLMTextEncoder:
     """
 
     dim: int = MINILM_DIM
+    #: the embedding space (a teacher distilling these embeddings shares it)
+    space: str = "minilm-l6"
 
     def __init__(self, device: str = "cpu", batch_size: int = 64, prompt: str = "{}") -> None:
         if not isinstance(prompt, str) or prompt.count("{}") != 1:

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from uniffield.errors import ConfigError
 from uniffield.model import UniFFieldModel, build_model
 from uniffield.training.data import grid_of
 from uniffield.training.losses import feature_loss, rgb_loss, tsdf_loss
@@ -96,6 +97,33 @@ def voxel_samples(
     return lower + (ijk + 0.5 + jitter) * grid.voxel_size
 
 
+def _related(name: str, prefix: str) -> bool:
+    """Whether module ``name`` is ``prefix``, inside it, or holds it."""
+    return name == prefix or name.startswith(prefix + ".") or prefix.startswith(name + ".")
+
+
+def freeze_except(model: torch.nn.Module, trainable: Any) -> list[str] | None:
+    """Freeze every parameter of ``model`` outside the module prefixes ``trainable``
+    (``optim.trainable``: e.g. ``[heads.feature]`` fine-tunes the feature head alone and leaves
+    the colour and TSDF outputs exactly as they were); ``None``: all train. Returns the
+    prefixes.
+
+    Raises:
+        ConfigError: a prefix that names no parameter.
+    """
+    if trainable is None:
+        return None
+    prefixes = [str(t) for t in ([trainable] if isinstance(trainable, str) else trainable)]
+    names = [n for n, _ in model.named_parameters()]
+    for t in prefixes:
+        if not any(n == t or n.startswith(t + ".") for n in names):
+            tops = sorted({n.rsplit(".", 2)[0] for n in names})
+            raise ConfigError(f"optim.trainable: {t!r} names no parameter; modules: {tops}")
+    for n, p in model.named_parameters():
+        p.requires_grad_(any(n == t or n.startswith(t + ".") for t in prefixes))
+    return prefixes
+
+
 class UniFFieldModule(L.LightningModule):
     """The model, its losses and optimiser, built from a plain training config.
 
@@ -120,12 +148,24 @@ class UniFFieldModule(L.LightningModule):
         self.n_rays = int(config["data"]["n_rays"])
         self.n_voxel_samples = int(self.weights.pop("tsdf_voxel_samples", 0))
         self.real_samples = 0  # real-scan training samples seen (this rank), logged
+        self.trainable = freeze_except(self.model, config.get("optim", {}).get("trainable"))
 
     def configure_optimizers(self) -> Any:
         o = self.config["optim"]
+        params = [p for p in self.parameters() if p.requires_grad]
         return torch.optim.Adam(
-            self.parameters(), lr=float(o["lr"]), weight_decay=float(o.get("weight_decay", 0.0))
+            params, lr=float(o["lr"]), weight_decay=float(o.get("weight_decay", 0.0))
         )
+
+    def train(self, mode: bool = True) -> UniFFieldModule:
+        """As ``nn.Module.train``, but the frozen parts (``optim.trainable``) stay in eval mode,
+        so their dropout and batch-norm statistics do not change what they compute."""
+        super().train(mode)
+        if mode and self.trainable is not None:
+            for name, mod in self.model.named_modules():
+                if name and not any(_related(name, t) for t in self.trainable):
+                    mod.eval()
+        return self
 
     # ---------------------------------------------------------------- one scene
     def scene_losses(
