@@ -45,14 +45,19 @@ class Cluster:
         return d
 
 
-def candidates(scores: np.ndarray, relative: float, min_score: float) -> np.ndarray:
-    """Indices of the points whose score is at least ``relative`` times the best score and at
-    least ``min_score``."""
+def candidates(
+    scores: np.ndarray, relative: float, min_score: float, top_fraction: float | None = None
+) -> np.ndarray:
+    """Indices of the points whose score is at least ``relative`` times the best score, at
+    least ``min_score`` and, with ``top_fraction``, among that fraction of the best scores."""
     s = np.asarray(scores, np.float32)
     if len(s) == 0:
         return np.zeros(0, np.int64)
-    top = float(np.max(s))
-    return np.flatnonzero((s >= relative * top) & (s >= min_score))
+    keep = (s >= relative * float(np.max(s))) & (s >= min_score)
+    if top_fraction is not None:
+        k = max(1, int(np.ceil(top_fraction * len(s))))
+        keep &= s >= np.partition(s, len(s) - k)[len(s) - k]
+    return np.flatnonzero(keep)
 
 
 def localise(
@@ -66,6 +71,7 @@ def localise(
     min_score: float = 0.0,
     eps: float = 0.16,
     min_points: int = 3,
+    top_fraction: float | None = None,
 ) -> list[Cluster]:
     """The ``top_k`` clusters of the candidate points (:func:`candidates`), grouped by
     Open3D's DBSCAN (``eps`` metres, ``min_points``), best mean score first.
@@ -80,16 +86,24 @@ def localise(
         min_score: and at least this.
         eps: DBSCAN's neighbourhood radius, metres (about two voxels).
         min_points: DBSCAN's core size; smaller groups are noise.
+        top_fraction: candidates are also among this fraction of the best-scoring points
+            (``None``: no such bound).
     """
-    if top_k < 1 or min_points < 1 or not eps > 0 or not 0.0 <= relative <= 1.0:
+    if (
+        top_k < 1
+        or min_points < 1
+        or not eps > 0
+        or not 0.0 <= relative <= 1.0
+        or (top_fraction is not None and not 0.0 < top_fraction <= 1.0)
+    ):
         raise ConfigError(
-            "query: top_k >= 1, min_points >= 1, eps > 0 and relative in [0, 1] needed; got "
-            f"{top_k}, {min_points}, {eps}, {relative}"
+            "query: top_k >= 1, min_points >= 1, eps > 0, relative in [0, 1] and top_fraction "
+            f"in (0, 1] needed; got {top_k}, {min_points}, {eps}, {relative}, {top_fraction}"
         )
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     s = np.asarray(scores, np.float32).reshape(-1)
     rel = s if relevancy is None else np.asarray(relevancy, np.float32).reshape(-1)
-    idx = candidates(s, relative, min_score)
+    idx = candidates(s, relative, min_score, top_fraction)
     if len(idx) == 0:
         return []
     labels = dbscan(pts[idx], eps, min_points)

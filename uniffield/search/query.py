@@ -49,6 +49,8 @@ class QuerySettings:
         top_k: clusters returned.
         relative: cluster candidates score at least this fraction of the best score.
         min_score: and at least this.
+        top_fraction: and are among this fraction of the best-scoring points (``None``: no
+            such bound).
         eps: DBSCAN radius, metres; ``None``: two voxels.
         min_points: DBSCAN core size.
         surface: ``mesh`` (vertices of the field's mesh) or ``zero_crossing`` (the points
@@ -64,6 +66,7 @@ class QuerySettings:
     top_k: int = 3
     relative: float = 0.8
     min_score: float = 0.0
+    top_fraction: float | None = None
     eps: float | None = None
     min_points: int = 3
     surface: str = "mesh"
@@ -237,6 +240,7 @@ def query_embedding(
     clusters = localise(
         points, s, rel, unc, top_k=settings.top_k, relative=settings.relative,
         min_score=settings.min_score, eps=eps, min_points=settings.min_points,
+        top_fraction=settings.top_fraction,
     )  # fmt: skip
     return QueryResult(name, points, rel, s, conf, unc, clusters, negatives, mesh)
 

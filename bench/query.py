@@ -1,0 +1,184 @@
+"""Language queries in 3D (issue 14): top-1 localisation on unseen synthetic test scenes.
+
+For each scene (the evaluation's synthetic test scenes: 60 frames of 160x120 with depth noise,
+``uniffield eval``'s ``eval.synthetic``) and each M_ref (reference frames evenly spaced along
+the scan, as in ``uniffield eval``): every object class seen in the references is queried by its
+name and by three paraphrases (``uniffield.eval.queries.PARAPHRASES``: a synonym, a use, an
+appearance). A query succeeds when its top cluster's centre is within 0.5 m of an instance of
+that class (the distance to its box). Scored for each uncertainty method (which supplies the
+field's features and uncertainties at the mesh vertices) and each weighting, and, as the
+no-field baseline, on the teacher's 2D features of the same reference frames back-projected
+with their depth. Prints a markdown table; writes ``<out>/rows.jsonl`` (one line per query and
+configuration; scenes already there are skipped on a rerun) and ``<out>/table.md``.
+
+Usage::
+
+    OMP_NUM_THREADS=1 python bench/query.py [--scenes 10] [--m-ref 10 50] \
+        [--methods heteroscedastic mc_dropout ensemble indicator_only random] \
+        [--weightings none spatial product] [--checkpoint shipped] [--split test] \
+        [--set top_fraction=0.02 ...] [--out runs/bench_query]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+METHODS = ("heteroscedastic", "mc_dropout", "ensemble", "indicator_only", "random")
+WEIGHTINGS = ("none", "spatial", "product")
+
+
+def method_of(name: str) -> Any:
+    from omegaconf import OmegaConf
+
+    from uniffield import plugins
+
+    if name == "heteroscedastic":
+        return None
+    node = OmegaConf.to_container(OmegaConf.load(REPO / "uniffield/conf/uncertainty" / f"{name}.yaml"))
+    return plugins.registries().build("uncertainty", node)
+
+
+def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any) -> list[dict]:
+    from uniffield import plugins
+    from uniffield.commands.eval import split_frames
+    from uniffield.commands.fuse import scene_teacher
+    from uniffield.eval.queries import backprojected_features, queries_for, seen_objects, success
+    from uniffield.field import FeatureField
+    from uniffield.search.clusters import localise
+    from uniffield.search.query import embed_query, score, surface_points
+    from uniffield.search.space import text_encoder_for
+    from uniffield.training.data import scene_grid
+
+    regs = plugins.registries()
+    scene = regs.build("dataset", {"name": "synthetic", "split": args.split, "scene": index,
+                                   "num_frames": 60, "width": 160, "height": 120, "noise": True})  # fmt: skip
+    teacher = scene_teacher(module, scene)
+    voxel = float(module.config["data"]["voxel_size"])
+    grid = scene_grid(scene, voxel, int(getattr(module.model.refiner, "multiple_of", 1)))
+    eps = settings.eps if settings.eps is not None else 2.0 * voxel
+    rows: list[dict] = []
+
+    def top1(points, s, rel):
+        c = localise(points, s, rel, top_k=1, relative=settings.relative,
+                     min_score=settings.min_score, eps=eps, min_points=settings.min_points,
+                     top_fraction=settings.top_fraction)  # fmt: skip
+        return c[0].centre if c else None
+
+    for m_ref in args.m_ref:
+        ref_idx, _ = split_frames(len(scene), m_ref, 3)
+        frames = [scene.get_frame(i) for i in ref_idx]
+        objects = seen_objects(scene.objects(), frames)
+        queries = queries_for(o.class_name for o in objects)
+        base = FeatureField(module.model, grid, config=module.config)
+        for f in frames:
+            base.integrate(f)
+        encoder = text_encoder_for(base)
+        emb = {q.text: embed_query(encoder, q.text, settings.negatives) for q in queries}
+        points, _ = surface_points(base, "mesh")
+        common = {"scene": scene.name, "m_ref": m_ref}
+        for name in args.methods:
+            t0 = time.perf_counter()
+            if name == "ensemble":
+                field = FeatureField(module.model, grid, config=module.config)
+                field.uncertainty_method = method_of(name)
+                for f in frames:
+                    field.integrate(f)
+            else:
+                field = base
+                field.uncertainty_method = method_of(name)
+            out = field.query(points)
+            ut = out["tsdf_logvar"].reshape(-1)
+            uf = out["feature_logvar"].reshape(-1)
+            for weighting in args.weightings:
+                s_w = settings.__class__(**{**settings.__dict__, "weighting": weighting})
+                for q in queries:
+                    qv, _, nv = emb[q.text]
+                    rel, _, s, _ = score(out["feature"], ut, uf, qv, nv, s_w)
+                    rows.append({**common, "method": name, "weighting": weighting,
+                                 "query": q.text, "kind": q.kind, "cls": q.cls,
+                                 "success": success(top1(points, s, rel), q.targets, objects)})  # fmt: skip
+            base.uncertainty_method = None
+            print(f"  {scene.name} M_ref {m_ref} {name}: {time.perf_counter() - t0:.1f} s",
+                  flush=True)  # fmt: skip
+        if teacher is not None:
+            bp, bf = backprojected_features(frames, teacher, stride=2)
+            for q in queries:
+                qv, _, nv = emb[q.text]
+                rel, _, s, _ = score(bf, None, None, qv, nv, settings)
+                rows.append({**common, "method": "no-field baseline", "weighting": "none",
+                             "query": q.text, "kind": q.kind, "cls": q.cls,
+                             "success": success(top1(bp, s, rel), q.targets, objects)})  # fmt: skip
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    from uniffield.eval.queries import rates
+
+    keys: dict[tuple, list] = {}
+    for r in rows:
+        keys.setdefault((r["m_ref"], r["method"], r["weighting"]), []).append(r)
+    order = {m: i for i, m in enumerate(["no-field baseline", *METHODS])}
+    lines = ["| M_ref | method | weighting | names | paraphrases | queries (names / para.) |",
+             "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for (m, meth, w), rs in sorted(keys.items(), key=lambda kv: (kv[0][0], order.get(kv[0][1], 99),
+                                                                 WEIGHTINGS.index(kv[0][2]))):  # fmt: skip
+        r = rates(rs)
+        lines.append(f"| {m} | {meth} | {w} | {100 * r['name']:.1f} % | "
+                     f"{100 * r['paraphrase']:.1f} % | {r['name_n']} / {r['paraphrase_n']} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=int, default=10)
+    ap.add_argument("--first-scene", type=int, default=0)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--m-ref", type=int, nargs="+", default=[10, 50])
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--weightings", nargs="+", default=list(WEIGHTINGS), choices=WEIGHTINGS)
+    ap.add_argument("--checkpoint", default="shipped")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="uniffield query settings (QuerySettings), e.g. top_fraction=0.05")
+    ap.add_argument("--out", type=Path, default=REPO / "runs/bench_query")
+    args = ap.parse_args(argv)
+
+    import yaml
+    from omegaconf import OmegaConf
+
+    from uniffield.commands.common import load_learned
+    from uniffield.search.query import QuerySettings
+
+    over = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.set)}
+    settings = QuerySettings.from_config(over)
+    _, module = load_learned(OmegaConf.create({"checkpoint": args.checkpoint}))
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "rows.jsonl"
+    rows = [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
+    done = {r["scene"] for r in rows}
+    t0 = time.perf_counter()
+    for i in range(args.first_scene, args.first_scene + args.scenes):
+        name = f"synthetic-{args.split}-{i:04d}"
+        if name in done:
+            continue
+        new = scene_rows(args, i, module, settings)
+        with path.open("a") as f:
+            f.writelines(json.dumps(r) + "\n" for r in new)
+        rows += new
+        print(f"{name}: {len(new)} rows, {time.perf_counter() - t0:.0f} s so far", flush=True)
+    md = (f"Top-1 success (cluster centre within 0.5 m of an instance), {args.scenes} "
+          f"{args.split} scenes, checkpoint {args.checkpoint}, settings {settings}\n\n" + table(rows))  # fmt: skip
+    (args.out / "table.md").write_text(md + "\n")
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
