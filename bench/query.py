@@ -82,7 +82,7 @@ def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any)
             base.integrate(f)
         encoder = text_encoder_for(base)
         emb = {q.text: embed_query(encoder, q.text, settings.negatives) for q in queries}
-        points, _ = surface_points(base, "mesh")
+        points, _ = surface_points(base, "mesh", settings.min_component)
         common = {"scene": scene.name, "m_ref": m_ref}
         for name in args.methods:
             t0 = time.perf_counter()

@@ -19,8 +19,10 @@ into its folder; the demo prints the two side by side and writes ``summary.json`
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from uniffield.commands.common import learned, run_dir, say
@@ -53,6 +55,44 @@ def settings(cfg: DictConfig) -> list[tuple[str, dict[str, int]]]:
         ("sparse", {"reference_every": int(r), "holdout_every": 0}),
         ("dense", {"holdout_every": int(k), "reference_every": 0}),
     ]
+
+
+def demo_query(cfg: DictConfig, out: Path) -> dict[str, Any]:
+    """The language query of the dense field (``demo.query``: a text, ``auto``: the class of
+    the scene's largest object, ``null``: none): its files in ``out/query`` and the top answer,
+    with whether it lies within 0.5 m of an instance of that class
+    (:func:`uniffield.eval.queries.success`)."""
+    from uniffield import plugins
+    from uniffield.commands.query import answers, write_answer
+    from uniffield.eval.queries import STRUCTURE, success
+    from uniffield.field import FeatureField
+    from uniffield.search.query import QuerySettings, embed_query, query_embedding
+    from uniffield.search.space import text_encoder_for
+
+    text = (cfg.get("demo") or {}).get("query", "auto")
+    path = out / "dense" / "field.uff"
+    if text in (None, "none") or not path.is_file():
+        return {}
+    field = FeatureField.load(path)
+    if not field.model.feature_dim:
+        return {}
+    scene = plugins.registries().build("dataset", OmegaConf.to_container(cfg.dataset, resolve=True))
+    objects = [o for o in getattr(scene, "objects", list)() if o.class_name not in STRUCTURE]
+    if text == "auto":
+        if not objects:
+            return {}
+        text = max(objects, key=lambda o: float(np.prod(o.bbox_max - o.bbox_min))).class_name
+    settings = QuerySettings()
+    encoder = text_encoder_for(field, "auto", str(path))
+    q, neg, neg_emb = embed_query(encoder, text, settings.negatives)
+    result = query_embedding(field, str(text), q, neg, neg_emb, settings)
+    write_answer(field, result, q, neg_emb, settings, out / "query")
+    best = result.best
+    hit = success(None if best is None else best.centre, (str(text),), objects)
+    say(f"uniffield demo: where is the {text}? (the dense field, query/)\n{answers(result)}")
+    if objects:
+        say(f"  the top answer is {'within' if hit else 'not within'} 0.5 m of a {text}")
+    return {"text": str(text), "top": best.to_dict() if best else None, "success": hit}
 
 
 def _fmt(fmt: str, v: Any) -> str:
@@ -94,6 +134,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     summary = {n: {k: r.get(k) for k in keys} for n, r in results.items()}
     from uniffield.io_utils import atomic_write_text
 
+    found = demo_query(cfg, out)
+    if found:
+        summary["query"] = found
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    say(f"uniffield demo: outputs in {out.resolve()} (sparse/, dense/, summary.json)")
+    say(f"uniffield demo: outputs in {out.resolve()} (sparse/, dense/, query/, summary.json)")
     return {f"{n}/{k}": v for n, r in results.items() for k, v in r.items()}

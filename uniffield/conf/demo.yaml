@@ -30,6 +30,8 @@ eval:
 demo:
   reference_every: 6  # sparse/: every 6th frame integrated (10 of 60), the other 50 held out
   holdout_every: 5    # dense/: every frame but each 5th (48 of 60), the other 12 held out
+  query: auto         # query/: a language query of the dense field (a text; auto: the class of
+                      # the scene's largest object; null: none)
 
 hydra:
   job:

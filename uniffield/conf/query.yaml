@@ -18,7 +18,8 @@ temperature: 10.0     # softmax temperature tau
 weighting: none       # none | spatial (1 - normalised TSDF uncertainty) | product (x feature's)
 normalisation: quantile  # quantile | minmax (of the uncertainties, to [0, 1])
 quantiles: [0.05, 0.95]  # clip points of the quantile normalisation
-surface: mesh         # mesh (its vertices) | zero_crossing (voxel centres at the TSDF's sign change)
+surface: mesh         # mesh (its vertices) | zero_crossing (where the TSDF changes sign between voxels)
+min_component: 20     # mesh pieces of fewer triangles are left out (specks around single voxels)
 top_k: 3              # clusters reported
 relative: 0.8         # cluster candidates: score >= relative x the best score ...
 min_score: 0.0        # ... and >= min_score

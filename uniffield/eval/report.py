@@ -287,6 +287,8 @@ def _direction(metric: str) -> str | None:
     """``"min"`` / ``"max"`` for the uncertainty metrics whose best value is the lowest / the
     highest, from the metric's name (``ause_mae/rgb``, ``tsdf3d_all/spearman``...)."""
     name = metric.split("/")[-1] if metric.startswith("tsdf3d") else metric.split("/")[0]
+    if name.endswith("_p"):  # a p-value: the lowest is the strongest evidence
+        return "min"
     if name.startswith(("ause", "nll", "miscalibration")):
         return "min"
     if name.startswith(("spearman", "aurg")):

@@ -56,6 +56,8 @@ class QuerySettings:
         surface: ``mesh`` (vertices of the field's mesh) or ``zero_crossing`` (the points
             where the decoded TSDF changes sign between neighbouring observed voxel centres,
             linearly interpolated: marching cubes' vertices without the faces).
+        min_component: with ``surface=mesh``, connected pieces of the mesh with fewer
+            triangles are left out (specks around single voxels); 1 keeps all.
     """
 
     negatives: tuple[str, ...] = DEFAULT_NEGATIVES
@@ -70,6 +72,7 @@ class QuerySettings:
     eps: float | None = None
     min_points: int = 3
     surface: str = "mesh"
+    min_component: int = 20
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "negatives", tuple(str(n) for n in self.negatives))
@@ -150,11 +153,39 @@ def check_query_text(text: Any) -> str:
     return " ".join(text.split())
 
 
-def surface_points(field: Any, surface: str = "mesh") -> tuple[np.ndarray, Any]:
+def drop_small_components(mesh: Any, min_triangles: int) -> Any:
+    """``mesh`` without its connected pieces of fewer than ``min_triangles`` triangles (specks
+    around single voxels, whose features are no one's), via Open3D."""
+    import open3d as o3d
+
+    from uniffield.types import Mesh
+
+    if len(mesh.faces) == 0:
+        return mesh
+    m = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)),
+    )
+    labels, sizes, _ = m.cluster_connected_triangles()
+    labels, sizes = np.asarray(labels), np.asarray(sizes)
+    keep_faces = sizes[labels] >= min_triangles
+    faces = np.asarray(mesh.faces)[keep_faces]
+    used = np.unique(faces)
+    remap = np.full(len(mesh.vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    colors = None if mesh.vertex_colors is None else np.asarray(mesh.vertex_colors)[used]
+    return Mesh(np.asarray(mesh.vertices)[used], remap[faces].astype(np.int32), colors)
+
+
+def surface_points(
+    field: Any, surface: str = "mesh", min_component: int = 1
+) -> tuple[np.ndarray, Any]:
     """The points a query is scored at: ``(N, 3)`` and the mesh (``None`` for
-    ``zero_crossing``)."""
+    ``zero_crossing``); ``min_component``: mesh pieces of fewer triangles are left out."""
     if surface == "mesh":
         mesh = field.mesh(color=None, extend=int(getattr(field, "extend", 0) or 0))
+        if min_component > 1:
+            mesh = drop_small_components(mesh, min_component)
         return np.asarray(mesh.vertices, np.float64), mesh
     if surface != "zero_crossing":
         raise ConfigError(f"query.surface must be one of {list(SURFACES)}, got {surface!r}")
@@ -224,7 +255,7 @@ def query_embedding(
     settings = settings or QuerySettings()
     mesh = None
     if points is None:
-        points, mesh = surface_points(field, settings.surface)
+        points, mesh = surface_points(field, settings.surface, settings.min_component)
     points = np.asarray(points, np.float64).reshape(-1, 3)
     if len(points) == 0:
         return QueryResult(name, points, np.zeros(0, np.float32), np.zeros(0, np.float32),
