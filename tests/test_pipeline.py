@@ -222,6 +222,13 @@ def test_demo_writes_everything(tmp_path: Path) -> None:
     assert "sparse learned" in r.stdout  # the side-by-side table
     assert "sentence_transformers" not in r.stdout + r.stderr  # no library chatter
     assert "integrated into the learned field" in (out / "demo.log").read_text()
+    # the language query of the dense field: the class of the scene's largest object
+    query = json.loads((out / "query" / "results.json").read_text())
+    assert summary["query"]["text"] == query["query"] and query["clusters"]
+    assert isinstance(summary["query"]["success"], bool)
+    assert (out / "query" / "relevancy.ply").is_file()
+    assert len(list((out / "query").glob("relevancy_*.png"))) == len(query["clusters"])
+    assert f"where is the {query['query']}?" in r.stdout and "0.5 m of a" in r.stdout
 
 
 @pytest.mark.slow
