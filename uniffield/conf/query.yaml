@@ -2,7 +2,8 @@
 # field's features to the query against negatives (LERF), optionally weighted by the field's
 # confidence, at the field's surface; the top 3D clusters; 2D relevancy maps (docs/queries.md).
 defaults:
-  - uncertainty: heteroscedastic  # the method that supplies the uncertainties of the weighting
+  - uncertainty: heteroscedastic  # supplies the weighting's uncertainties: mc_dropout, indicator_only,
+                                  # random (ensemble: a field fused with it, not a saved one)
   - text_encoder: null  # unset: the field's teacher's own (its MiniLM and prompt; MaskCLIP's
                         # exported text tower); text_encoder=<name>: that one (its space must be
                         # the teacher's), e.g. text_encoder=onnx_clip_text text_encoder.path=...
