@@ -253,3 +253,34 @@ def test_query_command_errors(field_file, tmp_path: Path, args: list[str], messa
     assert r.returncode != 0
     assert message in r.stderr and r.stderr.count("\n") <= 2, r.stderr
     assert not (tmp_path / "e" / "results.json").exists()
+
+
+def test_query_by_example_command(field_file, tmp_path: Path) -> None:
+    path, _ = field_file
+    out = tmp_path / "ex"
+    r = run(["query", "example=[2.0,2.0,0.5]", f"field={path}", f"out={out}", "progress=false",
+             "width=32", "height=24", "top_k=1"])  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    res = json.loads((out / "results.json").read_text())
+    assert res["query"].startswith("example@2.000,2.000,0.500") and res["negatives"] == []
+    assert len(res["clusters"]) == 1
+    r = run(["query", "sofa", "example=[2.0,2.0,0.5]", f"field={path}", f"out={tmp_path / 'x'}"])
+    assert r.returncode != 0 and "not both" in r.stderr
+
+
+def test_the_first_bare_argument_is_the_query() -> None:
+    from uniffield.cli import query_arguments
+
+    assert query_arguments(["a red mug", "field=f"]) == ["text='a red mug'", "field=f"]
+    assert query_arguments(["--cfg", "job", "it's"]) == ["--cfg", "job", "text='it\\'s'"]
+    assert query_arguments(["field=f", "text=x"]) == ["field=f", "text=x"]
+
+
+def test_tile_starts_cover_the_image_on_the_stride() -> None:
+    from uniffield.teachers.onnx_teacher import tile_starts
+
+    for length, tile, step in ((448, 224, 16), (640, 224, 14 * 2), (224, 224, 16), (300, 112, 4)):
+        starts = tile_starts(length, tile, 0.25, step)
+        assert starts[0] == 0 and starts[-1] + tile >= length - step
+        assert all(s % step == 0 for s in starts)
+        assert all(b - a <= tile * 0.75 + step for a, b in zip(starts, starts[1:]))
