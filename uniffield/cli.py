@@ -282,16 +282,16 @@ def hydra_quote(text: str) -> str:
 def query_arguments(args: list[str]) -> list[str]:
     """``uniffield query "a red mug" key=value ...``: the first argument that is neither an
     override nor an option is the query (``text=...``)."""
-    takes_value = {
-        "--cfg", "-c", "--package", "-p", "--info", "-i", "--config-path", "-cp",
-        "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun",
-    }  # fmt: skip
+    from uniffield.commands.config import _INFO_CHOICES, _OPTION_VALUES
+
     skip = False
     for i, a in enumerate(args):
         if skip:
             skip = False
             continue
-        if a in takes_value:
+        if a in _OPTION_VALUES or (
+            a in ("--info", "-i") and args[i + 1 : i + 2] and args[i + 1] in _INFO_CHOICES
+        ):
             skip = True
             continue
         if "=" not in a and not a.startswith("-"):

@@ -45,6 +45,10 @@ _OPTION_VALUES = _WITH_VALUE | _CONFIG_OPTIONS | {"--experimental-rerun"}
 _INFO_CHOICES = {"all", "config", "defaults", "defaults-tree", "plugins", "searchpath"}
 
 
+#: the bare argument a subcommand takes before its overrides, in its usage line
+POSITIONAL = {"query": '"<query text>" '}
+
+
 def _scan(args: Sequence[str]) -> tuple[list[int], bool]:
     """The positions of the ``key=value`` overrides in a command line (options' values skipped),
     and whether an option hands the command line to Hydra alone (another config, ``--info``,
@@ -339,7 +343,8 @@ def help_text(name: str, description: str, args: Sequence[str], report: Any) -> 
     lines = [
         f"uniffield {name}: {description}",
         "",
-        f"usage: uniffield {name} [group=option ...] [key=value ...] [-m key=a,b] [--cfg job]",
+        f"usage: uniffield {name} {POSITIONAL.get(name, '')}"
+        "[group=option ...] [key=value ...] [-m key=a,b] [--cfg job]",
         "",
         "== Configuration groups ==",
         "Choose a component with group=option (its keys follow as group.key=value);",
