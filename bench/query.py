@@ -22,13 +22,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 METHODS = ("heteroscedastic", "mc_dropout", "ensemble", "indicator_only", "random")
@@ -42,35 +41,58 @@ def method_of(name: str) -> Any:
 
     if name == "heteroscedastic":
         return None
-    node = OmegaConf.to_container(OmegaConf.load(REPO / "uniffield/conf/uncertainty" / f"{name}.yaml"))
+    node = OmegaConf.to_container(OmegaConf.load(REPO / f"uniffield/conf/uncertainty/{name}.yaml"))
     return plugins.registries().build("uncertainty", node)
+
+
+def query_rows(
+    common: dict[str, Any],
+    queries: list[Any],
+    embeddings: dict[str, Any],
+    objects: list[Any],
+    settings: Any,
+    voxel: float,
+    points: Any,
+    features: Any,
+    u_tsdf: Any = None,
+    u_feature: Any = None,
+) -> list[dict]:
+    """One row per query: whether its top cluster on ``features`` at ``points`` finds its
+    class, with ``common`` (scene, M_ref, method) and the weighting."""
+    from uniffield.eval.queries import success
+    from uniffield.search.query import clusters_of, score
+
+    rows = []
+    for q in queries:
+        qv, _, nv = embeddings[q.text]
+        rel, _, s, _ = score(features, u_tsdf, u_feature, qv, nv, settings)
+        top = clusters_of(points, s, rel, None, settings, voxel)
+        hit = success(top[0].centre if top else None, q.targets, objects)
+        rows.append({**common, "weighting": settings.weighting, "query": q.text,
+                     "kind": q.kind, "cls": q.cls, "success": hit})  # fmt: skip
+    return rows
 
 
 def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any) -> list[dict]:
     from uniffield import plugins
     from uniffield.commands.eval import split_frames
     from uniffield.commands.fuse import scene_teacher
-    from uniffield.eval.queries import backprojected_features, queries_for, seen_objects, success
+    from uniffield.eval.queries import backprojected_features, queries_for, seen_objects
     from uniffield.field import FeatureField
-    from uniffield.search.clusters import localise
-    from uniffield.search.query import embed_query, score, surface_points
+    from uniffield.search.query import embed_query, surface_points
     from uniffield.search.space import text_encoder_for
     from uniffield.training.data import scene_grid
 
     regs = plugins.registries()
-    scene = regs.build("dataset", {"name": "synthetic", "split": args.split, "scene": index,
-                                   "num_frames": 60, "width": 160, "height": 120, "noise": True})  # fmt: skip
+    scene = regs.build(
+        "dataset",
+        {"name": "synthetic", "split": args.split, "scene": index, "num_frames": 60,
+         "width": 160, "height": 120, "noise": True},
+    )  # fmt: skip
     teacher = scene_teacher(module, scene)
     voxel = float(module.config["data"]["voxel_size"])
     grid = scene_grid(scene, voxel, int(getattr(module.model.refiner, "multiple_of", 1)))
-    eps = settings.eps if settings.eps is not None else 2.0 * voxel
     rows: list[dict] = []
-
-    def top1(points, s, rel):
-        c = localise(points, s, rel, top_k=1, relative=settings.relative,
-                     min_score=settings.min_score, eps=eps, min_points=settings.min_points,
-                     top_fraction=settings.top_fraction)  # fmt: skip
-        return c[0].centre if c else None
 
     for m_ref in args.m_ref:
         ref_idx, _ = split_frames(len(scene), m_ref, 3)
@@ -83,7 +105,8 @@ def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any)
         encoder = text_encoder_for(base)
         emb = {q.text: embed_query(encoder, q.text, settings.negatives) for q in queries}
         points, _ = surface_points(base, "mesh", settings.min_component)
-        common = {"scene": scene.name, "m_ref": m_ref}
+
+        batch = (queries, emb, objects)
         for name in args.methods:
             t0 = time.perf_counter()
             if name == "ensemble":
@@ -98,24 +121,16 @@ def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any)
             ut = out["tsdf_logvar"].reshape(-1)
             uf = out["feature_logvar"].reshape(-1)
             for weighting in args.weightings:
-                s_w = settings.__class__(**{**settings.__dict__, "weighting": weighting})
-                for q in queries:
-                    qv, _, nv = emb[q.text]
-                    rel, _, s, _ = score(out["feature"], ut, uf, qv, nv, s_w)
-                    rows.append({**common, "method": name, "weighting": weighting,
-                                 "query": q.text, "kind": q.kind, "cls": q.cls,
-                                 "success": success(top1(points, s, rel), q.targets, objects)})  # fmt: skip
+                s_w = dataclasses.replace(settings, weighting=weighting)
+                common = {"scene": scene.name, "m_ref": m_ref, "method": name}
+                rows += query_rows(common, *batch, s_w, voxel, points, out["feature"], ut, uf)
             base.uncertainty_method = None
             print(f"  {scene.name} M_ref {m_ref} {name}: {time.perf_counter() - t0:.1f} s",
                   flush=True)  # fmt: skip
         if teacher is not None:
             bp, bf = backprojected_features(frames, teacher, stride=2)
-            for q in queries:
-                qv, _, nv = emb[q.text]
-                rel, _, s, _ = score(bf, None, None, qv, nv, settings)
-                rows.append({**common, "method": "no-field baseline", "weighting": "none",
-                             "query": q.text, "kind": q.kind, "cls": q.cls,
-                             "success": success(top1(bp, s, rel), q.targets, objects)})  # fmt: skip
+            common = {"scene": scene.name, "m_ref": m_ref, "method": "no-field baseline"}
+            rows += query_rows(common, *batch, settings, voxel, bp, bf)
     return rows
 
 
@@ -128,16 +143,24 @@ def table(rows: list[dict]) -> str:
     order = {m: i for i, m in enumerate(["no-field baseline", *METHODS])}
     lines = ["| M_ref | method | weighting | names | paraphrases | queries (names / para.) |",
              "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
-    for (m, meth, w), rs in sorted(keys.items(), key=lambda kv: (kv[0][0], order.get(kv[0][1], 99),
-                                                                 WEIGHTINGS.index(kv[0][2]))):  # fmt: skip
+
+    def key(kv: tuple) -> tuple:
+        m, meth, w = kv[0]
+        return m, order.get(meth, 99), WEIGHTINGS.index(w)
+
+    for (m, meth, w), rs in sorted(keys.items(), key=key):
         r = rates(rs)
-        lines.append(f"| {m} | {meth} | {w} | {100 * r['name']:.1f} % | "
-                     f"{100 * r['paraphrase']:.1f} % | {r['name_n']} / {r['paraphrase_n']} |")  # fmt: skip
+        lines.append(
+            f"| {m} | {meth} | {w} | {100 * r['name']:.1f} % | {100 * r['paraphrase']:.1f} % "
+            f"| {r['name_n']} / {r['paraphrase_n']} |"
+        )
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--scenes", type=int, default=10)
     ap.add_argument("--first-scene", type=int, default=0)
     ap.add_argument("--split", default="test")
@@ -145,8 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--weightings", nargs="+", default=list(WEIGHTINGS), choices=WEIGHTINGS)
     ap.add_argument("--checkpoint", default="shipped")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="uniffield query settings (QuerySettings), e.g. top_fraction=0.05")
+    ap.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="uniffield query settings (QuerySettings), e.g. top_fraction=0.05",
+    )
     ap.add_argument("--out", type=Path, default=REPO / "runs/bench_query")
     args = ap.parse_args(argv)
 
@@ -173,8 +201,10 @@ def main(argv: list[str] | None = None) -> int:
             f.writelines(json.dumps(r) + "\n" for r in new)
         rows += new
         print(f"{name}: {len(new)} rows, {time.perf_counter() - t0:.0f} s so far", flush=True)
-    md = (f"Top-1 success (cluster centre within 0.5 m of an instance), {args.scenes} "
-          f"{args.split} scenes, checkpoint {args.checkpoint}, settings {settings}\n\n" + table(rows))  # fmt: skip
+    md = (
+        f"Top-1 success (cluster centre within 0.5 m of an instance), {args.scenes} "
+        f"{args.split} scenes, checkpoint {args.checkpoint}, settings {settings}\n\n" + table(rows)
+    )
     (args.out / "table.md").write_text(md + "\n")
     print(md)
     return 0

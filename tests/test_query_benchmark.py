@@ -34,7 +34,10 @@ def test_every_object_class_has_three_paraphrases() -> None:
 
 
 def test_success_is_within_half_a_metre_of_an_instance_box() -> None:
-    objects = [obj("chair", 5, [0, 0, 0], [0.5, 0.5, 1.0]), obj("cup", 6, [3, 3, 1], [3.1, 3.1, 1.1])]
+    objects = [
+        obj("chair", 5, [0, 0, 0], [0.5, 0.5, 1.0]),
+        obj("cup", 6, [3, 3, 1], [3.1, 3.1, 1.1]),
+    ]
     assert box_distance(np.array([0.2, 0.2, 0.5]), [0, 0, 0], [0.5, 0.5, 1.0]) == 0.0
     assert box_distance(np.array([0.5, 0.5, 1.3]), [0, 0, 0], [0.5, 0.5, 1.0]) == pytest.approx(0.3)
     assert success(np.array([0.9, 0.25, 0.5]), ("chair",), objects)  # 0.4 m from the box

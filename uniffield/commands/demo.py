@@ -66,8 +66,6 @@ def demo_query(cfg: DictConfig, out: Path) -> dict[str, Any]:
     from uniffield.commands.query import answers, write_answer
     from uniffield.eval.queries import STRUCTURE, success
     from uniffield.field import FeatureField
-    from uniffield.search.query import QuerySettings, embed_query, query_embedding
-    from uniffield.search.space import text_encoder_for
 
     text = (cfg.get("demo") or {}).get("query", "auto")
     path = out / "dense" / "field.uff"
@@ -82,11 +80,8 @@ def demo_query(cfg: DictConfig, out: Path) -> dict[str, Any]:
         if not objects:
             return {}
         text = max(objects, key=lambda o: float(np.prod(o.bbox_max - o.bbox_min))).class_name
-    settings = QuerySettings()
-    encoder = text_encoder_for(field, "auto", str(path))
-    q, neg, neg_emb = embed_query(encoder, text, settings.negatives)
-    result = query_embedding(field, str(text), q, neg, neg_emb, settings)
-    write_answer(field, result, q, neg_emb, settings, out / "query")
+    result = field.query_text(str(text), where=str(path))
+    write_answer(field, result, out / "query")
     best = result.best
     hit = success(None if best is None else best.centre, (str(text),), objects)
     say(f"uniffield demo: where is the {text}? (the dense field, query/)\n{answers(result)}")

@@ -31,15 +31,8 @@ def settings_of(cfg: DictConfig) -> Any:
 def run(cfg: DictConfig) -> dict[str, Any]:
     """``uniffield query "<text>" field=<file>`` (or ``example=[x, y, z]``): the answer's files
     (:func:`write_answer`) and the top clusters printed."""
-    from uniffield.io_utils import atomic_write_text
-    from uniffield.search.query import (
-        check_query_text,
-        embed_query,
-        query_embedding,
-        query_example,
-        unit,
-    )
-    from uniffield.search.space import check_teacher, field_teacher, space_of, text_encoder_for
+    from uniffield.search.query import check_query_text, query_example, query_text
+    from uniffield.search.space import check_teacher, field_teacher, space_of
 
     if cfg.text is None and cfg.example is None:
         raise ConfigError('uniffield query: give the query, uniffield query "a red mug" field=...')
@@ -55,29 +48,23 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     if text is not None:
         spec = cfg.get("text_encoder")
         spec = OmegaConf.to_container(spec, resolve=True) if OmegaConf.is_config(spec) else spec
-        encoder = text_encoder_for(field, spec, where)
-        q, neg, neg_emb = embed_query(encoder, text, settings.negatives)
-        result = query_embedding(field, text, q, neg, neg_emb, settings)
+        result = query_text(field, text, text_encoder=spec, settings=settings, where=where)
     else:
         point = list(OmegaConf.to_container(cfg.example, resolve=True))  # type: ignore[arg-type]
         result = query_example(field, point, settings=settings, where=where)
-        q = unit(np.asarray(field.query(np.asarray([point], np.float64))["feature"])[0])
-        neg_emb = np.zeros((0, q.shape[0]), np.float32)
     query_s = time.perf_counter() - t0
     out = run_dir(cfg)
     cameras = load_cameras(cfg.camera) if cfg.camera is not None else None
+    about = {
+        "field": str(cfg.field),
+        "teacher": getattr(teacher, "name", None) or type(teacher).__name__,
+        "space": space_of(teacher),
+        "uncertainty": (cfg.uncertainty or {}).get("name") if cfg.get("uncertainty") else None,
+    }
     results = write_answer(
-        field, result, q, neg_emb, settings, out, cameras=cameras,
-        size=(int(cfg.width), int(cfg.height)), fast=bool(cfg.fast),
+        field, result, out, cameras=cameras, size=(int(cfg.width), int(cfg.height)),
+        fast=bool(cfg.fast), about=about, seconds={"query": round(query_s, 3)},
     )  # fmt: skip
-    results.update(
-        field=str(cfg.field),
-        teacher=getattr(teacher, "name", None) or type(teacher).__name__,
-        space=space_of(teacher),
-        uncertainty=(cfg.uncertainty or {}).get("name") if cfg.get("uncertainty") else None,
-    )
-    results["seconds"]["query"] = round(query_s, 3)
-    atomic_write_text(out / "results.json", json.dumps(results, indent=1) + "\n")
     say(f"uniffield query: {result.query!r} in {cfg.field} ({len(result.points)} surface points)")
     say(answers(result))
     say(f"  outputs in {out.resolve()} (results.json, relevancy.ply, relevancy_*.png)")
@@ -102,18 +89,18 @@ def answers(result: Any) -> str:
 def write_answer(
     field: Any,
     result: Any,
-    query: np.ndarray,
-    negative_embeddings: np.ndarray,
-    settings: Any,
     out: Path,
     cameras: list[Any] | None = None,
     size: tuple[int, int] = (320, 240),
     fast: bool = True,
+    about: dict[str, Any] | None = None,
+    seconds: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """A query's files in ``out``: ``relevancy.ply`` (the mesh coloured by the score),
     ``relevancy_<k>.png`` / ``.npy`` (the 2D maps of ``cameras``, default one automatic view per
     cluster: :func:`~uniffield.search.query.automatic_cameras`), ``cameras.json`` and
-    ``results.json``; returns what ``results.json`` holds."""
+    ``results.json`` (the result, its settings, ``about`` and the ``seconds`` spent, the maps'
+    included); returns what ``results.json`` holds."""
     from uniffield.eval.images import colormap, save_png
     from uniffield.geometry.mesh import write_ply
     from uniffield.io_utils import atomic_write_text
@@ -130,7 +117,9 @@ def write_answer(
         cameras = automatic_cameras(field, result.clusters, size[0], size[1])
     t0 = time.perf_counter()
     for k, cam in enumerate(cameras):
-        maps = relevancy_map(field, cam, query, negative_embeddings, settings, fast=fast)
+        maps = relevancy_map(
+            field, cam, result.embedding, result.negative_embeddings, result.settings, fast=fast
+        )
         np.save(out / f"relevancy_{k:02d}.npy", maps["score"].astype(np.float32))
         heat = colormap(maps["score"].reshape(-1), 0.0, max(float(maps["score"].max()), 1e-6))
         heat = heat.reshape(*maps["score"].shape, 3)
@@ -142,11 +131,12 @@ def write_answer(
     )
     results = {
         **result.to_json(),
+        **(about or {}),
         "settings": {
-            k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.__dict__.items()
+            k: (list(v) if isinstance(v, tuple) else v) for k, v in result.settings.__dict__.items()
         },
         "views": len(cameras),
-        "seconds": {"maps": round(maps_s, 3)},
+        "seconds": {**(seconds or {}), "maps": round(maps_s, 3)},
     }
     atomic_write_text(out / "results.json", json.dumps(results, indent=1) + "\n")
     return results

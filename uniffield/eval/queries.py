@@ -26,7 +26,8 @@ MIN_PIXELS = 20
 
 #: per class: (paraphrase, other classes it may rightly find); a synonym, a use, an appearance
 PARAPHRASES: dict[str, list[tuple[str, tuple[str, ...]]]] = {
-    "door": [("doorway", ()), ("where you leave the room", ()), ("a tall flat panel in the wall", ())],
+    "door": [("doorway", ()), ("where you leave the room", ()),
+             ("a tall flat panel in the wall", ())],
     "window": [("glass pane", ()), ("something to look outside through", ()),
                ("a bright rectangle in the wall", ("picture",))],
     "table": [("a dining surface", ("desk",)), ("something to put plates on", ("desk",)),

@@ -13,7 +13,7 @@ the rendered feature map of a camera.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -117,6 +117,9 @@ class QueryResult:
             weighting; the TSDF's without weighting), ``None`` without one.
         clusters: the top clusters, best first.
         negatives: the negatives used.
+        embedding: ``(D,)`` the query's unit embedding (its maps score against it).
+        negative_embeddings: ``(K, D)`` the negatives' embeddings.
+        settings: the settings it was scored with.
         mesh: the mesh whose vertices are ``points`` (``surface=mesh``).
     """
 
@@ -128,8 +131,10 @@ class QueryResult:
     uncertainty: np.ndarray | None
     clusters: list[Cluster]
     negatives: list[str]
+    embedding: np.ndarray
+    negative_embeddings: np.ndarray
+    settings: QuerySettings
     mesh: Any = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def best(self) -> Cluster | None:
@@ -142,7 +147,6 @@ class QueryResult:
             "points": int(len(self.points)),
             "max_relevancy": float(self.relevancy.max()) if len(self.relevancy) else None,
             "clusters": [c.to_dict() for c in self.clusters],
-            **self.extra,
         }
 
 
@@ -257,9 +261,10 @@ def query_embedding(
     if points is None:
         points, mesh = surface_points(field, settings.surface, settings.min_component)
     points = np.asarray(points, np.float64).reshape(-1, 3)
+    embedded = (query, negative_embeddings, settings)
     if len(points) == 0:
-        return QueryResult(name, points, np.zeros(0, np.float32), np.zeros(0, np.float32),
-                           None, None, [], negatives, mesh)  # fmt: skip
+        empty = np.zeros(0, np.float32)
+        return QueryResult(name, points, empty, empty, None, None, [], negatives, *embedded, mesh)
     out = field.query(points)
     if out.get("feature") is None:
         raise InputError("query: the field has no feature output (no feature head)")
@@ -267,13 +272,26 @@ def query_embedding(
         out["feature"], _flat(out.get("tsdf_logvar")), _flat(out.get("feature_logvar")),
         query, negative_embeddings, settings,
     )  # fmt: skip
-    eps = settings.eps if settings.eps is not None else 2.0 * float(field.grid.voxel_size)
-    clusters = localise(
-        points, s, rel, unc, top_k=settings.top_k, relative=settings.relative,
+    clusters = clusters_of(points, s, rel, unc, settings, float(field.grid.voxel_size))
+    return QueryResult(name, points, rel, s, conf, unc, clusters, negatives, *embedded, mesh)
+
+
+def clusters_of(
+    points: np.ndarray,
+    scores: np.ndarray,
+    relevancy: np.ndarray | None,
+    uncertainty: np.ndarray | None,
+    settings: QuerySettings,
+    voxel_size: float,
+) -> list[Cluster]:
+    """:func:`~uniffield.search.clusters.localise` with ``settings``' clustering keys (``eps``
+    ``None``: two voxels)."""
+    eps = settings.eps if settings.eps is not None else 2.0 * float(voxel_size)
+    return localise(
+        points, scores, relevancy, uncertainty, top_k=settings.top_k, relative=settings.relative,
         min_score=settings.min_score, eps=eps, min_points=settings.min_points,
         top_fraction=settings.top_fraction,
     )  # fmt: skip
-    return QueryResult(name, points, rel, s, conf, unc, clusters, negatives, mesh)
 
 
 def _flat(a: Any) -> np.ndarray | None:

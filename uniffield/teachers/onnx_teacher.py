@@ -73,6 +73,31 @@ def read_sidecar(model: str | os.PathLike[str] | None) -> dict[str, Any]:
     return data
 
 
+def open_session(path: Path, threads: int | None, providers: Sequence[str] | None, who: str) -> Any:
+    """An onnxruntime ``InferenceSession`` of ``path``: ``threads`` intra-op threads (``None``:
+    onnxruntime's default), ``providers`` (``None``: CUDA when available, else CPU).
+
+    Raises:
+        ConfigError: without onnxruntime.
+        InputError: when the file does not load; both messages start with ``who``.
+    """
+    try:
+        import onnxruntime as ort
+    except ImportError as e:
+        raise ConfigError(f"{who} needs onnxruntime ({e}); pip install onnxruntime") from None
+    opts = ort.SessionOptions()
+    if threads is not None:
+        opts.intra_op_num_threads = threads
+    chosen = list(providers or [])
+    if not chosen:
+        available = ort.get_available_providers()
+        chosen = [x for x in ("CUDAExecutionProvider", "CPUExecutionProvider") if x in available]
+    try:
+        return ort.InferenceSession(str(path), sess_options=opts, providers=chosen)
+    except Exception as e:  # onnxruntime raises its own exception types
+        raise InputError(f"{who}: cannot load ONNX model {str(path)!r}: {e}") from None
+
+
 def preprocess(
     rgb: np.ndarray, size: tuple[int, int], mean: Sequence[float], std: Sequence[float]
 ) -> np.ndarray:
@@ -223,27 +248,7 @@ class OnnxTeacher:
             if self._session is not None:
                 return self._session
             p = self._file()
-            try:
-                import onnxruntime as ort
-            except ImportError as e:
-                raise ConfigError(
-                    f"teacher={self.name} needs onnxruntime ({e}); pip install onnxruntime"
-                ) from None
-            opts = ort.SessionOptions()
-            if self.threads is not None:
-                opts.intra_op_num_threads = self.threads
-            available = ort.get_available_providers()
-            providers = list(self.providers or [])
-            if not providers:
-                providers = [
-                    p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in available
-                ]
-            try:
-                sess = ort.InferenceSession(str(p), sess_options=opts, providers=providers)
-            except Exception as e:  # onnxruntime raises its own exception types
-                raise InputError(
-                    f"teacher={self.name}: cannot load ONNX model {str(p)!r}: {e}"
-                ) from None
+            sess = open_session(p, self.threads, self.providers, f"teacher={self.name}")
             self._check_signature(sess, p)
             self._session = sess
             return sess

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from uniffield.errors import ConfigError, InputError
-from uniffield.teachers.onnx_teacher import EXPORT_HINT, read_sidecar
+from uniffield.teachers.onnx_teacher import EXPORT_HINT, open_session, read_sidecar
 
 
 class OnnxClipTextEncoder:
@@ -106,26 +106,12 @@ class OnnxClipTextEncoder:
             if self._session is None:
                 p = self._file()
                 try:
-                    import onnxruntime as ort
                     from tokenizers import Tokenizer
                 except ImportError as e:
                     raise ConfigError(
-                        f"text_encoder=onnx_clip_text needs onnxruntime and tokenizers ({e})"
+                        f"text_encoder=onnx_clip_text needs tokenizers ({e})"
                     ) from None
-                opts = ort.SessionOptions()
-                if self.threads is not None:
-                    opts.intra_op_num_threads = self.threads
-                providers = self.providers or [
-                    x
-                    for x in ("CUDAExecutionProvider", "CPUExecutionProvider")
-                    if x in ort.get_available_providers()
-                ]
-                try:
-                    sess = ort.InferenceSession(str(p), sess_options=opts, providers=providers)
-                except Exception as e:
-                    raise InputError(
-                        f"text_encoder=onnx_clip_text: cannot load ONNX model {str(p)!r}: {e}"
-                    ) from None
+                sess = open_session(p, self.threads, self.providers, "text_encoder=onnx_clip_text")
                 ins, outs = sess.get_inputs(), sess.get_outputs()
                 if len(ins) != 1 or len(ins[0].shape) != 2 or "int" not in ins[0].type:
                     has = ", ".join(f"{i.name} {i.type} {list(i.shape)}" for i in ins)
