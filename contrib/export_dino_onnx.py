@@ -25,7 +25,6 @@ The ONNX file is checked against the PyTorch path on the probe (max absolute dif
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -34,7 +33,7 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from onnx_export_common import check, export, onnx_run, save_check, write_json  # noqa: E402
+from onnx_export_common import check, export, export_parser, onnx_run, save_check, write_json  # noqa: E402
 
 IMAGENET_MEAN = [0.485, 0.456, 0.406]
 IMAGENET_STD = [0.229, 0.224, 0.225]
@@ -55,18 +54,10 @@ class PatchFeatures(nn.Module):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    ap = export_parser(__doc__ or "", "dino")
     ap.add_argument("--arch", default="vit_small_patch14_dinov2", help="timm model name")
     ap.add_argument("--pretrained", action="store_true", help="load timm's pretrained weights")
     ap.add_argument("--tiny", action="store_true", help="two blocks, width 64 (tests)")
-    ap.add_argument("--image-size", type=int, nargs=2, default=[224, 224], metavar=("H", "W"))
-    ap.add_argument("--out", type=Path, required=True, help="output folder")
-    ap.add_argument("--name", default="dino", help="file stem (default dino)")
-    ap.add_argument("--space", default=None, help="embedding space name (default from the model)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--opset", type=int, default=17)
     args = ap.parse_args(argv)
 
     import timm

@@ -52,6 +52,7 @@ from onnx_export_common import (  # noqa: E402
     atomic_write_bytes,
     check,
     export,
+    export_parser,
     onnx_run,
     save_check,
     write_json,
@@ -190,18 +191,10 @@ def write_tokenizer(out: Path, texts: list[str]) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    ap = export_parser(__doc__ or "", "maskclip")
     ap.add_argument("--model", default="ViT-B-16", help="open_clip model name (default ViT-B-16)")
     ap.add_argument("--pretrained", default="openai", help="open_clip weights tag; none: random")
     ap.add_argument("--tiny", action="store_true", help="a small random CLIP of the same kind")
-    ap.add_argument("--image-size", type=int, nargs=2, default=[224, 224], metavar=("H", "W"))
-    ap.add_argument("--out", type=Path, required=True, help="output folder")
-    ap.add_argument("--name", default="maskclip", help="file stem (default maskclip)")
-    ap.add_argument("--space", default=None, help="embedding space name (default from the model)")
-    ap.add_argument("--seed", type=int, default=0, help="seed of random weights and probes")
-    ap.add_argument("--opset", type=int, default=17)
     args = ap.parse_args(argv)
 
     out: Path = args.out

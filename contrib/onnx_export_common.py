@@ -6,6 +6,7 @@ UniFField's: nothing here imports uniffield.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import tempfile
@@ -18,6 +19,21 @@ import torch
 #: the largest absolute difference allowed between the ONNX model and the PyTorch path it came
 #: from, on the probe input (the acceptance bound of issue 14)
 TOLERANCE = 1e-4
+
+
+def export_parser(doc: str, name: str) -> argparse.ArgumentParser:
+    """The options both scripts take: ``--image-size``, ``--out``, ``--name`` (default
+    ``name``), ``--space``, ``--seed``, ``--opset``; each script adds its model's."""
+    ap = argparse.ArgumentParser(
+        description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--image-size", type=int, nargs=2, default=[224, 224], metavar=("H", "W"))
+    ap.add_argument("--out", type=Path, required=True, help="output folder")
+    ap.add_argument("--name", default=name, help=f"file stem (default {name})")
+    ap.add_argument("--space", default=None, help="embedding space name (default from the model)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of random weights and probes")
+    ap.add_argument("--opset", type=int, default=17)
+    return ap
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
