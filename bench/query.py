@@ -11,12 +11,22 @@ no-field baseline, on the teacher's 2D features of the same reference frames bac
 with their depth. Prints a markdown table; writes ``<out>/rows.jsonl`` (one line per query and
 configuration; scenes already there are skipped on a rerun) and ``<out>/table.md``.
 
+The field's features come two ways (column *features*): ``fused``, the field as ``uniffield
+fuse`` builds it, with the teacher's features of the references fused onto the observed surface
+and blended into the feature head's answers (:mod:`uniffield.field.semantic`); ``learned``, the
+feature head alone (the network's prediction from its own image encoder).
+
+``--teacher-patch N`` sets the synthetic label teacher's patch (the checkpoint's: 16 pixels,
+10x8 patches on the 160x120 frames; MaskCLIP ViT-B/16 on a 640x480 frame gives 40x30, which is
+patch 4 here). It changes the features fused and the baseline's, not the checkpoint.
+
 Usage::
 
     OMP_NUM_THREADS=1 python bench/query.py [--scenes 10] [--m-ref 10 50] \
         [--methods heteroscedastic mc_dropout ensemble indicator_only random] \
-        [--weightings none spatial product] [--checkpoint shipped] [--split test] \
-        [--set top_fraction=0.02 ...] [--out runs/bench_query]
+        [--weightings none spatial product] [--features fused learned] [--teacher-patch 4] \
+        [--checkpoint shipped] [--split test] [--set top_fraction=0.02 ...] \
+        [--out runs/bench_query]
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 METHODS = ("heteroscedastic", "mc_dropout", "ensemble", "indicator_only", "random")
 WEIGHTINGS = ("none", "spatial", "product")
+FEATURES = ("fused", "learned")
 
 
 def method_of(name: str) -> Any:
@@ -90,16 +101,25 @@ def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any)
          "width": 160, "height": 120, "noise": True},
     )  # fmt: skip
     teacher = scene_teacher(module, scene)
+    if args.teacher_patch is not None:
+        teacher.patch = int(args.teacher_patch)
     voxel = float(module.config["data"]["voxel_size"])
     grid = scene_grid(scene, voxel, int(getattr(module.model.refiner, "multiple_of", 1)))
     rows: list[dict] = []
+    fused = "fused" in args.features and teacher is not None
+
+    def new_field() -> FeatureField:
+        field = FeatureField(module.model, grid, config=module.config)
+        if fused:
+            field.attach_teacher(teacher)
+        return field
 
     for m_ref in args.m_ref:
         ref_idx, _ = split_frames(len(scene), m_ref, 3)
         frames = [scene.get_frame(i) for i in ref_idx]
         objects = seen_objects(scene.objects(), frames)
         queries = queries_for(o.class_name for o in objects)
-        base = FeatureField(module.model, grid, config=module.config)
+        base = new_field()
         for f in frames:
             base.integrate(f)
         encoder = text_encoder_for(base)
@@ -110,26 +130,32 @@ def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any)
         for name in args.methods:
             t0 = time.perf_counter()
             if name == "ensemble":
-                field = FeatureField(module.model, grid, config=module.config)
+                field = new_field()
                 field.uncertainty_method = method_of(name)
                 for f in frames:
                     field.integrate(f)
             else:
                 field = base
                 field.uncertainty_method = method_of(name)
-            out = field.query(points)
-            ut = out["tsdf_logvar"].reshape(-1)
-            uf = out["feature_logvar"].reshape(-1)
-            for weighting in args.weightings:
-                s_w = dataclasses.replace(settings, weighting=weighting)
-                common = {"scene": scene.name, "m_ref": m_ref, "method": name}
-                rows += query_rows(common, *batch, s_w, voxel, points, out["feature"], ut, uf)
+            sem = field.semantics
+            for kind in args.features:
+                field.semantics = sem if kind == "fused" else None
+                out = field.query(points)
+                ut = out["tsdf_logvar"].reshape(-1)
+                uf = out["feature_logvar"].reshape(-1)
+                for weighting in args.weightings:
+                    s_w = dataclasses.replace(settings, weighting=weighting)
+                    common = {"scene": scene.name, "m_ref": m_ref, "method": name,
+                              "features": kind}  # fmt: skip
+                    rows += query_rows(common, *batch, s_w, voxel, points, out["feature"], ut, uf)
+            field.semantics = sem
             base.uncertainty_method = None
             print(f"  {scene.name} M_ref {m_ref} {name}: {time.perf_counter() - t0:.1f} s",
                   flush=True)  # fmt: skip
         if teacher is not None:
             bp, bf = backprojected_features(frames, teacher, stride=2)
-            common = {"scene": scene.name, "m_ref": m_ref, "method": "no-field baseline"}
+            common = {"scene": scene.name, "m_ref": m_ref, "method": "no-field baseline",
+                      "features": "teacher 2D"}  # fmt: skip
             rows += query_rows(common, *batch, settings, voxel, bp, bf)
     return rows
 
@@ -139,20 +165,23 @@ def table(rows: list[dict]) -> str:
 
     keys: dict[tuple, list] = {}
     for r in rows:
-        keys.setdefault((r["m_ref"], r["method"], r["weighting"]), []).append(r)
+        kind = r.get("features", "learned")
+        keys.setdefault((r["m_ref"], kind, r["method"], r["weighting"]), []).append(r)
     order = {m: i for i, m in enumerate(["no-field baseline", *METHODS])}
-    lines = ["| M_ref | method | weighting | names | paraphrases | queries (names / para.) |",
-             "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    kinds = {k: i for i, k in enumerate(["teacher 2D", *FEATURES])}
+    lines = ["| M_ref | features | method | weighting | names | paraphrases "
+             "| queries (names / para.) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
 
     def key(kv: tuple) -> tuple:
-        m, meth, w = kv[0]
-        return m, order.get(meth, 99), WEIGHTINGS.index(w)
+        m, kind, meth, w = kv[0]
+        return m, kinds.get(kind, 99), order.get(meth, 99), WEIGHTINGS.index(w)
 
-    for (m, meth, w), rs in sorted(keys.items(), key=key):
+    for (m, kind, meth, w), rs in sorted(keys.items(), key=key):
         r = rates(rs)
         lines.append(
-            f"| {m} | {meth} | {w} | {100 * r['name']:.1f} % | {100 * r['paraphrase']:.1f} % "
-            f"| {r['name_n']} / {r['paraphrase_n']} |"
+            f"| {m} | {kind} | {meth} | {w} | {100 * r['name']:.1f} % "
+            f"| {100 * r['paraphrase']:.1f} % | {r['name_n']} / {r['paraphrase_n']} |"
         )
     return "\n".join(lines)
 
@@ -167,6 +196,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--m-ref", type=int, nargs="+", default=[10, 50])
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--weightings", nargs="+", default=list(WEIGHTINGS), choices=WEIGHTINGS)
+    ap.add_argument("--features", nargs="+", default=list(FEATURES), choices=FEATURES)
+    ap.add_argument(
+        "--teacher-patch",
+        type=int,
+        default=None,
+        help="the label teacher's patch, pixels (default: the checkpoint's)",
+    )
     ap.add_argument("--checkpoint", default="shipped")
     ap.add_argument(
         "--set",
@@ -203,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {len(new)} rows, {time.perf_counter() - t0:.0f} s so far", flush=True)
     md = (
         f"Top-1 success (cluster centre within 0.5 m of an instance), {args.scenes} "
-        f"{args.split} scenes, checkpoint {args.checkpoint}, settings {settings}\n\n" + table(rows)
+        f"{args.split} scenes, checkpoint {args.checkpoint}, teacher patch "
+        f"{args.teacher_patch or 'of the checkpoint'}, settings {settings}\n\n" + table(rows)
     )
     (args.out / "table.md").write_text(md + "\n")
     print(md)

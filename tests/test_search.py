@@ -65,8 +65,10 @@ def test_normalise_and_confidence() -> None:
     assert (normalise(np.ones(4), "minmax") == 0).all()  # constant: no one is less sure
     assert confidence("none", u, None) is None
     ut, uf = np.array([0.0, 1.0, 2.0]), np.array([2.0, 1.0, 0.0])
-    np.testing.assert_allclose(confidence("spatial", ut, uf, "minmax"), [1, 0.5, 0])
-    np.testing.assert_allclose(confidence("product", ut, uf, "minmax"), [0, 0.25, 0])
+    np.testing.assert_allclose(confidence("spatial", ut, uf, "minmax"), [1, 1 / 1.5, 0.5])
+    np.testing.assert_allclose(
+        confidence("product", ut, uf, "minmax"), [1 / 2, 1 / 2.25, 1 / 2], rtol=1e-6
+    )
     with pytest.raises(ConfigError, match="weighting"):
         confidence("inverse", ut, uf)
     with pytest.raises(InputError, match="feature uncertainty"):

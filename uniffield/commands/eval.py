@@ -185,7 +185,12 @@ def evaluate_scene(
     the target views."""
     import torch
 
-    from uniffield.commands.fuse import learned_field, learned_voxel_size, scene_teacher
+    from uniffield.commands.fuse import (
+        attach_fused_teacher,
+        learned_field,
+        learned_voxel_size,
+        scene_teacher,
+    )
     from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
     from uniffield.eval.suite import score_view, score_volume
     from uniffield.training.data import scene_grid
@@ -199,6 +204,7 @@ def evaluate_scene(
     grid = scene_grid(scene, voxel, int(getattr(model.refiner, "multiple_of", 1)))
     field = learned_field(cfg, module, grid)
     teacher = scene_teacher(module, scene)
+    attach_fused_teacher(field, cfg.model, teacher, scene)
     refs = [scene.get_frame(i) for i in ref_idx]
     t0 = time.perf_counter()
     for f in refs:

@@ -473,6 +473,35 @@ def learned_field(cfg: DictConfig, module: Any, grid: VoxelGrid) -> Any:
     return field
 
 
+def attach_fused_teacher(field: Any, mcfg: Any, teacher: Any, scene: Scene) -> bool:
+    """Attach ``teacher`` to ``field`` for teacher fusion as ``model.teacher_fusion`` says
+    (``enabled``: auto, true, false; ``subdivide``, ``prior_count``, ``stride``); auto attaches
+    where the teacher runs on the scene's frames (the label teacher needs labelled frames: a
+    scene with class names). Returns whether it attached.
+
+    Raises:
+        ConfigError: ``enabled: true`` without a teacher that can run, or a bad ``enabled``.
+    """
+    node = dict(mcfg.get("teacher_fusion") or {})
+    enabled = node.pop("enabled", "auto")
+    if enabled not in ("auto", True, False):
+        raise ConfigError(
+            f"model.teacher_fusion.enabled must be auto, true or false, got {enabled!r}"
+        )
+    runs = teacher is not None and (
+        not getattr(teacher, "needs_labels", False) or bool(scene.class_names())
+    )
+    if enabled is False or (enabled == "auto" and not runs):
+        return False
+    if not runs:
+        why = "the model has no feature head" if teacher is None else "its frames have no labels"
+        raise ConfigError(
+            f"model.teacher_fusion.enabled=true: the teacher cannot run on {scene.name} ({why})"
+        )
+    field.attach_teacher(teacher, **node)
+    return True
+
+
 def scene_teacher(module: Any, scene: Scene) -> Any:
     """The checkpoint's teacher with the scene's class names (``None`` without a feature
     head)."""
@@ -506,6 +535,7 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
     grid = learned_grid(cfg, module, scene, frames)
     field = learned_field(cfg, module, grid)
     teacher = scene_teacher(module, scene)
+    fused_teacher = attach_fused_teacher(field, mcfg, teacher, scene)
     cams: list[dict[str, Any]] = []
     baseline = _baseline_backend(cfg, model, grid, device) if ev["baseline"] else None
     t_base = [0.0]
@@ -540,6 +570,7 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
         "field/prior_weight": model.prior_weight,
         "field/prior_weight_rgb": model.prior_weight_rgb,
         "field/frames": n,
+        "field/teacher_fusion": fused_teacher,
         "field/skipped_frames": len(frames.skipped),
         "field/integrate_s_per_frame": t_int / n,
         "field/refine_s": t_refine,

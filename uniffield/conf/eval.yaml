@@ -24,6 +24,9 @@ progress: true        # a progress bar over the scenes
 
 model:
   checkpoint: shipped
+  teacher_fusion:
+    enabled: false    # the evaluation scores the network's own features (the paper's metric);
+                      # true: the fused teacher's (what queries use)
 
 eval:
   scenes: 10          # synthetic test scenes first_scene .. first_scene + scenes - 1

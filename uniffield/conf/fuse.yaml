@@ -32,6 +32,14 @@ model:                # the learned field (null checkpoint: classical fusion wit
                       # next to the fused prior's; auto: the checkpoint's (1 for checkpoints from
                       # before the gate), null: off
   prior_weight_rgb: auto  # the same for the colour (auto: the checkpoint's; off for old ones)
+  teacher_fusion:     # the teacher's features fused onto the observed surface, blended into the
+                      # feature head's answers (docs/queries.md): what language queries use
+    enabled: auto     # auto: where the teacher runs on the frames (an ONNX teacher; the label
+                      # teacher on labelled synthetic scenes); true (an error if it cannot); false
+    subdivide: 2      # fusion voxels per field voxel edge (4 cm under an 8 cm field)
+    prior_count: 0.0  # fused points that weigh as much as the network's feature in the blend
+                      # (0: the fused feature wherever one is near, the network's elsewhere)
+    stride: null      # depth pixel step per frame; null: about 20000 points per frame
   uncertainty:        # rendered u_depth, u_rgb_total: the surface's position error propagated (docs/uncertainty.md)
     depth_noise: [0.0012, 0.0019, 0.4]  # sensor depth noise sigma(z) = a + b max(z - z0, 0)^2 m (Kinect v1); [0, 0, 0]: none
     tsdf_scale: 0.0   # weight of the network's TSDF variance (0: left out; bench/uncertainty_calibration.py measures it)

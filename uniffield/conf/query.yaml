@@ -16,7 +16,7 @@ example: null         # [x, y, z]: query by example instead (the field's feature
 field: null           # a field file written by `uniffield fuse model.checkpoint=...` (field.uff)
 negatives: [object, things, stuff, texture, wall, floor, ceiling]  # a negative equal to the query is left out
 temperature: 10.0     # softmax temperature tau
-weighting: none       # none | spatial (1 - normalised TSDF uncertainty) | product (x feature's)
+weighting: none       # none | spatial (relevancy / (1 + normalised TSDF uncertainty)) | product (also / (1 + feature's))
 normalisation: quantile  # quantile | minmax (of the uncertainties, to [0, 1])
 quantiles: [0.05, 0.95]  # clip points of the quantile normalisation
 surface: mesh         # mesh (its vertices) | zero_crossing (where the TSDF changes sign between voxels)

@@ -116,26 +116,19 @@ def backprojected_features(
     frames: Iterable[Any], teacher: Any, stride: int = 2
 ) -> tuple[np.ndarray, np.ndarray]:
     """The no-field baseline's points: every ``stride``-th valid depth pixel of each frame in
-    world coordinates, with the teacher's feature there (upsampled to the depth image).
+    world coordinates, with the teacher's feature where it projects into the colour image
+    (:func:`uniffield.field.semantic.frame_feature_points`).
 
     Returns:
-        ``(points (N, 3), features (N, D))``.
+        ``(points (N, 3) float64, features (N, D) float32)``.
     """
-    import torch
-
-    from uniffield.geometry.projection import pixel_rays, transform_points
+    from uniffield.field.semantic import frame_feature_points
 
     pts, feats = [], []
     for f in frames:
-        h, w = f.depth.shape
-        full = np.asarray(teacher.upsample(teacher.features(f), (h, w)), np.float32)
-        d = torch.from_numpy(np.ascontiguousarray(f.depth[::stride, ::stride]))
-        k = torch.from_numpy(np.asarray(f.camera.intrinsics, np.float32))
-        rays = pixel_rays(w, h, k, stride)
-        ok = torch.isfinite(d) & (d > 0)
-        p = transform_points(rays[ok] * d[ok][:, None], torch.from_numpy(f.camera.pose).float())
+        p, x = frame_feature_points(f, teacher, stride)
         pts.append(p.numpy().astype(np.float64))
-        feats.append(full[:, ::stride, ::stride].transpose(1, 2, 0)[ok.numpy()])
+        feats.append(x.numpy())
     return np.concatenate(pts), np.concatenate(feats)
 
 

@@ -26,6 +26,7 @@ from uniffield.eval.images import colormap
 from uniffield.field import fileformat
 from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, DecodedTsdfCache, Decoder
 from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, MODES, ChunkPlan, RefinedVolume
+from uniffield.field.semantic import TeacherFusion
 from uniffield.field.statistics import InputStatistics, feature_groups
 from uniffield.networks.sampling import voxel_of
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
@@ -178,6 +179,9 @@ class FeatureField:
         #: frames integrated so far
         self.frames_integrated = 0
         self._method: Any = None
+        #: the teacher's features fused onto the observed surface (:meth:`attach_teacher`),
+        #: blended into the feature head's answers; ``None``: the network's features alone
+        self.semantics: TeacherFusion | None = None
 
     def __copy__(self) -> FeatureField:
         """A shallow copy: the volumes are shared, the settings and counters are its own (as
@@ -415,8 +419,10 @@ class FeatureField:
 
     @property
     def memory_bytes(self) -> int:
-        """Bytes held by the field's volumes (the model's weights not included)."""
-        return sum(v.numel() * v.element_size() for v in self._tensors().values())
+        """Bytes held by the field's volumes and fused teacher features (the model's weights
+        not included)."""
+        extra = self.semantics.memory_bytes if self.semantics is not None else 0
+        return extra + sum(v.numel() * v.element_size() for v in self._tensors().values())
 
     @property
     def bytes_per_voxel(self) -> float:
@@ -461,12 +467,40 @@ class FeatureField:
                 a pose or intrinsics that are not finite or not rigid); the field is unchanged.
         """
         prep = self._stats.prepare(frame, self.frames_integrated)
+        if self.semantics is not None:  # first: a teacher error leaves the field unchanged
+            self.semantics.integrate(frame)
         self._stats.fuse(prep)
         self.frames_integrated += 1
         if self.mode == "average":
             self._refreshed(self._volume.add(prep))
         if self._method is not None:
             self._method.integrate(self, frame)
+
+    def attach_teacher(self, teacher: Any, **settings: Any) -> TeacherFusion:
+        """Fuse ``teacher``'s dense features of every frame integrated from now on onto the
+        observed surface, and blend them into the feature head's answers (queries, renders,
+        language queries): :class:`~uniffield.field.semantic.TeacherFusion`, whose keywords
+        ``settings`` takes (``subdivide``, ``prior_count``, ``stride``). On a field whose fused
+        features came from a file, the teacher is attached to them (``settings`` ignored) so
+        that more frames can be fused.
+
+        Raises:
+            InputError: a field without a feature head, or a teacher of another dimension.
+        """
+        dim = int(self.model.feature_dim)
+        if not dim:
+            raise InputError("FeatureField.attach_teacher: the model has no feature head")
+        if self.semantics is not None:
+            got = int(getattr(teacher, "dim", -1))
+            if got != dim:
+                raise InputError(
+                    f"FeatureField.attach_teacher: the teacher's features have {got} channels, "
+                    f"the field's {dim}"
+                )
+            self.semantics.teacher = teacher
+        else:
+            self.semantics = TeacherFusion(self.grid, dim, teacher, device=self.device, **settings)
+        return self.semantics
 
     def input_volumes(
         self, lo: Sequence[int] | None = None, hi: Sequence[int] | None = None
@@ -602,7 +636,8 @@ class FeatureField:
         p, as_numpy = self._decoder.check_points(points)  # before refining
 
         def run(field: FeatureField, keys: Any) -> dict[str, Any]:
-            return field._decoder.evaluate(field.field_fn, p, False, field.query_chunk)
+            out = field._decoder.evaluate(field.field_fn, p, False, field.query_chunk)
+            return field.semantics.blend(p, out) if field.semantics is not None else out
 
         out = self._estimate(Request("points", run, points=p))
         return {k: v.cpu().numpy() for k, v in out.items()} if as_numpy else out
@@ -713,7 +748,12 @@ class FeatureField:
         propagated = [k for k in layers if k in PROPAGATED_LAYERS]
         if fast and (propagated or "surface_depth" in layers):
             options = {**options, "surface_depth": True}
+        fused = self.semantics is not None and "feature" in heads
+        if fast and fused:
+            options = {**options, "surface_depth": True}
         maps = self._render_maps(camera, fast, options, heads)
+        if fused:
+            maps.update(self._fused_feature_maps(camera, maps, fast))
         if propagated:
             colour = "u_rgb_total" in propagated
             maps.update(self._propagated_maps(camera, maps, fast, colour))
@@ -727,6 +767,35 @@ class FeatureField:
             v = np.asarray(maps[k], dtype=np.float32)
             out[k] = v[..., None] if v.ndim == 2 else v
         return out
+
+    def _fused_feature_maps(self, camera: Camera, maps: dict, fast: bool) -> dict[str, Any]:
+        """The rendered ``feature`` (and ``u_feature``) maps blended with the fused teacher
+        features at the view's surface (:meth:`surface_of`); pixels without a surface keep
+        the rendered ones."""
+        from uniffield.rendering.rays import camera_rays_torch
+
+        assert self.semantics is not None
+        shape = (camera.height, camera.width)
+        surface, hit = self.surface_of(maps, fast, shape)
+        if not hit.any():
+            return {}
+        rays = camera_rays_torch(camera, dtype=torch.float64)
+        flat = torch.from_numpy(hit.reshape(-1))
+        z = torch.from_numpy(surface.reshape(-1)[hit.reshape(-1)]).double()
+        pts = rays.origins[flat] + rays.directions[flat] * (z / rays.z_scale[flat])[:, None]
+        feat = np.array(maps["feature"], np.float32, copy=True).reshape(-1, self.model.feature_dim)
+        out = {"feature": torch.from_numpy(feat[flat.numpy()])}
+        has_u = "u_feature" in maps
+        if has_u:
+            u = np.array(maps["u_feature"], np.float32, copy=True).reshape(-1)
+            out["feature_logvar"] = torch.from_numpy(u[flat.numpy()])[:, None]
+        blended = self.semantics.blend(pts.float(), out)
+        feat[flat.numpy()] = blended["feature"].cpu().numpy()
+        res: dict[str, Any] = {"feature": feat.reshape(*shape, -1)}
+        if has_u:
+            u[flat.numpy()] = blended["feature_logvar"].cpu().numpy()[:, 0]
+            res["u_feature"] = u.reshape(shape)
+        return res
 
     @staticmethod
     def surface_of(maps: dict, fast: bool, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -873,7 +942,10 @@ class FeatureField:
     def state_tensors(self, include_refined: bool = False) -> dict[str, Tensor]:
         """The field's state as named tensors (the model's weights as ``model.*``)."""
         with_refined = include_refined or self.mode == "average"
-        return fileformat.field_state(self.model, self._tensors(), with_refined)
+        t = fileformat.field_state(self.model, self._tensors(), with_refined)
+        if self.semantics is not None:
+            t.update({f"semantic.{k}": v for k, v in self.semantics.tensors().items()})
+        return t
 
     def save(self, path: str | Path, include_refined: bool = False) -> Path:
         """Write the field to one self-contained file (:mod:`uniffield.field.fileformat`).
@@ -893,6 +965,8 @@ class FeatureField:
             )
         self._flush_average()
         meta = fileformat.field_metadata(self, include_refined or self.mode == "average")
+        if self.semantics is not None:
+            meta["semantic"] = self.semantics.settings()
         tensors = {
             k: v.detach().cpu().contiguous() for k, v in self.state_tensors(include_refined).items()
         }
@@ -927,4 +1001,9 @@ class FeatureField:
             if field.mode == "lazy":
                 field._dirty.zero_()
         field.frames_integrated = int(meta.get("frames_integrated", 0))
+        sem = {k[len("semantic.") :]: v for k, v in tensors.items() if k.startswith("semantic.")}
+        if sem or meta.get("semantic") is not None:
+            field.semantics = TeacherFusion.from_state(
+                grid, meta.get("semantic") or {}, sem, device=device, where=str(path)
+            )
         return field

@@ -42,8 +42,8 @@ class QuerySettings:
     Args:
         negatives: canonical negatives; a negative equal to the query is left out.
         temperature: the softmax temperature ``tau``.
-        weighting: ``none``, ``spatial`` (1 - normalised TSDF uncertainty) or ``product``
-            (times 1 - normalised feature uncertainty).
+        weighting: ``none``, ``spatial`` (the relevancy over 1 + the normalised TSDF
+            uncertainty) or ``product`` (also over 1 + the normalised feature uncertainty).
         normalisation: ``quantile`` (linear between ``quantiles``, clipped) or ``minmax``.
         quantiles: ``[low, high]`` of the quantile normalisation.
         top_k: clusters returned.
@@ -237,12 +237,12 @@ def score(
         settings.weighting, u_tsdf, u_feature, settings.normalisation, settings.quantiles
     )
     s = rel if conf is None else rel * conf
-    if conf is not None:
-        unc = 1.0 - conf
-    elif u_tsdf is not None:
+    unc = None
+    if u_tsdf is not None:
         unc = normalise(u_tsdf, settings.normalisation, settings.quantiles)
-    else:
-        unc = None
+        if settings.weighting == "product" and u_feature is not None:
+            nf = normalise(u_feature, settings.normalisation, settings.quantiles)
+            unc = 1.0 - (1.0 - unc) * (1.0 - nf)
     return rel, conf, s.astype(np.float32), unc
 
 

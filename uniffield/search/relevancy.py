@@ -107,18 +107,24 @@ def confidence(
     normalisation: str = "quantile",
     quantiles: Sequence[float] = (0.05, 0.95),
 ) -> np.ndarray | None:
-    """The weight of each point's relevancy (``None`` for ``none``): ``1 - n(u_tsdf)``
-    (``spatial``) or ``(1 - n(u_tsdf)) (1 - n(u_feature))`` (``product``), ``n`` the
-    normalisation of a log-variance to ``[0, 1]``."""
+    """The weight of each point's relevancy (``None`` for ``none``): the inverse
+    ``1 / (1 + n(u_tsdf))`` (``spatial``) or ``1 / ((1 + n(u_tsdf)) (1 + n(u_feature)))``
+    (``product``), ``n`` the normalisation of a log-variance to ``[0, 1]``: the most certain
+    points keep their relevancy, the least certain half of it (a quarter for ``product``).
+
+    Measured (issue 14, ``bench/query.py``, 2 scenes, fused features): the complement
+    ``1 - n(u)`` zeroes the least certain points, which are the objects themselves (their TSDF
+    and the features fused at their boundaries vary most), and cut top-1 success on names from
+    97.6 % (none) to 58.5 % (spatial) and 41.5 % (product); the inverse to 90.2 % and 65.9 %."""
     if weighting not in WEIGHTINGS:
         raise ConfigError(f"query.weighting must be one of {list(WEIGHTINGS)}, got {weighting!r}")
     if weighting == "none":
         return None
     if u_tsdf is None:
         raise InputError(f"query.weighting={weighting} needs the TSDF uncertainty (u_tsdf)")
-    w = 1.0 - normalise(u_tsdf, normalisation, quantiles)
+    w = 1.0 / (1.0 + normalise(u_tsdf, normalisation, quantiles))
     if weighting == "product":
         if u_feature is None:
             raise InputError("query.weighting=product needs the feature uncertainty (u_feature)")
-        w = w * (1.0 - normalise(u_feature, normalisation, quantiles))
+        w = w / (1.0 + normalise(u_feature, normalisation, quantiles))
     return w.astype(np.float32)

@@ -229,6 +229,9 @@ class LabelEmbeddingTeacher:
     >>> teacher.features(frame).shape  # (dim, ceil(H / 4), ceil(W / 4)) # doctest: +SKIP
     """
 
+    #: features come from the frame's labels (teacher fusion runs only on labelled scenes)
+    needs_labels = True
+
     def __init__(
         self,
         text_encoder: TextEncoder,

@@ -1,0 +1,247 @@
+"""Teacher fusion (uniffield.field.semantic): the teacher's features fused onto the observed
+surface, blended into the field's feature answers, saved and loaded, and the fuse command's
+``model.teacher_fusion`` switch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from uniffield.errors import ConfigError, InputError
+from uniffield.field import FeatureField
+from uniffield.field.semantic import TeacherFusion, auto_stride, frame_feature_points
+from uniffield.training.data import scene_grid
+
+from .test_field import TINY
+
+
+class PixelTeacher:
+    """Full-resolution features that encode the pixel: ``[u / W, v / H, 1, 0]``."""
+
+    dim = 4
+
+    def features(self, frame):
+        h, w = frame.rgb.shape[:2]
+        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+        return np.stack([u / w, v / h, np.ones_like(u), np.zeros_like(u)])
+
+
+class ConstTeacher:
+    """The same unit feature at every pixel (a ``(dim, 3, 4)`` patch grid)."""
+
+    def __init__(self, vec, dim: int = 4) -> None:
+        self.dim = dim
+        self.vec = np.asarray(vec, np.float32)
+
+    def features(self, frame):
+        return np.broadcast_to(self.vec[:, None, None], (self.dim, 3, 4)).copy()
+
+
+class BadTeacher(ConstTeacher):
+    def features(self, frame):
+        return np.zeros((self.dim + 1, 3, 4), np.float32)
+
+
+@pytest.fixture(scope="module")
+def scene40():
+    from uniffield.data.synthetic import SyntheticScene
+
+    return SyntheticScene("test", 0, num_frames=40, width=160, height=120, noise=True)
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    from uniffield.model import build_model
+
+    torch.manual_seed(0)
+    return build_model(TINY, 4).eval()
+
+
+def _grid(model, scene):
+    return scene_grid(scene, 0.12, model.refiner.multiple_of)
+
+
+E1 = np.array([1.0, 0.0, 0.0, 0.0], np.float32)
+E2 = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
+
+
+def test_frame_points_take_the_feature_of_their_own_pixel(scene40) -> None:
+    """Registered colour and depth: each point's feature is the teacher's at its source pixel,
+    and the point lies at the pixel's depth along its ray."""
+    frame = scene40.get_frame(0)
+    pts, feats = frame_feature_points(frame, PixelTeacher(), stride=1)
+    h, w = frame.depth.shape
+    ok = np.isfinite(frame.depth) & (frame.depth > 0)
+    assert pts.shape == (int(ok.sum()), 3) and feats.shape == (int(ok.sum()), 4)
+    v, u = np.nonzero(ok)
+    np.testing.assert_allclose(feats[:, 0].numpy() * w, u, atol=1e-3)
+    np.testing.assert_allclose(feats[:, 1].numpy() * h, v, atol=1e-3)
+    # back into the camera: z equals the depth
+    pose = np.asarray(frame.camera.pose)
+    cam = (pts.numpy() - pose[:3, 3]) @ pose[:3, :3]
+    np.testing.assert_allclose(cam[:, 2], frame.depth[ok], rtol=1e-5)
+    # a stride keeps every stride-th pixel's tile
+    p2, f2 = frame_feature_points(frame, PixelTeacher(), stride=2)
+    assert 0.2 * len(pts) < len(p2) < 0.3 * len(pts)
+    assert auto_stride(120, 160) == 1 and auto_stride(480, 640) == 4
+
+
+def test_fusion_means_counts_and_variance(tiny_model, scene40) -> None:
+    """Two frames of two features: every voxel's mean is their count-weighted mean; the
+    lookup at a voxel centre returns it, its count and its per-channel variance; far from the
+    surface nothing is fused."""
+    grid = _grid(tiny_model, scene40)
+    fus = TeacherFusion(grid, 4, ConstTeacher(E1), subdivide=2)
+    f0, f1 = scene40.get_frame(0), scene40.get_frame(2)
+    n0 = fus.integrate(f0)
+    fus.teacher = ConstTeacher(E2)
+    n1 = fus.integrate(f1)
+    assert n0 > 1000 and n1 > 1000 and fus.frames == 2
+    assert float(fus.counts.sum()) == pytest.approx(n0 + n1)
+    mean = fus.sums / fus.counts[:, None]
+    np.testing.assert_allclose((mean[:, 0] + mean[:, 1]).numpy(), 1.0, atol=1e-5)
+    assert bool((fus.keys[1:] > fus.keys[:-1]).all())
+    # voxel centres of a few fused voxels
+    nx, ny, nz = fus.dims
+    k = fus.keys[:: max(1, len(fus) // 50)].contiguous()
+    ijk = torch.stack([k // (ny * nz), (k // nz) % ny, k % nz], dim=1).double()
+    centres = fus.lower + (ijk + 0.5) * fus.voxel_size
+    feat, count, var = fus.lookup(centres)
+    sel = torch.searchsorted(fus.keys, k)
+    np.testing.assert_allclose(feat.numpy(), mean[sel].numpy(), atol=1e-5)
+    np.testing.assert_allclose(count.numpy(), fus.counts[sel].numpy(), rtol=1e-5)
+    expect = (1.0 - (mean[sel] ** 2).sum(dim=1)) / 4  # unit features: total variance 1 - |m|^2
+    np.testing.assert_allclose(var.numpy(), expect.numpy(), atol=1e-5)
+    far = torch.tensor([[1e3, 1e3, 1e3]], dtype=torch.float64)
+    f_far, c_far, _ = fus.lookup(far)
+    assert float(c_far[0]) == 0 and float(f_far.abs().sum()) == 0
+
+
+def test_field_blends_fused_features_where_seen(tiny_model, scene40) -> None:
+    """With a teacher attached, the field's features are the fused teacher's on the observed
+    surface and the network's elsewhere; TSDF and colour are untouched; renders agree."""
+    grid = _grid(tiny_model, scene40)
+    plain = FeatureField(tiny_model, grid, chunk=16, block_size=4, config=TINY)
+    fused = FeatureField(tiny_model, grid, chunk=16, block_size=4, config=TINY)
+    fused.attach_teacher(ConstTeacher(E1))
+    for i in (0, 10, 20):
+        plain.integrate(scene40.get_frame(i))
+        fused.integrate(scene40.get_frame(i))
+    pts, _ = frame_feature_points(scene40.get_frame(10), ConstTeacher(E1), stride=4)
+    far = torch.tensor(grid.lower, dtype=torch.float64)[None] + 0.06  # a corner: unseen
+    p = torch.cat([pts, far]).numpy()
+    a, b = plain.query(p), fused.query(p)
+    for key in ("tsdf", "rgb", "tsdf_logvar", "rgb_logvar"):
+        np.testing.assert_array_equal(a[key], b[key])
+    np.testing.assert_allclose(b["feature"][:-1], np.broadcast_to(E1, (len(p) - 1, 4)), atol=1e-5)
+    np.testing.assert_array_equal(b["feature"][-1], a["feature"][-1])
+    assert (b["feature_logvar"][:-1] < np.log(1e-6)).all()  # one feature everywhere: no variance
+    # renders: the rendered surface's pixels next to fused voxels carry the fused feature,
+    # the others the network's
+    cam = scene40.get_frame(10).color_camera
+    maps = fused.render(cam, ["feature", "surface_depth"], fast=True)
+    ref = plain.render(cam, ["feature", "surface_depth"], fast=True)
+    np.testing.assert_array_equal(maps["surface_depth"], ref["surface_depth"])
+    z = maps["surface_depth"][..., 0]
+    hit = z > 0
+    from uniffield.rendering.rays import camera_rays_torch
+
+    rays = camera_rays_torch(cam, dtype=torch.float64)
+    flat = torch.from_numpy(hit.reshape(-1))
+    t = torch.from_numpy(z.reshape(-1)[hit.reshape(-1)]).double() / rays.z_scale[flat]
+    surf = rays.origins[flat] + rays.directions[flat] * t[:, None]
+    _, count, _ = fused.semantics.lookup(surf)
+    seen = count.numpy() > 0
+    assert 0.05 < seen.mean()
+    got = maps["feature"][hit]
+    np.testing.assert_allclose(got[seen] @ E1, 1.0, atol=1e-5)
+    np.testing.assert_array_equal(got[~seen], ref["feature"][hit][~seen])
+    assert fused.memory_bytes > plain.memory_bytes
+
+
+def test_save_load_and_integrating_without_the_teacher(tiny_model, scene40, tmp_path) -> None:
+    grid = _grid(tiny_model, scene40)
+    field = FeatureField(tiny_model, grid, chunk=16, block_size=4, config=TINY)
+    field.attach_teacher(ConstTeacher(E1))
+    field.integrate(scene40.get_frame(0))
+    path = field.save(tmp_path / "f.uff")
+    back = FeatureField.load(path)
+    assert back.semantics is not None and back.semantics.teacher is None
+    for k, v in field.semantics.tensors().items():
+        torch.testing.assert_close(back.semantics.tensors()[k], v)
+    p = np.asarray(grid.lower)[None] + np.random.default_rng(0).uniform(0, 2, (200, 3))
+    a, b = field.query(p), back.query(p)
+    for key in a:
+        np.testing.assert_allclose(a[key], b[key], atol=1e-6)
+    # more frames need the teacher: an error that says so, and the field is unchanged
+    before = back.frames_integrated
+    with pytest.raises(InputError, match="attach_teacher"):
+        back.integrate(scene40.get_frame(5))
+    assert back.frames_integrated == before
+    np.testing.assert_array_equal(back.query(p)["tsdf"], b["tsdf"])
+    with pytest.raises(InputError, match="channels"):
+        back.attach_teacher(ConstTeacher(np.ones(3), dim=3))
+    back.attach_teacher(ConstTeacher(E2))
+    back.integrate(scene40.get_frame(5))
+    assert back.semantics.frames == 2
+    # a damaged state is refused, naming the file
+    from uniffield.field import fileformat
+
+    tensors, meta = fileformat.load_field_file(path)
+    tensors["semantic.sums"] = tensors["semantic.sums"][:, :3].contiguous()
+    bad = tmp_path / "bad.uff"
+    fileformat.save_field_file(bad, tensors, meta)
+    with pytest.raises(InputError, match="bad.uff.*do not fit"):
+        FeatureField.load(bad)
+
+
+def test_bad_teachers_leave_the_field_unchanged(tiny_model, scene40) -> None:
+    grid = _grid(tiny_model, scene40)
+    field = FeatureField(tiny_model, grid, chunk=16, block_size=4, config=TINY)
+    with pytest.raises(InputError, match="channels"):
+        field.attach_teacher(ConstTeacher(np.ones(3), dim=3))
+    field.attach_teacher(BadTeacher(E1))
+    with pytest.raises(InputError, match=r"BadTeacher.features.*expected \(4, h, w\)"):
+        field.integrate(scene40.get_frame(0))
+    assert field.frames_integrated == 0 and field.observed_fraction == 0
+    with pytest.raises(InputError, match="prior_count"):
+        TeacherFusion(grid, 4, prior_count=-1)
+    with pytest.raises(InputError, match="subdivide"):
+        TeacherFusion(grid, 4, subdivide=0)
+
+
+def test_fuse_config_switch(tiny_model, scene40) -> None:
+    """``model.teacher_fusion.enabled``: auto attaches where the teacher can run, true insists,
+    false never; the other keys reach the fusion."""
+    from uniffield.commands.fuse import attach_fused_teacher
+
+    grid = _grid(tiny_model, scene40)
+
+    class LabelTeacher(ConstTeacher):
+        needs_labels = True
+
+    class Unlabelled:
+        name = "scan"
+
+        def class_names(self):
+            return []
+
+    def cfg(enabled):
+        return OmegaConf.create({"teacher_fusion": {"enabled": enabled, "subdivide": 3}})
+
+    def field():
+        return FeatureField(tiny_model, grid, chunk=16, block_size=4, config=TINY)
+
+    f = field()
+    assert attach_fused_teacher(f, cfg("auto"), LabelTeacher(E1), scene40)
+    assert f.semantics is not None and f.semantics.subdivide == 3
+    assert not attach_fused_teacher(field(), cfg("auto"), LabelTeacher(E1), Unlabelled())
+    assert attach_fused_teacher(field(), cfg("auto"), ConstTeacher(E1), Unlabelled())
+    assert not attach_fused_teacher(field(), cfg(False), ConstTeacher(E1), scene40)
+    assert not attach_fused_teacher(field(), cfg("auto"), None, scene40)
+    with pytest.raises(ConfigError, match="no labels"):
+        attach_fused_teacher(field(), cfg(True), LabelTeacher(E1), Unlabelled())
+    with pytest.raises(ConfigError, match="enabled must be"):
+        attach_fused_teacher(field(), cfg("yes"), ConstTeacher(E1), scene40)
