@@ -154,7 +154,7 @@ def test_field_blends_fused_features_where_seen(tiny_model, scene40) -> None:
     surf = rays.origins[flat] + rays.directions[flat] * t[:, None]
     _, count, _ = fused.semantics.lookup(surf)
     seen = count.numpy() > 0
-    assert 0.05 < seen.mean()
+    assert seen.mean() > 0.05
     got = maps["feature"][hit]
     np.testing.assert_allclose(got[seen] @ E1, 1.0, atol=1e-5)
     np.testing.assert_array_equal(got[~seen], ref["feature"][hit][~seen])
