@@ -124,7 +124,7 @@ def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any)
             base.integrate(f)
         encoder = text_encoder_for(base)
         emb = {q.text: embed_query(encoder, q.text, settings.negatives) for q in queries}
-        points, _ = surface_points(base, "mesh", settings.min_component)
+        points, _ = surface_points(base, settings.surface, settings.min_component)
 
         batch = (queries, emb, objects)
         for name in args.methods:

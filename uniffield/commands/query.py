@@ -109,6 +109,8 @@ def write_answer(
 
     out.mkdir(parents=True, exist_ok=True)
     mesh = result.mesh
+    if mesh is None and len(result.points):  # scored at points (fused voxels): a point cloud
+        mesh = Mesh(result.points, np.zeros((0, 3), np.int32))
     if mesh is not None and len(mesh.vertices):
         top = float(result.score.max()) if len(result.score) else 1.0
         write_ply(Mesh(mesh.vertices, mesh.faces, colormap(result.score, 0.0, max(top, 1e-6))),

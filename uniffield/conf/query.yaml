@@ -19,7 +19,8 @@ temperature: 10.0     # softmax temperature tau
 weighting: none       # none | spatial (relevancy / (1 + normalised TSDF uncertainty)) | product (also / (1 + feature's))
 normalisation: quantile  # quantile | minmax (of the uncertainties, to [0, 1])
 quantiles: [0.05, 0.95]  # clip points of the quantile normalisation
-surface: mesh         # mesh (its vertices) | zero_crossing (where the TSDF changes sign between voxels)
+surface: auto         # auto (fused if the field has fused teacher features, else mesh) | fused (the fusion's
+                      # voxel centres) | mesh (its vertices) | zero_crossing (where the TSDF changes sign)
 min_component: 20     # mesh pieces of fewer triangles are left out (specks around single voxels)
 top_k: 3              # clusters reported
 relative: 0.8         # cluster candidates: score >= relative x the best score ...

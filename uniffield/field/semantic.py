@@ -259,6 +259,13 @@ class TeacherFusion:
         new.frames = int(settings.get("frames", 0))
         return new
 
+    def centres(self) -> Tensor:
+        """``(N, 3)`` float64 world centres of the voxels that hold features (``keys`` order)."""
+        nx, ny, nz = self.dims
+        k = self.keys
+        ijk = torch.stack([k // (ny * nz), (k // nz) % ny, k % nz], dim=1).double()
+        return self.lower.to(k.device) + (ijk + 0.5) * self.voxel_size
+
     @property
     def memory_bytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in self.tensors().values())

@@ -32,7 +32,7 @@ from uniffield.search.relevancy import (
 )
 
 #: where a query is evaluated in 3D
-SURFACES = ("mesh", "zero_crossing")
+SURFACES = ("auto", "fused", "mesh", "zero_crossing")
 
 
 @dataclass(frozen=True)
@@ -53,9 +53,15 @@ class QuerySettings:
             such bound).
         eps: DBSCAN radius, metres; ``None``: two voxels.
         min_points: DBSCAN core size.
-        surface: ``mesh`` (vertices of the field's mesh) or ``zero_crossing`` (the points
-            where the decoded TSDF changes sign between neighbouring observed voxel centres,
-            linearly interpolated: marching cubes' vertices without the faces).
+        surface: ``fused`` (the centres of the teacher fusion's voxels: the observed surface
+            at the fusion's resolution, :mod:`uniffield.field.semantic`), ``mesh`` (vertices
+            of the field's mesh), ``zero_crossing`` (the points where the decoded TSDF changes
+            sign between neighbouring observed voxel centres, linearly interpolated: marching
+            cubes' vertices without the faces); ``auto`` (default): ``fused`` on a field with
+            fused teacher features, else ``mesh``. Measured (issue 14, ``bench/query.py``, 2
+            scenes, teacher patch 4, M_ref 10): top-1 on names / paraphrases 100 % / 69.1 %
+            at the fused voxels against 97.6 % / 65.9 % at the 8 cm mesh's vertices, whose
+            small objects are coarse or missing.
         min_component: with ``surface=mesh``, connected pieces of the mesh with fewer
             triangles are left out (specks around single voxels); 1 keeps all.
     """
@@ -71,7 +77,7 @@ class QuerySettings:
     top_fraction: float | None = None
     eps: float | None = None
     min_points: int = 3
-    surface: str = "mesh"
+    surface: str = "auto"
     min_component: int = 20
 
     def __post_init__(self) -> None:
@@ -184,8 +190,18 @@ def drop_small_components(mesh: Any, min_triangles: int) -> Any:
 def surface_points(
     field: Any, surface: str = "mesh", min_component: int = 1
 ) -> tuple[np.ndarray, Any]:
-    """The points a query is scored at: ``(N, 3)`` and the mesh (``None`` for
+    """The points a query is scored at: ``(N, 3)`` and the mesh (``None`` for ``fused`` and
     ``zero_crossing``); ``min_component``: mesh pieces of fewer triangles are left out."""
+    semantics = getattr(field, "semantics", None)
+    if surface == "auto":
+        surface = "fused" if semantics is not None and len(semantics) else "mesh"
+    if surface == "fused":
+        if semantics is None:
+            raise ConfigError(
+                "query.surface=fused needs a field with fused teacher features "
+                "(model.teacher_fusion in uniffield fuse, FeatureField.attach_teacher)"
+            )
+        return semantics.centres().cpu().numpy(), None
     if surface == "mesh":
         mesh = field.mesh(color=None, extend=int(getattr(field, "extend", 0) or 0))
         if min_component > 1:
