@@ -24,8 +24,9 @@ Usage::
 
     OMP_NUM_THREADS=1 python bench/query.py [--scenes 10] [--m-ref 10 50] \
         [--methods heteroscedastic mc_dropout ensemble indicator_only random] \
-        [--weightings none spatial product] [--features fused learned] [--teacher-patch 4] \
-        [--checkpoint shipped] [--split test] [--set top_fraction=0.02 ...] \
+        [--weightings none spatial product] [--features fused learned] \
+        [--learned-methods heteroscedastic] [--teacher-patch 4] [--checkpoint shipped] \
+        [--split test] [--set top_fraction=0.02 ...] \
         [--out runs/bench_query]
 """
 
@@ -67,20 +68,35 @@ def query_rows(
     features: Any,
     u_tsdf: Any = None,
     u_feature: Any = None,
+    weightings: tuple[str, ...] | list[str] | None = None,
 ) -> list[dict]:
-    """One row per query: whether its top cluster on ``features`` at ``points`` finds its
-    class, with ``common`` (scene, M_ref, method) and the weighting."""
-    from uniffield.eval.queries import success
-    from uniffield.search.query import clusters_of, score
+    """One row per query and weighting (default ``settings.weighting``): whether its top
+    cluster on ``features`` at ``points`` finds its class, with ``common`` (scene, M_ref,
+    method). The relevancy of a query is computed once for all weightings, and the weights
+    once for all queries (what :func:`uniffield.search.query.score` multiplies)."""
+    import numpy as np
 
+    from uniffield.eval.queries import success
+    from uniffield.search.query import clusters_of
+    from uniffield.search.relevancy import confidence, relevancy, unit
+
+    weightings = [settings.weighting] if weightings is None else list(weightings)
+    per = {}
+    for w in weightings:
+        s_w = dataclasses.replace(settings, weighting=w)
+        conf = confidence(w, u_tsdf, u_feature, s_w.normalisation, s_w.quantiles)
+        per[w] = (s_w, conf)
+    f = unit(np.asarray(features, np.float32))
     rows = []
     for q in queries:
         qv, _, nv = embeddings[q.text]
-        rel, _, s, _ = score(features, u_tsdf, u_feature, qv, nv, settings)
-        top = clusters_of(points, s, rel, None, settings, voxel)
-        hit = success(top[0].centre if top else None, q.targets, objects)
-        rows.append({**common, "weighting": settings.weighting, "query": q.text,
-                     "kind": q.kind, "cls": q.cls, "success": hit})  # fmt: skip
+        rel = relevancy(f, qv, nv, settings.temperature)
+        for w, (s_w, conf) in per.items():
+            sc = rel if conf is None else (rel * conf).astype(np.float32)
+            top = clusters_of(points, sc, rel, None, s_w, voxel)
+            hit = success(top[0].centre if top else None, q.targets, objects)
+            rows.append({**common, "weighting": w, "query": q.text, "kind": q.kind,
+                         "cls": q.cls, "success": hit})  # fmt: skip
     return rows
 
 
@@ -139,15 +155,15 @@ def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any)
                 field.uncertainty_method = method_of(name)
             sem = field.semantics
             for kind in args.features:
+                if kind == "learned" and name not in args.learned_methods:
+                    continue
                 field.semantics = sem if kind == "fused" else None
                 out = field.query(points)
                 ut = out["tsdf_logvar"].reshape(-1)
                 uf = out["feature_logvar"].reshape(-1)
-                for weighting in args.weightings:
-                    s_w = dataclasses.replace(settings, weighting=weighting)
-                    common = {"scene": scene.name, "m_ref": m_ref, "method": name,
-                              "features": kind}  # fmt: skip
-                    rows += query_rows(common, *batch, s_w, voxel, points, out["feature"], ut, uf)
+                common = {"scene": scene.name, "m_ref": m_ref, "method": name, "features": kind}
+                rows += query_rows(common, *batch, settings, voxel, points, out["feature"], ut, uf,
+                                   args.weightings)  # fmt: skip
             field.semantics = sem
             base.uncertainty_method = None
             print(f"  {scene.name} M_ref {m_ref} {name}: {time.perf_counter() - t0:.1f} s",
@@ -197,6 +213,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--weightings", nargs="+", default=list(WEIGHTINGS), choices=WEIGHTINGS)
     ap.add_argument("--features", nargs="+", default=list(FEATURES), choices=FEATURES)
+    ap.add_argument(
+        "--learned-methods",
+        nargs="+",
+        default=["heteroscedastic"],
+        choices=METHODS,
+        help="the methods whose learned-only features are also scored (the ablation)",
+    )
     ap.add_argument(
         "--teacher-patch",
         type=int,

@@ -21,6 +21,10 @@ The package, one part per module (each imports only those above it):
 - :mod:`~uniffield.field.decoding`: the heads on a given ``V_psi`` (:class:`Decoder`: queries,
   trilinear features, the split field of the fast renderer) and the decoded-TSDF cache
   (:class:`DecodedTsdfCache`);
+- :mod:`~uniffield.field.semantic`: the teacher's dense features fused onto the observed surface
+  (:class:`TeacherFusion`, sparse fine voxels), blended into the feature head's answers when a
+  teacher is attached (:meth:`FeatureField.attach_teacher`); its memory is ``4 (D + 3)`` bytes
+  per fusion voxel that a depth point reached (``D`` teacher channels);
 - :mod:`~uniffield.field.fileformat`: the ``.uff`` container and the field's layout in it;
 - :mod:`~uniffield.field.feature_field`: :class:`FeatureField`, the facade that composes them.
 
@@ -57,6 +61,7 @@ from uniffield.field.scheduler import (
     axis_chunks,
     refine_windows,
 )
+from uniffield.field.semantic import TeacherFusion
 from uniffield.field.statistics import (
     CULL_SLACK,
     FUSE_CHUNK,
@@ -90,6 +95,7 @@ __all__ = [
     "InputStatistics",
     "PreparedFrame",
     "RefinedVolume",
+    "TeacherFusion",
     "Window",
     "auto_chunk",
     "axis_chunks",
