@@ -515,6 +515,44 @@ def test_ensemble_members_follow_integrate(member_ckpts: dict[str, Path], scene:
     assert torch.equal(member.statistics.m2, field.statistics.m2)
 
 
+@needs_ckpt
+def test_ensemble_members_share_the_fused_teacher(
+    member_ckpts: dict[str, Path], scene: Any
+) -> None:
+    """With teacher fusion, every realisation answers with the host's fused teacher features
+    (fused once, not once per member): the ensemble's feature there is the teacher's, and its
+    feature variance that of the fused features alone."""
+    from uniffield.field.semantic import frame_feature_points
+
+    class Const:
+        dim = 384
+
+        def features(self, frame: Any) -> np.ndarray:
+            v = np.zeros((384, 3, 4), np.float32)
+            v[0] = 1.0
+            return v
+
+    method = Ensemble([str(member_ckpts["perturbed"])], include_aleatoric=False)
+    field = FeatureField.from_checkpoint(CKPT, bounds=scene.bounds(), voxel_size=0.2, block_size=4)
+    if field.model.feature_dim != 384:
+        pytest.skip("the shipped checkpoint's features are not 384-d")
+    field.uncertainty_method = method
+    field.attach_teacher(Const())
+    for i in (0, 20):
+        field.integrate(scene.get_frame(i))
+    (member,) = method._fields
+    assert member.semantics is None and field.semantics.frames == 2
+    single = FeatureField.from_checkpoint(CKPT, bounds=scene.bounds(), voxel_size=0.2)
+    single.attach_teacher(Const())
+    for i in (0, 20):
+        single.integrate(scene.get_frame(i))
+    torch.testing.assert_close(field.semantics.counts, single.semantics.counts)
+    pts, _ = frame_feature_points(scene.get_frame(20), Const(), stride=8)
+    out = field.query(pts.numpy())
+    np.testing.assert_allclose(out["feature"][:, 0], 1.0, atol=1e-5)
+    assert (out["feature_logvar"] < np.log(1e-6)).all()
+
+
 def test_ensemble_bad_members(tiny_model: Any, tiny_grid: Any, tmp_path: Path) -> None:
     for members, self_ in (([], True), (["a.ckpt"], False), ([], False)):
         with pytest.raises(ConfigError, match="at least 2 members"):

@@ -214,10 +214,15 @@ class Ensemble(SamplingEstimator):
             )
 
     def integrate(self, field: Any, frame: Any) -> None:
-        """Every member integrates the frame too."""
+        """Every member integrates the frame too (not into the host's fused teacher features,
+        which the members share: :meth:`realisations`)."""
         self._check(field)
         for member in self._fields:
-            member.integrate(frame)
+            shared, member.semantics = member.semantics, None
+            try:
+                member.integrate(frame)
+            finally:
+                member.semantics = shared
 
     def realisations(self, field: Any) -> Iterator[Any]:
         self._check(field)
@@ -226,6 +231,7 @@ class Ensemble(SamplingEstimator):
         for member in self._fields:
             member.extend = field.extend
             member.uncertainty = field.uncertainty
+            member.semantics = getattr(field, "semantics", None)  # the host's fused teacher
             yield member
 
     def bytes_per_realisation(self, field: Any) -> int:
