@@ -245,3 +245,26 @@ def test_fuse_config_switch(tiny_model, scene40) -> None:
         attach_fused_teacher(field(), cfg(True), LabelTeacher(E1), Unlabelled())
     with pytest.raises(ConfigError, match="enabled must be"):
         attach_fused_teacher(field(), cfg("yes"), ConstTeacher(E1), scene40)
+
+
+def test_queries_score_at_the_fused_voxels(tiny_model, scene40) -> None:
+    """``surface=auto`` is the fusion's voxel centres on a field with fused features, the mesh
+    otherwise; ``fused`` on a field without them is an error naming the fix."""
+    from uniffield.search.query import surface_points
+
+    grid = _grid(tiny_model, scene40)
+    field = FeatureField(tiny_model, grid, chunk=16, block_size=4, config=TINY)
+    with pytest.raises(ConfigError, match="teacher_fusion"):
+        surface_points(field, "fused")
+    field.attach_teacher(ConstTeacher(E1))
+    field.integrate(scene40.get_frame(0))
+    pts, mesh = surface_points(field, "auto")
+    assert mesh is None and pts.shape == (len(field.semantics), 3)
+    _, count, _ = field.semantics.lookup(torch.from_numpy(pts))
+    np.testing.assert_allclose(count.numpy(), field.semantics.counts.numpy(), rtol=1e-5)
+    # every centre lies within half a fusion voxel of a fused depth point
+    fp, _ = frame_feature_points(scene40.get_frame(0), ConstTeacher(E1), stride=1)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(fp.numpy()).query(pts)
+    assert d.max() <= np.sqrt(3) / 2 * field.semantics.voxel_size + 1e-9
