@@ -21,21 +21,54 @@ from uniffield.errors import ConfigError
 W, H, N = 160, 120, 6
 FX = 577.0 * W / 640
 
-#: sha256 of frames 0 and 3 (rgb, depth, labels, instances bytes) and the cache key of
-#: ``SyntheticScene("test", 0, num_frames=6, width=80, height=60, noise=...)``, computed with the
-#: generator as it was before the sensor model and the rich appearance existed.
+#: the cache key of ``SyntheticScene("test", 0, num_frames=6, width=80, height=60, noise=...)``
+#: and a fingerprint of its frames 0 and 3 (mean rgb, mean valid depth in metres, the valid depth
+#: fraction, pixels per class id), of the generator as it was before the sensor model and the
+#: rich appearance existed. A fingerprint with tolerances rather than a byte hash: Open3D's ray
+#: casting (Embree) differs in the last bits between CPUs, so the byte hashes recorded on one
+#: machine failed on another with the same code and packages; byte identity is checked within
+#: the run instead (every "off" spelling against the scene without the argument).
 REFERENCE = {
     False: (
         "5fe9fb1cb2a1ee56a8df15708495a777e0143d1f",
-        "6d7b7f8a54f1cb674bf287613edfe4a0f0728a8b313efe99f35b2a875b445dc3",
-        "bab589d47605946c57164ffe0aaf43a61a692076317ee2e47eb6981681b4cbaa",
+        {
+            0: ((184.393, 165.908, 162.61), 2.5852, 1.0, {0: 2695, 1: 491, 7: 1573, 24: 41}),
+            3: (
+                (187.38, 191.507, 179.933),
+                2.20106,
+                1.0,
+                {0: 3324, 1: 437, 4: 235, 10: 347, 14: 191, 16: 4, 17: 30, 19: 209, 21: 23},
+            ),
+        },
     ),
     True: (
         "072eff402aa6f8f7953717fe5f868c325a86b7a9",
-        "197dd074aa6945edd38601192b16e7bcdec33f839f0c80629c28623db99e65f8",
-        "1c3cc2e284300fe14cde047d6f89f8eb35241e7aae183ebf8df38ac134eb6a16",
+        {
+            0: ((184.393, 165.908, 162.61), 2.58986, 0.94937, {0: 2695, 1: 491, 7: 1573, 24: 41}),
+            3: (
+                (187.38, 191.507, 179.933),
+                2.19523,
+                0.94604,
+                {0: 3324, 1: 437, 4: 235, 10: 347, 14: 191, 16: 4, 17: 30, 19: 209, 21: 23},
+            ),
+        },
     ),
 }
+
+
+def check_fingerprint(d: dict[str, np.ndarray], ref: tuple) -> None:
+    """``d`` matches a :data:`REFERENCE` fingerprint: mean rgb within 0.05 (of 255), mean depth
+    within 0.1 mm, valid fraction within 0.002, class pixel counts within 0.5 % of the image."""
+    rgb, depth, valid, labels = ref
+    dep = d["depth"]
+    ok = np.isfinite(dep) & (dep > 0)
+    np.testing.assert_allclose(d["rgb"].reshape(-1, 3).mean(0), rgb, atol=0.05)
+    assert abs(float(dep[ok].mean()) - depth) <= 1e-4
+    assert abs(float(ok.mean()) - valid) <= 0.002
+    ids, counts = np.unique(d["labels"], return_counts=True)
+    got = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+    diff = sum(abs(got.get(k, 0) - labels.get(k, 0)) for k in set(got) | set(labels))
+    assert diff <= 0.005 * d["labels"].size, (got, labels)
 
 
 def frame_hash(d: dict[str, np.ndarray]) -> str:
@@ -81,11 +114,14 @@ def test_default_off_is_byte_identical(noise: bool, sensor: object) -> None:
     s = SyntheticScene(
         "test", 0, num_frames=6, width=80, height=60, noise=noise, cache=False, sensor=sensor
     )
-    key, h0, h3 = REFERENCE[noise]
+    plain = SyntheticScene("test", 0, num_frames=6, width=80, height=60, noise=noise, cache=False)
+    key, prints = REFERENCE[noise]
     assert s.sensor is None and s.appearance == "basic"
     assert s.cache_key() == key and "sensor" not in s.params()
-    assert frame_hash(s.render_frame(0)) == h0
-    assert frame_hash(s.render_frame(3)) == h3
+    for i in (0, 3):
+        frame = s.render_frame(i)
+        assert frame_hash(frame) == frame_hash(plain.render_frame(i))
+        check_fingerprint(frame, prints[i])
 
 
 def test_options_change_the_cache_key() -> None:
