@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
 from hypothesis import settings
 
 # Wall-clock deadlines make property tests flaky on busy machines; we test behaviour, not speed.
@@ -68,3 +69,56 @@ def scene(tmp_path_factory: pytest.TempPathFactory):
 
     root = tmp_path_factory.mktemp("synthetic")
     return SyntheticScene("test", 0, num_frames=8, width=160, height=120, root=root)
+
+
+#: A tiny model: guidance prior, two indicator groups, a depth-1 U-Net (radius 9, multiple 2),
+#: a 4-d feature head, and a 2.5 m depth range so that one frame sees part of the grid.
+TINY = {
+    "encoder": {"name": "cnn_small", "out_channels": 8, "stride": 4, "width": 8, "weights": None},
+    "refiner": {
+        "name": "unet3d",
+        "out_channels": 8,
+        "base_channels": 4,
+        "depth": 1,
+        "dropout": 0.1,
+        "norm": "batch",
+        "upsample": "trilinear",
+        "weights": None,
+    },
+    "head": {"name": "mlp", "hidden": 16, "layers": 2, "feature_output": "none"},
+    "renderer": {"name": "volsdf", "n_stratified": 16, "n_surface": 8, "far": 6.0},
+    "model": {
+        "depth_guidance": True,
+        "guidance_prior": True,
+        "truncation": 3.0,
+        "depth_min": 0.1,
+        "depth_max": 2.5,
+        "indicator_groups": 2,
+        "unobserved_tsdf": 0.5,  # both "no depth reached" values, so both paths are exercised
+        "occluded_tsdf": -1.0,
+    },
+    "data": {"voxel_size": 0.12},
+}
+
+
+@pytest.fixture(scope="module")
+def scene40():
+    """A 40-frame synthetic test scene (160x120, depth noise)."""
+    from uniffield.data.synthetic import SyntheticScene
+
+    return SyntheticScene("test", 0, num_frames=40, width=160, height=120, noise=True)
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    """:data:`TINY` with seeded weights and non-trivial batch-norm statistics."""
+    from uniffield.model import build_model
+
+    torch.manual_seed(0)
+    model = build_model(TINY, 4).eval()
+    with torch.no_grad():  # non-trivial batch-norm statistics (eval mode uses them)
+        for m in model.refiner.modules():
+            if isinstance(m, torch.nn.BatchNorm3d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+    return model

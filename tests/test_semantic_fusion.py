@@ -14,7 +14,7 @@ from uniffield.field import FeatureField
 from uniffield.field.semantic import TeacherFusion, auto_stride, frame_feature_points
 from uniffield.training.data import scene_grid
 
-from .test_field import TINY
+from .conftest import TINY
 
 
 class PixelTeacher:
@@ -42,21 +42,6 @@ class ConstTeacher:
 class BadTeacher(ConstTeacher):
     def features(self, frame):
         return np.zeros((self.dim + 1, 3, 4), np.float32)
-
-
-@pytest.fixture(scope="module")
-def scene40():
-    from uniffield.data.synthetic import SyntheticScene
-
-    return SyntheticScene("test", 0, num_frames=40, width=160, height=120, noise=True)
-
-
-@pytest.fixture(scope="module")
-def tiny_model():
-    from uniffield.model import build_model
-
-    torch.manual_seed(0)
-    return build_model(TINY, 4).eval()
 
 
 def _grid(model, scene):
@@ -146,12 +131,9 @@ def test_field_blends_fused_features_where_seen(tiny_model, scene40) -> None:
     np.testing.assert_array_equal(maps["surface_depth"], ref["surface_depth"])
     z = maps["surface_depth"][..., 0]
     hit = z > 0
-    from uniffield.rendering.rays import camera_rays_torch
+    from uniffield.uncertainty.propagation import surface_points
 
-    rays = camera_rays_torch(cam, dtype=torch.float64)
-    flat = torch.from_numpy(hit.reshape(-1))
-    t = torch.from_numpy(z.reshape(-1)[hit.reshape(-1)]).double() / rays.z_scale[flat]
-    surf = rays.origins[flat] + rays.directions[flat] * t[:, None]
+    surf = torch.from_numpy(surface_points(z, hit, cam)[0])
     _, count, _ = fused.semantics.lookup(surf)
     seen = count.numpy() > 0
     assert seen.mean() > 0.05

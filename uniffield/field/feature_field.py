@@ -31,7 +31,13 @@ from uniffield.field.statistics import InputStatistics, feature_groups
 from uniffield.networks.sampling import voxel_of
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
 from uniffield.uncertainty.estimate import Request
-from uniffield.uncertainty.propagation import PROPAGATED_LAYERS, Propagation, maps_of, view_terms
+from uniffield.uncertainty.propagation import (
+    PROPAGATED_LAYERS,
+    Propagation,
+    maps_of,
+    surface_points,
+    view_terms,
+)
 
 #: The layers :meth:`FeatureField.render` returns by default.
 RENDER_LAYERS = ("rgb", "depth", "feature", "u_rgb", "u_feature", "u_tsdf")
@@ -491,13 +497,7 @@ class FeatureField:
         if not dim:
             raise InputError("FeatureField.attach_teacher: the model has no feature head")
         if self.semantics is not None:
-            got = int(getattr(teacher, "dim", -1))
-            if got != dim:
-                raise InputError(
-                    f"FeatureField.attach_teacher: the teacher's features have {got} channels, "
-                    f"the field's {dim}"
-                )
-            self.semantics.teacher = teacher
+            self.semantics.set_teacher(teacher)
         else:
             self.semantics = TeacherFusion(self.grid, dim, teacher, device=self.device, **settings)
         return self.semantics
@@ -746,10 +746,8 @@ class FeatureField:
         """One plain render of this field's heads (:meth:`render` without the method)."""
         heads = sorted({HEAD_OF_LAYER[k] for k in layers if k in HEAD_OF_LAYER})
         propagated = [k for k in layers if k in PROPAGATED_LAYERS]
-        if fast and (propagated or "surface_depth" in layers):
-            options = {**options, "surface_depth": True}
         fused = self.semantics is not None and "feature" in heads
-        if fast and fused:
+        if fast and (propagated or fused or "surface_depth" in layers):
             options = {**options, "surface_depth": True}
         maps = self._render_maps(camera, fast, options, heads)
         if fused:
@@ -772,28 +770,24 @@ class FeatureField:
         """The rendered ``feature`` (and ``u_feature``) maps blended with the fused teacher
         features at the view's surface (:meth:`surface_of`); pixels without a surface keep
         the rendered ones."""
-        from uniffield.rendering.rays import camera_rays_torch
-
         assert self.semantics is not None
         shape = (camera.height, camera.width)
         surface, hit = self.surface_of(maps, fast, shape)
         if not hit.any():
             return {}
-        rays = camera_rays_torch(camera, dtype=torch.float64)
-        flat = torch.from_numpy(hit.reshape(-1))
-        z = torch.from_numpy(surface.reshape(-1)[hit.reshape(-1)]).double()
-        pts = rays.origins[flat] + rays.directions[flat] * (z / rays.z_scale[flat])[:, None]
+        sel = hit.reshape(-1)  # row-major, as surface_points' order
+        pts = torch.from_numpy(surface_points(surface, hit, camera)[0])
         feat = np.array(maps["feature"], np.float32, copy=True).reshape(-1, self.model.feature_dim)
-        out = {"feature": torch.from_numpy(feat[flat.numpy()])}
+        out = {"feature": torch.from_numpy(feat[sel])}
         has_u = "u_feature" in maps
         if has_u:
             u = np.array(maps["u_feature"], np.float32, copy=True).reshape(-1)
-            out["feature_logvar"] = torch.from_numpy(u[flat.numpy()])[:, None]
+            out["feature_logvar"] = torch.from_numpy(u[sel])[:, None]
         blended = self.semantics.blend(pts.float(), out)
-        feat[flat.numpy()] = blended["feature"].cpu().numpy()
+        feat[sel] = blended["feature"].cpu().numpy()
         res: dict[str, Any] = {"feature": feat.reshape(*shape, -1)}
         if has_u:
-            u[flat.numpy()] = blended["feature_logvar"].cpu().numpy()[:, 0]
+            u[sel] = blended["feature_logvar"].cpu().numpy()[:, 0]
             res["u_feature"] = u.reshape(shape)
         return res
 

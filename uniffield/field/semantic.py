@@ -39,6 +39,8 @@ import torch
 from torch import Tensor
 
 from uniffield.errors import InputError
+from uniffield.fusion.features import voxel_coords
+from uniffield.fusion.tsdf import linear_index
 from uniffield.types import RGBDFrame, VoxelGrid
 
 #: points per frame the automatic stride aims at (160x120 frames: every pixel)
@@ -101,19 +103,15 @@ def frame_feature_points(
     Returns:
         ``(points (N, 3) float64, features (N, D) float32)`` CPU tensors.
     """
-    from uniffield.geometry.projection import pixel_rays, transform_points
+    from uniffield.geometry.projection import backproject_depth, transform_points
 
-    depth = np.asarray(frame.depth, np.float32)
+    depth = torch.from_numpy(np.asarray(frame.depth, np.float64))
     h, w = depth.shape
     s = auto_stride(h, w) if stride is None else int(stride)
     if s < 1:
         raise InputError(f"teacher fusion: stride must be >= 1, got {stride}")
-    off = (s - 1) // 2
-    d = torch.from_numpy(np.ascontiguousarray(depth[off::s, off::s]))
     k = torch.from_numpy(np.asarray(frame.camera.intrinsics, np.float64))
-    rays = pixel_rays(w, h, k, s, float(off))[: d.shape[0], : d.shape[1]]
-    ok = torch.isfinite(d) & (d > 0)
-    cam = rays[ok] * d[ok].double()[:, None]
+    cam = backproject_depth(depth, k, stride=s, offset=(s - 1) // 2)  # tile centres
     pose = torch.from_numpy(np.asarray(frame.camera.pose, np.float64))
     pts = transform_points(cam, pose)
     # the colour pixel of each point (same pose, the colour camera's intrinsics)
@@ -165,14 +163,11 @@ class TeacherFusion:
             raise InputError(f"teacher fusion: prior_count must be >= 0, got {prior_count}")
         if stride is not None and int(stride) < 1:
             raise InputError(f"teacher fusion: stride must be >= 1 or null, got {stride}")
-        if teacher is not None and int(getattr(teacher, "dim", -1)) != int(dim):
-            raise InputError(
-                f"teacher fusion: the teacher's features have {getattr(teacher, 'dim', '?')} "
-                f"channels, the field's feature head {dim}"
-            )
         self.grid = grid
         self.dim = int(dim)
-        self.teacher = teacher
+        self.teacher: Any = None
+        if teacher is not None:
+            self.set_teacher(teacher)
         self.subdivide = int(subdivide)
         self.prior_count = float(prior_count)
         self.stride = None if stride is None else int(stride)
@@ -187,6 +182,20 @@ class TeacherFusion:
         self.sumsq = torch.zeros(0, dtype=torch.float32, device=self.device)
         #: frames fused
         self.frames = 0
+
+    def set_teacher(self, teacher: Any) -> None:
+        """Fuse ``teacher``'s features from now on.
+
+        Raises:
+            InputError: a teacher whose ``dim`` is not the fusion's.
+        """
+        got = getattr(teacher, "dim", None)
+        if got is None or int(got) != self.dim:
+            raise InputError(
+                f"teacher fusion: the teacher's features have {got if got is not None else '?'} "
+                f"channels, the field's feature head {self.dim}"
+            )
+        self.teacher = teacher
 
     # ------------------------------------------------------------------ state
     def settings(self) -> dict[str, Any]:
@@ -261,10 +270,8 @@ class TeacherFusion:
 
     def centres(self) -> Tensor:
         """``(N, 3)`` float64 world centres of the voxels that hold features (``keys`` order)."""
-        nx, ny, nz = self.dims
-        k = self.keys
-        ijk = torch.stack([k // (ny * nz), (k // nz) % ny, k % nz], dim=1).double()
-        return self.lower.to(k.device) + (ijk + 0.5) * self.voxel_size
+        ijk = voxel_coords(self.keys, self.dims).double()
+        return self.lower.to(self.keys.device) + (ijk + 0.5) * self.voxel_size
 
     @property
     def memory_bytes(self) -> int:
@@ -274,10 +281,6 @@ class TeacherFusion:
         return int(self.keys.shape[0])
 
     # ------------------------------------------------------------------ fusion
-    def _linear(self, ijk: Tensor) -> Tensor:
-        nx, ny, nz = self.dims
-        return (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
-
     @torch.no_grad()
     def integrate(self, frame: RGBDFrame) -> int:
         """Fuse one frame's teacher features; returns the number of points fused.
@@ -297,7 +300,7 @@ class TeacherFusion:
         if not bool(inside.any()):
             self.frames += 1
             return 0
-        lin = self._linear(ijk[inside]).to(self.device)
+        lin = linear_index(ijk[inside], self.dims).to(self.device)
         f = feats[inside].to(self.device)
         keys, inv = torch.unique(torch.cat([self.keys, lin]), return_inverse=True)
         n_old = self.keys.shape[0]
@@ -341,13 +344,14 @@ class TeacherFusion:
         mean = self.sums / self.counts[:, None]
         v = ((self.sumsq / self.counts - (mean * mean).sum(dim=1)) / self.dim).clamp(min=0)
         wsum = torch.zeros(p.shape[0], device=self.device)
-        for corner in range(8):
-            off = torch.tensor([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1], device=dev)
-            off = off.to(self.device)
+        corners = torch.tensor(
+            [[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], device=self.device
+        )
+        for off in corners:
             ijk = base + off
             w = torch.prod(torch.where(off.bool(), frac, 1 - frac), dim=1)
             ok = ((ijk >= 0) & (ijk < dims)).all(dim=1)
-            lin = self._linear(ijk.clamp(min=0))
+            lin = linear_index(ijk.clamp(min=0), self.dims)
             pos = torch.searchsorted(self.keys, lin).clamp(max=len(self) - 1)
             hit = ok & (self.keys[pos] == lin) & (w > 0)
             wh = torch.where(hit, w, torch.zeros_like(w))

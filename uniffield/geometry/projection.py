@@ -112,6 +112,7 @@ def backproject_depth(
     stride: int = 1,
     depth_min: float = 0.0,
     depth_max: float = float("inf"),
+    offset: int = 0,
 ) -> Tensor:
     """Back-project the valid pixels of a depth image into 3D points.
 
@@ -122,13 +123,15 @@ def backproject_depth(
         stride: use every ``stride``-th pixel in each direction.
         depth_min: pixels closer than this are dropped, metres.
         depth_max: pixels farther than this are dropped, metres.
+        offset: the strided grid starts at pixel ``(offset, offset)``.
 
     Returns:
-        ``(N, 3)`` points (world frame when ``pose`` is given), dtype of ``depth``.
+        ``(N, 3)`` points (world frame when ``pose`` is given), dtype of ``depth``, in the
+        row-major order of the strided grid.
     """
     h, w = depth.shape
-    d = depth[::stride, ::stride]
-    rays = pixel_rays(w, h, intrinsics.to(depth), stride)
+    d = depth[offset::stride, offset::stride]
+    rays = pixel_rays(w, h, intrinsics.to(depth), stride, float(offset))[: d.shape[0], : d.shape[1]]
     ok = torch.isfinite(d) & (d > 0) & (d >= depth_min) & (d <= depth_max)
     pts = rays[ok] * d[ok][:, None]
     if pose is not None:
