@@ -8,9 +8,16 @@ volume is a dense 240 x 240 x 96 grid centred on the scene. Runs of the two alte
 noise hits both alike), each run on a fresh volume after one warm-up run; the reported times are
 medians over the runs.
 
+Two cases, one JSON line each: ``idle`` (nothing else running) and ``loaded`` (a child process
+spinning on one core throughout, as when a robot's other software or a training job shares the
+machine). Our torch thread count follows ``--threads`` (default ``auto``: the
+:class:`~uniffield.threads.ThreadGovernor` the commands use, updated once per frame inside the
+timed loop, so its cost is measured); Open3D uses its own thread pool as it would for a user.
+
 Usage::
 
     python bench/fusion.py [--frames 50] [--stride 5] [--runs 5] [--device cpu]
+                           [--threads auto|N] [--cases idle loaded]
 """
 
 from __future__ import annotations
@@ -19,6 +26,8 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -52,7 +61,7 @@ def make_grid(frames: list, voxel_size: float, dims: tuple[int, int, int]):
     return VoxelGrid(tuple(origin), voxel_size, dims)
 
 
-def run_ours(frames: list, grid, trunc: float, depth_max: float, device: str) -> float:
+def run_ours(frames: list, grid, trunc: float, depth_max: float, device: str, gov=None) -> float:
     from uniffield.backends.dense import DenseBackend
 
     b = DenseBackend(grid, truncation=trunc, depth_max=depth_max, device=device)
@@ -60,6 +69,8 @@ def run_ours(frames: list, grid, trunc: float, depth_max: float, device: str) ->
         torch.cuda.synchronize()
     t = time.perf_counter()
     for f in frames:
+        if gov is not None:
+            gov.update()
         b.integrate(f)
     if device.startswith("cuda"):
         torch.cuda.synchronize()
@@ -77,6 +88,40 @@ def run_open3d(frames: list, voxel_size: float, trunc: float, depth_max: float) 
     return (time.perf_counter() - t) / len(inputs)
 
 
+def spin_one_core() -> subprocess.Popen:
+    """A child process that keeps one core busy until it is killed."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def measure(frames, grid, vs, trunc, depth_max, args, threads_setting) -> dict:
+    from uniffield.threads import ThreadGovernor
+
+    gov = None
+    if threads_setting == "auto":
+        gov = ThreadGovernor(interval_s=0.5)
+    else:
+        torch.set_num_threads(int(threads_setting))
+    run_ours(frames, grid, trunc, depth_max, args.device, gov)  # warm-up
+    run_open3d(frames, vs, trunc, depth_max)
+    ours, o3d_t, used = [], [], []
+    for _ in range(args.runs):
+        ours.append(run_ours(frames, grid, trunc, depth_max, args.device, gov))
+        used.append(torch.get_num_threads())
+        o3d_t.append(run_open3d(frames, vs, trunc, depth_max))
+    ours_ms = 1000 * statistics.median(ours)
+    o3d_ms = 1000 * statistics.median(o3d_t)
+    return {
+        "ours_ms": round(ours_ms, 3),
+        "open3d_ms": round(o3d_ms, 3),
+        "ratio": round(ours_ms / o3d_ms, 3),
+        "threads": threads_setting,
+        "torch_threads": sorted(set(used)),
+        "others_busy_cores": round(gov.others_busy, 2) if gov is not None else None,
+        "ours_runs_ms": [round(1000 * t, 3) for t in ours],
+        "open3d_runs_ms": [round(1000 * t, 3) for t in o3d_t],
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DATA)
@@ -84,40 +129,42 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=5)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", default="auto", help="auto or a number of torch threads")
+    ap.add_argument("--cases", nargs="+", default=["idle", "loaded"], choices=["idle", "loaded"])
     args = ap.parse_args()
     if not args.data.is_dir():
         raise SystemExit(f"bench/fusion.py: 7-Scenes data not found at {args.data}")
     vs, trunc, depth_max, dims = 0.04, 3.0, 5.0, (240, 240, 96)
     frames = load_frames(args.data, args.frames, args.stride)
     grid = make_grid(frames, vs, dims)
-    run_ours(frames, grid, trunc, depth_max, args.device)  # warm-up
-    run_open3d(frames, vs, trunc, depth_max)
-    ours, o3d_t = [], []
-    for _ in range(args.runs):
-        ours.append(run_ours(frames, grid, trunc, depth_max, args.device))
-        o3d_t.append(run_open3d(frames, vs, trunc, depth_max))
-    ours_ms = 1000 * statistics.median(ours)
-    o3d_ms = 1000 * statistics.median(o3d_t)
-    print(
-        json.dumps(
-            {
-                "bench": "fusion",
-                "ours_ms": round(ours_ms, 3),
-                "open3d_ms": round(o3d_ms, 3),
-                "ratio": round(ours_ms / o3d_ms, 3),
-                "frames": len(frames),
-                "runs": args.runs,
-                "grid": list(dims),
-                "voxel_size": vs,
-                "truncation_voxels": trunc,
-                "depth_max": depth_max,
-                "device": args.device,
-                "torch_threads": torch.get_num_threads(),
-                "ours_runs_ms": [round(1000 * t, 3) for t in ours],
-                "open3d_runs_ms": [round(1000 * t, 3) for t in o3d_t],
-            }
+    for case in args.cases:
+        load = spin_one_core() if case == "loaded" else None
+        try:
+            if load is not None:
+                time.sleep(0.5)  # let it start spinning
+            row = measure(frames, grid, vs, trunc, depth_max, args, args.threads)
+        finally:
+            if load is not None:
+                load.kill()
+                load.wait()
+        print(
+            json.dumps(
+                {
+                    "bench": "fusion",
+                    "case": case,
+                    **row,
+                    "frames": len(frames),
+                    "runs": args.runs,
+                    "grid": list(dims),
+                    "voxel_size": vs,
+                    "truncation_voxels": trunc,
+                    "depth_max": depth_max,
+                    "device": args.device,
+                    "cores": os.cpu_count(),
+                }
+            ),
+            flush=True,
         )
-    )
 
 
 if __name__ == "__main__":

@@ -223,10 +223,13 @@ def stream_frames(
     accepted frame. Returns the number of frames integrated and the seconds spent in
     ``integrate`` on them.
     """
+    from uniffield import threads
+
     n, seconds = 0, 0.0
     with _progress(progress) as bar:
         task = bar.add_task(f"{verb} {frames.scene.name}", total=len(frames.indices))
         for frame in frames:
+            threads.tick()  # threads=auto: follow the cores other processes leave free
             t0 = time.perf_counter()
             try:
                 integrate(frame)

@@ -11,6 +11,8 @@ defaults:
 
 out: runs/fuse/${now:%Y-%m-%d_%H-%M-%S}  # run directory (outputs, metrics.json)
 device: cpu           # torch device of the volumes (cpu, cuda)
+threads: auto         # torch CPU threads: auto (the cores other processes leave free, re-checked as
+                      # frames stream; uniffield/threads.py), a number, or null (torch's default)
 max_frames: null      # stop after this many frames (null: all)
 stride: 1             # use every stride-th frame of the scene
 strict: false         # true: the first bad frame is an error; false: skipped, warned and counted

@@ -8,6 +8,8 @@ field: null           # a field file written by `uniffield fuse model.checkpoint
 color: rgb            # rgb | u_tsdf | u_rgb | u_feature, or a list: [rgb,u_tsdf]
 extend: 0             # also mesh this many voxels beyond the observed ones, outside every view (learned completion)
 device: cpu
+threads: auto         # torch CPU threads: auto (the cores other processes leave free, re-checked as
+                      # frames stream; uniffield/threads.py), a number, or null (torch's default)
 out: runs/mesh/${now:%Y-%m-%d_%H-%M-%S}
 progress: true
 

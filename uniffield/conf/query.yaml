@@ -32,6 +32,8 @@ width: 320            # automatic views' size (given cameras keep theirs)
 height: 240
 fast: true            # surface-guided rendering of the maps
 device: cpu
+threads: auto         # torch CPU threads: auto (the cores other processes leave free, re-checked as
+                      # frames stream; uniffield/threads.py), a number, or null (torch's default)
 out: runs/query/${now:%Y-%m-%d_%H-%M-%S}
 progress: true
 

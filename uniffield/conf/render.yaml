@@ -37,6 +37,8 @@ model:
     curvature_scale: null
     view_error_deg: null
 device: cpu
+threads: auto         # torch CPU threads: auto (the cores other processes leave free, re-checked as
+                      # frames stream; uniffield/threads.py), a number, or null (torch's default)
 out: runs/render/${now:%Y-%m-%d_%H-%M-%S}
 progress: true
 

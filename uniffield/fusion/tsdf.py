@@ -200,14 +200,15 @@ def fuse_observations(
         obs_color: ``(M, 3)`` observed colour in ``[0, 1]`` (needed when ``color`` is given).
         max_weight: weight cap (``inf`` for none).
     """
-    w = weight[index].to(torch.float32)
+    # index_select / index_copy_: an order of magnitude faster than advanced indexing on CPU
+    w = weight.index_select(0, index).to(torch.float32)
     w1 = w + 1.0
-    t = tsdf[index].to(torch.float32)
-    tsdf[index] = ((t * w + obs_tsdf) / w1).to(tsdf.dtype)
+    t = tsdf.index_select(0, index).to(torch.float32)
+    tsdf.index_copy_(0, index, ((t * w + obs_tsdf) / w1).to(tsdf.dtype))
     if color is not None and obs_color is not None:
-        c = color[:, index].to(torch.float32)
-        color[:, index] = ((c * w + obs_color.T) / w1).to(color.dtype)
-    weight[index] = w1.clamp_(max=max_weight).to(weight.dtype)
+        c = color.index_select(1, index).to(torch.float32)
+        color.index_copy_(1, index, ((c * w + obs_color.T) / w1).to(color.dtype))
+    weight.index_copy_(0, index, w1.clamp_(max=max_weight).to(weight.dtype))
 
 
 def _nearest_pixel_index(
@@ -258,7 +259,7 @@ def integrate_voxels(
     depth = frame.depth
     h, w = depth.shape
     pix, ok = _nearest_pixel_index(points_cam, frame.intrinsics, w, h)
-    d = depth.view(-1)[pix]
+    d = depth.view(-1).index_select(0, pix)
     sdf = d - points_cam[:, 2]
     valid = ok & (d > 0) & (sdf >= -truncation)
     if mask is not None:
@@ -266,13 +267,15 @@ def integrate_voxels(
     sel = valid.nonzero().squeeze(1)
     if sel.numel() == 0:
         return 0
-    obs = (sdf[sel] / truncation).clamp_(max=1.0)
+    obs = (sdf.index_select(0, sel) / truncation).clamp_(max=1.0)
     obs_color = None
     if color is not None:
         hc, wc = frame.rgb.shape[:2]
-        cpix, _ = _nearest_pixel_index(points_cam[sel], frame.color_intrinsics, wc, hc)
-        obs_color = frame.rgb.view(-1, 3)[cpix].to(torch.float32) / 255.0
-    fuse_observations(tsdf, weight, color, index[sel], obs, obs_color, max_weight)
+        cpix, _ = _nearest_pixel_index(
+            points_cam.index_select(0, sel), frame.color_intrinsics, wc, hc
+        )
+        obs_color = frame.rgb.view(-1, 3).index_select(0, cpix).to(torch.float32) / 255.0
+    fuse_observations(tsdf, weight, color, index.index_select(0, sel), obs, obs_color, max_weight)
     return int(sel.numel())
 
 
