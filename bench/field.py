@@ -64,14 +64,20 @@ def timed(fn) -> float:
     return time.perf_counter() - t0
 
 
-def build_model(channels: int = 32, ckpt: Path = CKPT):
+def build_model(channels: int = 32, ckpt: Path = CKPT, image_size: str = "trained"):
+    """The checkpoint's architecture with ``channels`` image features (random weights), its
+    encoder seeing frames at ``image_size`` (``trained``, what ``uniffield fuse`` uses by
+    default, or ``native``)."""
     from uniffield.model import build_model as build
+    from uniffield.model import resolve_image_size
     from uniffield.training.checkpoint import read_checkpoint
 
     cfg = read_checkpoint(ckpt)["hyper_parameters"]["config"]
     cfg["encoder"] = {**cfg["encoder"], "out_channels": channels}
     torch.manual_seed(0)
-    return build(cfg, 384).eval(), cfg
+    model = build(cfg, 384).eval()
+    model.image_size = resolve_image_size(image_size, cfg)
+    return model, cfg
 
 
 def scene_frames(n, width=640, height=480, split="test", index=0, noise=False):
@@ -98,7 +104,7 @@ def speed(args) -> None:
     from uniffield.geometry.mesh import extract_mesh
     from uniffield.training.data import frames_tensors
 
-    model, cfg = build_model(32, args.checkpoint)
+    model, cfg = build_model(32, args.checkpoint, args.image_size)
     scene, frames = scene_frames(args.frames + args.runs + 1)
     grid = centred_grid(scene, (240, 240, 96), 0.04)
     field = FeatureField(model, grid, config=cfg)
@@ -113,7 +119,15 @@ def speed(args) -> None:
                     lambda t=t: model.input_volumes(t["rgb"], t["depth"], t["K"], t["pose"], grid)
                 )
             )
-    emit("integrate_s", ours, ref[1:], grid=list(grid.dims), image=[640, 480], channels=32)
+    emit(
+        "integrate_s",
+        ours,
+        ref[1:],
+        grid=list(grid.dims),
+        image=[640, 480],
+        encoder_image=list(model.image_size or (640, 480)),
+        channels=32,
+    )
 
     full = []
     for _ in range(max(1, args.runs - 1)):
@@ -258,6 +272,12 @@ def main() -> None:
         help="trained checkpoint (accuracy); its architecture, 32 channels, for the speed figures",
     )
     ap.add_argument("--frames", type=int, default=5, help="frames timed for integrate_s")
+    ap.add_argument(
+        "--image-size",
+        default="trained",
+        choices=["trained", "native"],
+        help="the size the encoder sees frames at (uniffield fuse's model.image_size)",
+    )
     ap.add_argument("--skip-peak", action="store_true")
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--skip-speed", action="store_true")

@@ -61,13 +61,13 @@ def _state(field: FeatureField) -> dict[str, torch.Tensor]:
 def test_group_welford_equals_torch_variance() -> None:
     g = torch.Generator().manual_seed(0)
     x = torch.randn(7, 5, 6, generator=g) * 3 + 100  # 7 observations of 5 voxels, 6 channels
-    count, mean, m2 = torch.zeros(5), torch.zeros(6, 5), torch.zeros(2, 5)
+    count, mean, m2 = torch.zeros(5), torch.zeros(5, 6), torch.zeros(5, 2)  # voxel-major
     for obs in x:
         welford_group_update(count, mean, m2, torch.arange(5), obs)
     var = x.double().var(dim=0, unbiased=False)  # [5, 6]
-    expect = var.reshape(5, 2, 3).sum(-1).T * 7
+    expect = var.reshape(5, 2, 3).sum(-1) * 7
     torch.testing.assert_close(m2.double(), expect, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(mean.double(), x.double().mean(0).T, rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(mean.double(), x.double().mean(0), rtol=1e-6, atol=1e-5)
     assert torch.all(count == 7)
 
 

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import safetensors.torch
 import torch
@@ -334,3 +335,37 @@ def test_config_hash() -> None:
         config_hash({"x": float("inf")})
     with pytest.raises(ConfigError, match="dict"):
         config_hash([1, 2])  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- older versions
+DATA = Path(__file__).parent / "data"
+
+
+def test_version_1_file_loads_and_answers_as_written(tmp_path: Path) -> None:
+    """``tests/data/field_v1.uff`` was written by format version 1 (commit 44c0312, channel-major
+    statistics; ``tests/data/make_field_v1.py``) with the answers of that code in
+    ``field_v1.json``; the current reader gives the same statistics and answers, and saves it
+    again as the current version."""
+    from uniffield.field import FeatureField
+
+    want = json.loads((DATA / "field_v1.json").read_text())
+    raw = (DATA / "field_v1.uff").read_bytes()
+    header = json.loads(raw[8 : 8 + struct.unpack("<Q", raw[:8])[0]])
+    assert header["__metadata__"]["format_version"] == "1"
+    field = FeatureField.load(DATA / "field_v1.uff")
+    st = field.statistics
+    assert st.mean.shape == (8, 16, 16, 8) and st.mean_vm.shape == (16, 16, 8, 8)
+    assert st.m2.shape == (2, 16, 16, 8)
+    assert field.frames_integrated == want["frames_integrated"]
+    assert float(st.count.sum()) == pytest.approx(want["count_sum"], rel=1e-6)
+    assert float(st.mean.double().sum()) == pytest.approx(want["mean_sum"], rel=1e-5)
+    m2 = st.m2.double().sum(dim=(1, 2, 3)).tolist()
+    assert m2 == pytest.approx(want["m2_sum"], rel=1e-5)
+    got = field.query(np.asarray(want["points"]))
+    for k, v in want["query"].items():
+        np.testing.assert_allclose(got[k], np.asarray(v), rtol=1e-4, atol=1e-5, err_msg=k)
+    out = field.save(tmp_path / "again.uff")
+    again = FeatureField.load(out)
+    assert torch.equal(again.statistics.mean_vm, st.mean_vm)
+    assert torch.equal(again.statistics.m2_vm, st.m2_vm)
+    np.testing.assert_array_equal(again.query(np.asarray(want["points"]))["tsdf"], got["tsdf"])

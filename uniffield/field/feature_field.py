@@ -984,6 +984,7 @@ class FeatureField:
         rdtype = args["refined_dtype"]  # what a stored V_psi is kept in, whatever kw says
         field = cls(model, grid, **{**args, "device": device, **kw})
         own = field._tensors()
+        fileformat.upgrade_statistics(tensors, meta)
         vols = fileformat.field_volumes(path, tensors, own)
         for name, v in vols.items():
             if name == "refined":

@@ -23,7 +23,10 @@ by decreasing item size, then by name, so each one is aligned to its item size).
 ``__metadata__`` holds four strings:
 
 - ``format``: ``"uniffield-field"`` (:data:`FORMAT_NAME`);
-- ``format_version``: ``"1"`` (:data:`FORMAT_VERSION`); newer versions are refused on load;
+- ``format_version``: ``"2"`` (:data:`FORMAT_VERSION`); newer versions are refused on load,
+  older ones load (version 2 stores the field's running statistics voxel-major,
+  ``(X, Y, Z, C)``, metadata ``statistics_layout``; version 1 files are channel-major and are
+  transposed on load, :func:`upgrade_statistics`);
 - ``metadata``: the user metadata as canonical JSON (sorted keys, no spaces, ASCII);
 - ``checksum``: ``"sha256:<64 hex digits>"`` of the 8-byte little-endian length of a manifest,
   the manifest (canonical JSON ``{"format", "format_version", "metadata", "tensors": [[name,
@@ -74,7 +77,7 @@ from uniffield.io_utils import atomic_write
 from uniffield.types import VoxelGrid
 
 FORMAT_NAME = "uniffield-field"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 FIELD_SUFFIX = ".uff"
 
 #: safetensors dtype codes of the dtypes a field file holds.
@@ -157,12 +160,15 @@ def _byte_view(t: torch.Tensor) -> memoryview:
     return flat.numpy().data
 
 
-def _hasher(meta_json: str, entries: list[tuple[str, str, list[int]]]) -> Any:
-    """A sha256 fed with the manifest; the caller feeds the tensors' bytes in name order."""
+def _hasher(
+    meta_json: str, entries: list[tuple[str, str, list[int]]], version: int = FORMAT_VERSION
+) -> Any:
+    """A sha256 fed with the manifest (of a file of format ``version``); the caller feeds the
+    tensors' bytes in name order."""
     manifest = _canonical_json(
         {
             "format": FORMAT_NAME,
-            "format_version": FORMAT_VERSION,
+            "format_version": int(version),
             "metadata": meta_json,
             "tensors": [list(e) for e in sorted(entries)],
         }
@@ -397,7 +403,9 @@ def load_field_file(
         with open(p, "rb") as f:
             n, meta, entries = _read_header(p, f, os.fstat(f.fileno()).st_size)
             h = _hasher(
-                meta["metadata"], [(name, code, shape) for name, code, shape, _, _ in entries]
+                meta["metadata"],
+                [(name, code, shape) for name, code, shape, _, _ in entries],
+                int(meta["format_version"]),
             )
             tensors: dict[str, torch.Tensor] = {}
             for name, code, shape, begin, stop in sorted(entries):
@@ -458,6 +466,7 @@ def field_metadata(field: Any, has_refined: bool) -> dict[str, Any]:
         "average_batch": field.average_batch,
         "frames_integrated": field.frames_integrated,
         "has_refined": has_refined,
+        "statistics_layout": STATISTICS_LAYOUT,
     }
 
 
@@ -511,6 +520,27 @@ def field_arguments(
         average_batch=int(meta.get("average_batch", 1)),
     )
     return model, grid, args
+
+
+#: How a field file lays out ``field.mean`` and ``field.m2``: voxel-major ``(X, Y, Z, C)`` since
+#: format version 2 (:class:`~uniffield.field.statistics.InputStatistics` stores them so).
+STATISTICS_LAYOUT = "voxel_major"
+
+
+def upgrade_statistics(
+    tensors: dict[str, torch.Tensor], meta: Mapping[str, Any]
+) -> dict[str, torch.Tensor]:
+    """The ``field.mean`` and ``field.m2`` of a file in the voxel-major layout: files without
+    ``statistics_layout`` (format version 1) store them channel-major ``(C, X, Y, Z)`` and get
+    them transposed (``tensors`` is updated in place and returned)."""
+    layout = meta.get("statistics_layout", "channel_major")
+    if layout == STATISTICS_LAYOUT:
+        return tensors
+    for name in ("field.mean", "field.m2"):
+        v = tensors.get(name)
+        if v is not None and v.ndim == 4:
+            tensors[name] = v.permute(1, 2, 3, 0).contiguous()
+    return tensors
 
 
 def field_volumes(

@@ -42,18 +42,28 @@ from torch import Tensor
 from uniffield.errors import InputError
 from uniffield.fusion import tsdf as tsdf_fusion
 from uniffield.fusion.features import (
-    block_voxels,
+    block_voxel_coords,
+    coords_points_camera,
     feature_intrinsics,
     project_camera_points,
     sample_features,
     visible_blocks,
     voxel_coords,
-    voxel_points_camera,
 )
 from uniffield.types import Camera, RGBDFrame, VoxelGrid, validate_intrinsics, validate_pose
 
-#: Voxels per step of the frame fusion (bounds temporary memory).
+#: Voxels per step of the frame fusion on a GPU (bounds temporary memory).
 FUSE_CHUNK = 1 << 18
+#: Voxels per step on a CPU: the step's temporaries (32 channels: 4 MB each) stay in the cache;
+#: measured 1.6x faster than :data:`FUSE_CHUNK` on a frame's 700 000 voxels (2-core EPYC).
+FUSE_CHUNK_CPU = 1 << 15
+
+
+def fuse_chunk(device: torch.device) -> int:
+    """Voxels per step of the frame fusion on ``device``."""
+    return FUSE_CHUNK_CPU if torch.device(device).type == "cpu" else FUSE_CHUNK
+
+
 #: ``depth_min`` of the TSDF fusion: :func:`uniffield.model.fuse_depth` uses the backend default.
 TSDF_DEPTH_MIN = 0.1
 #: Block edge of the TSDF fusion's voxel-centre decomposition (as in ``integrate_reference``).
@@ -108,31 +118,35 @@ def frustum_blocks(
 def welford_group_update(
     count: Tensor, mean: Tensor, m2: Tensor, index: Tensor, values: Tensor
 ) -> None:
-    """One observation per indexed voxel into flat running statistics with per-group ``M2``.
+    """One observation per indexed voxel into flat, voxel-major running statistics with
+    per-group ``M2``.
 
     ``n <- n + 1``, ``delta = x - mean``, ``mean <- mean + delta / n`` and, per group ``g`` of
-    contiguous channels, ``m2_g <- m2_g + sum_{c in g} delta_c (x_c - mean_new_c)`` (Welford's
-    update summed over the group: exact). Float32 arithmetic, stored in the volumes' dtypes.
+    contiguous channels, ``m2_g <- m2_g + sum_{c in g} delta_c (x_c - mean_new_c)``, computed as
+    ``(1 - 1/n) sum_{c in g} delta_c^2`` (the same quantity: ``x - mean_new = (1 - 1/n) delta``).
+    Float32 arithmetic, stored in the volumes' dtypes. The voxel-major layout makes every
+    gather and scatter move whole rows (measured 1.4x faster than channel-major on a frame's
+    470 000 voxels, ``bench/field.py``).
 
     Args:
         count: ``(N,)`` float32 counts.
-        mean: ``(C, N)`` running means.
-        m2: ``(G, N)`` float32 per-group sums of squared deviations (``C % G == 0``).
+        mean: ``(N, C)`` running means.
+        m2: ``(N, G)`` float32 per-group sums of squared deviations (``C % G == 0``).
         index: ``(K,)`` int64 distinct voxel indices.
         values: ``(K, C)`` the observations.
     """
     if index.numel() == 0:
         return
-    c, g = mean.shape[0], m2.shape[0]
-    n = count[index] + 1.0  # [K]
-    mu = mean[:, index].float()  # [C, K]
-    x = values.T.float()
-    delta = x - mu
-    mu_new = mu + delta / n
-    inc = (delta * (x - mu_new)).view(g, c // g, -1).sum(dim=1)  # [G, K]
-    m2[:, index] = m2[:, index] + inc
-    mean[:, index] = mu_new.to(mean.dtype)
-    count[index] = n
+    c, g = mean.shape[1], m2.shape[1]
+    n = count.index_select(0, index).add_(1.0)  # [K]
+    r = n.reciprocal()
+    mu = mean.index_select(0, index).float()  # [K, C]
+    delta = values.float().contiguous() - mu  # (sample_features gives a transposed view)
+    mu.addcmul_(delta, r[:, None])  # the new mean
+    inc = delta.square_().view(-1, g, c // g).sum(dim=2).mul_((1.0 - r)[:, None])  # [K, G]
+    m2.index_add_(0, index, inc)
+    mean.index_copy_(0, index, mu.to(mean.dtype))
+    count.index_copy_(0, index, n)
 
 
 def group_variance(count: Tensor, m2: Tensor, channels_per_group: int) -> Tensor:
@@ -219,8 +233,9 @@ class InputStatistics:
         self.channels, self.groups = feature_groups(model)
         dims, dev = grid.dims, device
         f32 = torch.float32
-        self.mean = torch.zeros((self.channels, *dims), dtype=dtype, device=dev)
-        self.m2 = torch.zeros((self.groups, *dims), dtype=f32, device=dev)
+        # voxel-major storage (X, Y, Z, C); ``mean`` and ``m2`` are channel-first views of it
+        self.mean_vm = torch.zeros((*dims, self.channels), dtype=dtype, device=dev)
+        self.m2_vm = torch.zeros((*dims, self.groups), dtype=f32, device=dev)
         self.count = torch.zeros(dims, dtype=f32, device=dev)
         self.tsdf: Tensor | None = None
         self.weight: Tensor | None = None
@@ -234,6 +249,16 @@ class InputStatistics:
         self.dirty = torch.ones(nb, dtype=torch.bool, device=dev)
 
     @property
+    def mean(self) -> Tensor:
+        """``(C, X, Y, Z)`` running feature mean: a view of the voxel-major :attr:`mean_vm`."""
+        return self.mean_vm.permute(3, 0, 1, 2)
+
+    @property
+    def m2(self) -> Tensor:
+        """``(G, X, Y, Z)`` per-group ``M2``: a view of the voxel-major :attr:`m2_vm`."""
+        return self.m2_vm.permute(3, 0, 1, 2)
+
+    @property
     def truncation(self) -> float:
         """TSDF truncation distance, metres."""
         return float(self.model.truncation) * self.grid.voxel_size
@@ -241,7 +266,7 @@ class InputStatistics:
     def tensors(self) -> dict[str, Tensor]:
         """The volumes by name (``mean``, ``m2``, ``count``, ``dirty``, then those that exist of
         ``tsdf``, ``weight``, ``color``): the field's own storage."""
-        t = {"mean": self.mean, "m2": self.m2, "count": self.count, "dirty": self.dirty}
+        t = {"mean": self.mean_vm, "m2": self.m2_vm, "count": self.count, "dirty": self.dirty}
         for k, v in (("tsdf", self.tsdf), ("weight", self.weight), ("color", self.color)):
             if v is not None:
                 t[k] = v
@@ -308,23 +333,33 @@ class InputStatistics:
     def fuse_features(self, prep: PreparedFrame) -> None:
         """The frame's encoder features into ``V_c`` and ``V_u`` (Welford, per group)."""
         m, grid, dev = self.model, self.grid, self.device
+        # channels-last storage: grid_sample's faster kernel, the same values
         feats = prep.features
         feat_hw = (int(feats.shape[1]), int(feats.shape[2]))
         cam = prep.color_camera
         bs = self.block_size
         blocks = frustum_blocks(grid, cam, feat_hw, m.depth_min, m.depth_max, bs, dev)
         k = feature_intrinsics(cam, feat_hw, dev).float()
-        count, mean = self.count.view(-1), self.mean.view(self.channels, -1)
-        m2 = self.m2.view(self.groups, -1)
-        per = max(1, FUSE_CHUNK // bs**3)
+        count, mean = self.count.view(-1), self.mean_vm.view(-1, self.channels)
+        m2 = self.m2_vm.view(-1, self.groups)
+        per = max(1, fuse_chunk(dev) // bs**3)
         for start in range(0, blocks.shape[0], per):
-            index = block_voxels(blocks[start : start + per], bs, grid.dims)
-            pts = voxel_points_camera(grid, cam, index, dev)
+            chunk = blocks[start : start + per]
+            index, coords, inside = block_voxel_coords(chunk, bs, grid.dims)
+            pts = coords_points_camera(grid, cam, coords, dev)
             proj = project_camera_points(pts, k, feat_hw, m.depth_min, m.depth_max)
-            sel = proj.valid.nonzero().squeeze(1)
-            idx = index[sel]
-            welford_group_update(count, mean, m2, idx, sample_features(feats, proj.uv[sel]))
-            self.mark_dirty(idx)
+            valid = proj.valid if inside is None else proj.valid & inside
+            sel = valid.nonzero().squeeze(1)
+            idx = index.index_select(0, sel)
+            values = sample_features(feats, proj.uv.index_select(0, sel))
+            welford_group_update(count, mean, m2, idx, values)
+            self.mark_blocks(chunk, valid)
+
+    def mark_blocks(self, blocks: Tensor, changed: Tensor) -> None:
+        """Mark as changed the ``(B, 3)`` blocks (of :attr:`block_size`) whose voxels, laid out as
+        :func:`block_voxel_coords` lays them, have a ``changed`` ``(B * bs^3,)`` entry."""
+        hit = blocks[changed.view(blocks.shape[0], -1).any(dim=1)]
+        self.dirty[hit[:, 0], hit[:, 1], hit[:, 2]] = True
 
     def fuse_depth(self, prep: PreparedFrame) -> None:
         """The frame's depth (and colour) into ``V_d``."""
@@ -339,15 +374,26 @@ class InputStatistics:
         a, b = tsdf_fusion.index_to_camera(grid, ff.world_to_camera)
         tsdf, weight = self.tsdf.view(-1), self.weight.view(-1)
         color = None if self.color is None else self.color.view(3, -1)
-        per = max(1, FUSE_CHUNK // bs**3)
+        per = max(1, fuse_chunk(dev) // bs**3)
+        local = None
         for start in range(0, blocks.shape[0], per):
-            index = block_voxels(blocks[start : start + per], bs, grid.dims)
-            coords = voxel_coords(index, grid.dims)
-            base = torch.div(coords, bs, rounding_mode="floor") * bs
-            pts = tsdf_fusion.voxel_camera_points(base.float(), (coords - base).float(), a, b)
-            before = weight[index].clone()
-            tsdf_fusion.integrate_voxels(tsdf, weight, color, index, pts, ff, trunc_m, math.inf)
-            self.mark_dirty(index[weight[index] != before])
+            chunk = blocks[start : start + per]
+            index, coords, inside = block_voxel_coords(chunk, bs, grid.dims)
+            if local is None:
+                local = coords[: bs**3] - coords[:1]  # offsets inside a block
+            base = (chunk * bs).float()[:, None, :]
+            pts = tsdf_fusion.voxel_camera_points(base, local.float()[None], a, b).view(-1, 3)
+            before = weight.index_select(0, index)
+            tsdf_fusion.integrate_voxels(
+                tsdf, weight, color, index, pts, ff, trunc_m, math.inf, inside
+            )
+            changed = weight.index_select(0, index) != before
+            if inside is not None:
+                changed &= inside
+            if bs == self.block_size:
+                self.mark_blocks(chunk, changed)
+            else:
+                self.mark_dirty(index[changed])
 
     # ------------------------------------------------------------------ the input volumes
     def input_volumes(

@@ -145,9 +145,17 @@ def voxel_points_camera(
     grid: VoxelGrid, camera: Camera, index: Tensor, device: torch.device
 ) -> Tensor:
     """``(N, 3)`` float32 camera-frame centres of the voxels with linear indices ``(N,)``."""
+    return coords_points_camera(grid, camera, voxel_coords(index, grid.dims), device)
+
+
+def coords_points_camera(
+    grid: VoxelGrid, camera: Camera, coords: Tensor, device: torch.device
+) -> Tensor:
+    """``(N, 3)`` float32 camera-frame centres of the voxels with integer coordinates
+    ``(N, 3)`` (the same values :func:`voxel_points_camera` gives for their linear indices)."""
     w2c = torch.as_tensor(camera.world_to_camera, dtype=torch.float64, device=device)
     a, b = index_to_camera(grid, w2c)
-    return affine_points(voxel_coords(index, grid.dims).float(), a.float(), b.float())
+    return affine_points(coords.float(), a.float(), b.float())
 
 
 def project_voxels(
@@ -196,13 +204,26 @@ def sample_features(features: Tensor, uv: Tensor) -> Tensor:
     Returns:
         ``(N, C)`` samples, ``grid_sample(..., align_corners=False, padding_mode="border")``.
     """
-    if uv.shape[0] == 0:
-        return features.new_zeros((0, features.shape[0]))
-    grid = uv.to(features.dtype)[None, None]  # [1, 1, N, 2]
+    n, c = uv.shape[0], features.shape[0]
+    if n == 0:
+        return features.new_zeros((0, c))
+    # On a CPU grid_sample parallelises over the batch only: split the points into one batch
+    # per thread (the feature map expanded, not copied); the same values as one batch.
+    b = 1
+    if features.device.type == "cpu":
+        b = max(1, min(torch.get_num_threads(), n // 4096))
+    per = -(-n // b)
+    grid = uv.to(features.dtype)
+    if per * b != n:
+        grid = torch.cat([grid, grid.new_zeros((per * b - n, 2))])
     out = F.grid_sample(
-        features[None], grid, mode="bilinear", padding_mode="border", align_corners=False
-    )
-    return out[0, :, 0].T
+        features[None].expand(b, -1, -1, -1),
+        grid.view(b, 1, per, 2),
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=False,
+    )  # [b, C, 1, per]
+    return out[:, :, 0].transpose(1, 2).reshape(b * per, c)[:n]
 
 
 def frustum_planes(
@@ -278,6 +299,29 @@ def visible_blocks(
     reach = centre @ n_idx.T + half @ n_idx.abs().T + d_idx  # [B, P]: max over the box
     tol = 1e-9 + slack * grid.voxel_size * planes[:, :3].norm(dim=1)  # [P], the plane's units
     return blocks[(reach >= -tol).all(dim=1)]
+
+
+def block_voxel_coords(
+    blocks: Tensor, block_size: int, dims: tuple[int, int, int]
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Every voxel of ``(B, 3)`` blocks, block by block (``bs^3`` voxels each, C order inside).
+
+    Returns:
+        ``(index, coords, inside)``: ``(B * bs^3,)`` int64 C-order linear indices, their
+        ``(B * bs^3, 3)`` coordinates and a ``(B * bs^3,)`` bool mask of the voxels inside the
+        grid (``None`` when the grid's dims are multiples of ``block_size``, so all are); indices
+        of voxels outside are 0 (legal, to be masked).
+    """
+    dev = blocks.device
+    r = torch.arange(block_size, device=dev)
+    local = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)
+    base = blocks * block_size
+    coords = (base[:, None, :] + local[None]).reshape(-1, 3)
+    index = (linear_index(base, dims)[:, None] + linear_index(local, dims)[None]).reshape(-1)
+    if not any(s % block_size for s in dims):
+        return index, coords, None
+    inside = (coords < torch.tensor(dims, device=dev)).all(dim=-1)
+    return torch.where(inside, index, 0), coords, inside
 
 
 def block_voxels(blocks: Tensor, block_size: int, dims: tuple[int, int, int]) -> Tensor:
