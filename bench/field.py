@@ -26,7 +26,8 @@ feature cosine distance between them.
 
 Usage::
 
-    python bench/field.py [--runs 3] [--frames 5] [--skip-peak] [--skip-accuracy]
+    python bench/field.py [--runs 3] [--frames 5] [--quick] [--skip-peak] [--skip-accuracy]
+                          [--image-size trained|native]
 """
 
 from __future__ import annotations
@@ -123,12 +124,15 @@ def speed(args) -> None:
         "integrate_s",
         ours,
         ref[1:],
+        threads=torch.get_num_threads(),
         grid=list(grid.dims),
         image=[640, 480],
         encoder_image=list(model.image_size or (640, 480)),
         channels=32,
     )
 
+    if args.quick:
+        return
     full = []
     for _ in range(max(1, args.runs - 1)):
         field.invalidate()  # everything changed: a full (chunked) refinement
@@ -278,6 +282,11 @@ def main() -> None:
         choices=["trained", "native"],
         help="the size the encoder sees frames at (uniffield fuse's model.image_size)",
     )
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="only integrate_s (a minute): no refinement, mesh, render, accuracy or peak figures",
+    )
     ap.add_argument("--skip-peak", action="store_true")
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--skip-speed", action="store_true")
@@ -293,9 +302,9 @@ def main() -> None:
     )
     if not args.skip_speed:
         speed(args)
-    if not args.skip_accuracy:
+    if not (args.skip_accuracy or args.quick):
         accuracy(args)
-    if not args.skip_peak:
+    if not (args.skip_peak or args.quick):
         peak(args)
 
 

@@ -51,13 +51,13 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
 from uniffield.backends.base import VolumeBackend
 from uniffield.errors import InputError
 from uniffield.fusion.tsdf import affine_points, index_to_camera, linear_index
 from uniffield.geometry.projection import as_tensor, nearest_pixel, project_points
+from uniffield.networks.sampling import grid_sample_points
 from uniffield.types import Camera, VoxelGrid, scale_intrinsics
 
 #: Voxels processed at once by the fusion (bounds temporary memory: about
@@ -204,26 +204,7 @@ def sample_features(features: Tensor, uv: Tensor) -> Tensor:
     Returns:
         ``(N, C)`` samples, ``grid_sample(..., align_corners=False, padding_mode="border")``.
     """
-    n, c = uv.shape[0], features.shape[0]
-    if n == 0:
-        return features.new_zeros((0, c))
-    # On a CPU grid_sample parallelises over the batch only: split the points into one batch
-    # per thread (the feature map expanded, not copied); the same values as one batch.
-    b = 1
-    if features.device.type == "cpu":
-        b = max(1, min(torch.get_num_threads(), n // 4096))
-    per = -(-n // b)
-    grid = uv.to(features.dtype)
-    if per * b != n:
-        grid = torch.cat([grid, grid.new_zeros((per * b - n, 2))])
-    out = F.grid_sample(
-        features[None].expand(b, -1, -1, -1),
-        grid.view(b, 1, per, 2),
-        mode="bilinear",
-        padding_mode="border",
-        align_corners=False,
-    )  # [b, C, 1, per]
-    return out[:, :, 0].transpose(1, 2).reshape(b * per, c)[:n]
+    return grid_sample_points(features[None], uv, "bilinear", "border", align_corners=False)
 
 
 def frustum_planes(

@@ -56,6 +56,8 @@ class FusionFrame:
         color_intrinsics: ``(3, 3)`` float32 colour intrinsics.
         world_to_camera: ``(4, 4)`` float32.
         frame_id: for messages.
+        registered: the colour image has the depth image's size and intrinsics (a voxel's colour
+            pixel is then its depth pixel, not projected again).
     """
 
     depth: Tensor
@@ -64,6 +66,7 @@ class FusionFrame:
     color_intrinsics: Tensor
     world_to_camera: Tensor
     frame_id: str = ""
+    registered: bool = False
 
 
 def check_frame(frame: RGBDFrame) -> None:
@@ -113,15 +116,18 @@ def prepare_frame(
     rgb = np.ascontiguousarray(frame.rgb)
     if not rgb.flags.writeable:  # torch refuses read-only buffers (it is never written)
         rgb = rgb.copy()
+    k = np.asarray(frame.camera.intrinsics, dtype=np.float32)
+    kc = np.asarray(ccam.intrinsics, dtype=np.float32)
     return FusionFrame(
         depth=torch.from_numpy(d).to(device),
         rgb=torch.from_numpy(rgb).to(device),
-        intrinsics=torch.as_tensor(frame.camera.intrinsics, dtype=torch.float32, device=device),
-        color_intrinsics=torch.as_tensor(ccam.intrinsics, dtype=torch.float32, device=device),
+        intrinsics=torch.from_numpy(k).to(device),
+        color_intrinsics=torch.from_numpy(kc).to(device),
         world_to_camera=torch.as_tensor(
             frame.camera.world_to_camera, dtype=torch.float32, device=device
         ),
         frame_id=frame.frame_id,
+        registered=rgb.shape[:2] == d.shape and bool(np.array_equal(k, kc)),
     )
 
 
@@ -270,10 +276,13 @@ def integrate_voxels(
     obs = (sdf.index_select(0, sel) / truncation).clamp_(max=1.0)
     obs_color = None
     if color is not None:
-        hc, wc = frame.rgb.shape[:2]
-        cpix, _ = _nearest_pixel_index(
-            points_cam.index_select(0, sel), frame.color_intrinsics, wc, hc
-        )
+        if frame.registered:  # the same projection: the depth pixel
+            cpix = pix.index_select(0, sel)
+        else:
+            hc, wc = frame.rgb.shape[:2]
+            cpix, _ = _nearest_pixel_index(
+                points_cam.index_select(0, sel), frame.color_intrinsics, wc, hc
+            )
         obs_color = frame.rgb.view(-1, 3).index_select(0, cpix).to(torch.float32) / 255.0
     fuse_observations(tsdf, weight, color, index.index_select(0, sel), obs, obs_color, max_weight)
     return int(sel.numel())

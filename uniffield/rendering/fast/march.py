@@ -8,9 +8,9 @@ blocks, until the ray's first zero crossing (:func:`_march`).
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
+from uniffield.networks.sampling import grid_sample_points
 from uniffield.types import VoxelGrid
 
 
@@ -43,9 +43,8 @@ def _sample_cache(vol: Tensor, idx: Tensor) -> Tensor:
     sample_volume`'s convention without its inside test (the march stays inside)."""
     dims = torch.tensor(vol.shape[2:], dtype=idx.dtype, device=idx.device)
     scale = torch.where(dims > 1, 2.0 / (dims - 1).clamp(min=1), torch.zeros_like(dims))
-    g = (idx * scale - (dims > 1).to(idx.dtype)).flip(-1).view(1, -1, 1, 1, 3)
-    out = F.grid_sample(vol, g, mode="bilinear", padding_mode="border", align_corners=True)
-    return out.reshape(-1)
+    g = (idx * scale - (dims > 1).to(idx.dtype)).flip(-1)
+    return grid_sample_points(vol, g, "bilinear", "border", align_corners=True).reshape(-1)
 
 
 def _march(
