@@ -1,4 +1,8 @@
-"""TSDF + colour fusion (DenseBackend), marching cubes, and the comparison with Open3D."""
+"""TSDF + colour fusion, marching cubes, and the comparison with Open3D.
+
+The backend tests run on every volume backend (``make``: dense and sparse, parametrised); the
+sparse backend's own tests (hash, growth, budget, equality with dense) are in
+``tests/test_backends.py``."""
 
 from __future__ import annotations
 
@@ -9,6 +13,7 @@ import pytest
 import torch
 
 from uniffield.backends.dense import DenseBackend
+from uniffield.backends.sparse import SparseBackend
 from uniffield.errors import InputError
 from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
 from uniffield.fusion.open3d_reference import fuse_open3d
@@ -82,16 +87,26 @@ def grid() -> VoxelGrid:
     return VoxelGrid.from_bounds((-1.5, -1.5, -0.3), (1.5, 1.5, 0.9), 0.03)
 
 
+#: The volume backends every backend test runs on.
+BACKENDS = {"dense": DenseBackend, "sparse": SparseBackend}
+
+
+@pytest.fixture(scope="module", params=sorted(BACKENDS))
+def make(request):
+    """A backend class of the parametrised suite."""
+    return BACKENDS[request.param]
+
+
 @pytest.fixture(scope="module")
-def fused(frames, grid) -> DenseBackend:
-    b = DenseBackend(grid, truncation=3.0)
+def fused(make, frames, grid):
+    b = make(grid, truncation=3.0)
     for f in frames:
         b.integrate(f)
     return b
 
 
 # ------------------------------------------------------------------ TSDF
-def test_sign_convention_and_unobserved() -> None:
+def test_sign_convention_and_unobserved(make) -> None:
     """Frontal wall at 1 m: + in front, - just behind, weight 0 far behind and outside."""
     vs = 0.02
     grid = VoxelGrid((-1.0, -1.0, 0.0 - vs / 2), vs, (100, 100, 100))  # z centres at k * vs
@@ -100,8 +115,8 @@ def test_sign_convention_and_unobserved() -> None:
     frame = RGBDFrame(
         np.zeros((H, W, 3), np.uint8), depth, Camera(Camera.from_fov(W, H, F), W, H, pose)
     )
-    for culling in (True, False):
-        b = DenseBackend(grid, truncation=3.0, culling=culling)
+    for culling in (True, False) if make is DenseBackend else (True,):
+        b = make(grid, truncation=3.0, **({} if make is SparseBackend else {"culling": culling}))
         b.integrate(frame)
         t, w = b.tsdf(), b.weight()
         i = j = 50  # voxel centre x = y = 0.01, on the optical axis
@@ -114,7 +129,7 @@ def test_sign_convention_and_unobserved() -> None:
         assert w[0, 0, k(0.3)] == 0  # outside the frustum
         assert float(t.min()) >= -1.0 and float(t.max()) <= 1.0
     # far in front of the surface only the reference path marks free space
-    assert b.weight()[i, j, k(0.5)] == 1
+    assert b.weight()[i, j, k(0.5)] == (1 if make is DenseBackend else 0)
 
 
 def test_fast_path_equals_reference(frames, grid) -> None:
@@ -153,7 +168,7 @@ def test_constant_colour_recovered(fused) -> None:
     )
 
 
-def test_colour_at_other_resolution(grid) -> None:
+def test_colour_at_other_resolution(make, grid) -> None:
     """A 2x colour image (registered, intrinsics scaled) gives the same colours."""
     f = scene_frames(2)[0]
     rgb = np.zeros((2 * H, 2 * W, 3), np.uint8)
@@ -162,7 +177,7 @@ def test_colour_at_other_resolution(grid) -> None:
     small = np.zeros((H, W, 3), np.uint8)
     small[:, : W // 2] = (255, 0, 0)
     small[:, W // 2 :] = (0, 0, 255)
-    a, b = DenseBackend(grid), DenseBackend(grid)
+    a, b = make(grid), make(grid)
     a.integrate(RGBDFrame(rgb, f.depth, f.camera, "big"))
     b.integrate(RGBDFrame(small, f.depth, f.camera, "small"))
     seen = a.weight() > 0
@@ -170,8 +185,8 @@ def test_colour_at_other_resolution(grid) -> None:
     assert float(agree.float().mean()) > 0.99  # only voxels at the colour edge may differ
 
 
-def test_bad_frame_does_not_change_volume(frames, grid) -> None:
-    b = DenseBackend(grid)
+def test_bad_frame_does_not_change_volume(make, frames, grid) -> None:
+    b = make(grid)
     b.integrate(frames[0])
     before = {k: v.clone() for k, v in b.state_dict().items()}
     bad_depth = render(scene_mesh(), frames[1].camera.pose, frame_id="bad-depth")
@@ -192,29 +207,34 @@ def test_bad_frame_does_not_change_volume(frames, grid) -> None:
         assert torch.equal(v, after[k]), k
 
 
-def test_max_weight_and_state_dict(frames, grid) -> None:
-    b = DenseBackend(grid, max_weight=2.0)
+def test_max_weight_and_state_dict(make, frames, grid) -> None:
+    b = make(grid, max_weight=2.0)
     for f in [frames[0]] * 3:
         b.integrate(f)
     assert float(b.weight().max()) == 2.0
-    c = DenseBackend(grid, max_weight=2.0)
+    c = make(grid, max_weight=2.0)
     c.load_state_dict(b.state_dict())
     assert c.frames_integrated == 3
     assert torch.equal(c.tsdf(), b.tsdf()) and torch.equal(c.color(), b.color())
     with pytest.raises(InputError, match="grid"):
-        DenseBackend(VoxelGrid((0, 0, 0), 0.03, (8, 8, 8))).load_state_dict(b.state_dict())
+        make(VoxelGrid((0, 0, 0), 0.03, (8, 8, 8))).load_state_dict(b.state_dict())
 
 
-def test_named_volumes(grid) -> None:
-    b = DenseBackend(grid)
+def test_named_volumes(make, grid) -> None:
+    b = make(grid)
     v = b.add_volume("feat_mean", 4)
-    assert v.shape == (4, *grid.dims) and b.has_volume("feat_mean")
+    assert b.volume("feat_mean").shape == (4, *grid.dims) and b.has_volume("feat_mean")
     assert set(b.volume_names) >= {"tsdf", "weight", "color", "feat_mean"}
     with pytest.raises(InputError, match="exists"):
         b.add_volume("feat_mean", 4)
     with pytest.raises(InputError, match="available"):
         b.volume("nope")
-    assert b.memory_bytes() == (1 + 1 + 3 + 4) * grid.num_voxels * 4
+    if make is DenseBackend:
+        assert v.shape == (4, *grid.dims)
+        assert b.memory_bytes() == (1 + 1 + 3 + 4) * grid.num_voxels * 4
+    else:  # the pools' capacity, nothing per voxel of the grid
+        assert v.shape == (4, b._capacity * 512)
+        assert b.memory_bytes() == (1 + 1 + 3 + 4) * b._capacity * 512 * 4
 
 
 # ------------------------------------------------------------------ marching cubes
@@ -262,7 +282,7 @@ def test_ply_roundtrip(tmp_path, fused) -> None:
 # ------------------------------------------------------------------ 7-Scenes vs Open3D
 @pytest.mark.data
 @needs_7scenes
-def test_sevenscenes_matches_open3d() -> None:
+def test_sevenscenes_matches_open3d(make) -> None:
     from uniffield.data.sevenscenes import SevenScenes
 
     scene = SevenScenes(SEVENSCENES, stride=5, max_frames=40)
@@ -273,7 +293,7 @@ def test_sevenscenes_matches_open3d() -> None:
     origin = np.floor(lo / vs) * vs - vs / 2
     dims = np.ceil((hi - origin) / vs).astype(int)
     grid = VoxelGrid(tuple(origin), vs, tuple(dims))
-    ours = DenseBackend(grid, truncation=3.0, depth_max=depth_max)
+    ours = make(grid, truncation=3.0, depth_max=depth_max)
     for f in frames:
         ours.integrate(f)
     pred = ours.extract_mesh()

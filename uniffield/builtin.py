@@ -87,6 +87,16 @@ def _dense(**kw: Any) -> Any:
     return DenseBackend(**kw)
 
 
+def _sparse(**kw: Any) -> Any:
+    """Voxel blocks in a hash, allocated where frames see surfaces: memory follows the observed
+    surface, the map grows past the grid (classical TSDF and colour fusion)."""
+    from uniffield.backends.sparse import SparseBackend
+
+    if "dtype" in kw:
+        kw["dtype"] = torch_dtype(kw["dtype"])
+    return SparseBackend(**kw)
+
+
 def _cnn_small(**kw: Any) -> Any:
     """A small, fast strided CNN image encoder (trainable; random until trained)."""
     from uniffield.encoders.cnn import CNNSmall
@@ -292,6 +302,7 @@ def uniffield_register(registry: Registries) -> None:
     for name, (module, cls, doc) in READERS.items():
         registry.dataset.register(name, _reader(module, cls, doc))
     registry.backend.register("dense", _dense)
+    registry.backend.register("sparse", _sparse)
     registry.encoder.register("cnn_small", _cnn_small)
     registry.encoder.register("resnet_fpn", _resnet_fpn)
     registry.refiner.register("unet3d", _unet3d)

@@ -160,13 +160,15 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
     frames, held = split_holdout(frames, *_holdout(eval_settings(cfg)))
     depth_max = float(cfg.backend.get("depth_max", 5.0))
     grid = resolve_grid(cfg.grid, scene, frames, depth_max)
-    # The TSDF volumes: tsdf, weight and colour (3) channels in the storage dtype.
-    check_memory_budget(
-        grid,
-        {"tsdf": 1, "weight": 1, "color": 3},
-        torch_dtype(cfg.backend.get("dtype", "float32")).itemsize,
-        float(cfg.grid.memory_budget_gb),
-    )
+    # The TSDF volumes: tsdf, weight and colour (3) channels in the storage dtype (a sparse
+    # backend allocates blocks as frames arrive and checks its own backend.max_gb).
+    if "max_gb" not in cfg.backend:
+        check_memory_budget(
+            grid,
+            {"tsdf": 1, "weight": 1, "color": 3},
+            torch_dtype(cfg.backend.get("dtype", "float32")).itemsize,
+            float(cfg.grid.memory_budget_gb),
+        )
     backend = plugins.registries().build("backend", cfg.backend, grid=grid, device=device)
     log.info("grid %s at %.3f m, origin %s", grid.dims, grid.voxel_size, grid.origin)
 
@@ -201,7 +203,10 @@ def fuse_scene(cfg: DictConfig, out: Path) -> FuseResult:
         "grid/dims_x": grid.dims[0],
         "grid/dims_y": grid.dims[1],
         "grid/dims_z": grid.dims[2],
+        "backend/memory_gb": backend.memory_bytes() / 1e9,
     }
+    if hasattr(backend, "num_blocks"):
+        metrics["backend/blocks"] = int(backend.num_blocks)
     return FuseResult(scene, grid, backend, mesh, frames, metrics, out, held)
 
 

@@ -331,10 +331,10 @@ def integrate_reference(
     return total
 
 
-def surface_blocks(
+def surface_block_boxes(
     frame: FusionFrame, grid: VoxelGrid, truncation: float, block_size: int = 8, tile: int = 8
-) -> Tensor:
-    """Blocks of the grid within the truncation distance of the frame's depth points.
+) -> tuple[Tensor, Tensor]:
+    """Boxes of blocks within the truncation distance of the frame's depth points, unclipped.
 
     The depth image is cut into ``tile`` x ``tile`` pixel tiles; each tile contributes two points on
     its centre ray, at the minimum and at the maximum valid depth in the tile. A block is active
@@ -353,8 +353,10 @@ def surface_blocks(
         tile: pixel tile edge.
 
     Returns:
-        ``(B, 3)`` int64 distinct block coordinates (block ``(a, b, c)`` holds voxels
-        ``[a*bs, (a+1)*bs) x ...``), sorted in C order.
+        ``(lo, hi)``, each ``(2P, 3)`` int64: inclusive block-coordinate boxes (block
+        ``(a, b, c)`` holds voxels ``[a*bs, (a+1)*bs) x ...`` of the grid's indexing, which goes
+        on past the grid's dims and below 0), the first ``P`` for the tiles' minimum depths, the
+        next ``P`` for their maximum depths.
     """
     depth = frame.depth
     h, w = depth.shape
@@ -375,16 +377,45 @@ def surface_blocks(
     # continuous voxel-index space: voxel centres at integers
     q = (pts - origin) / grid.voxel_size - 0.5
     hv = (half / grid.voxel_size)[:, None]
+    lo = torch.floor((q - hv) / block_size).long()
+    hi = torch.floor((q + hv) / block_size).long()
+    return lo, hi
+
+
+def surface_blocks(
+    frame: FusionFrame, grid: VoxelGrid, truncation: float, block_size: int = 8, tile: int = 8
+) -> Tensor:
+    """Blocks of the grid within the truncation distance of the frame's depth points.
+
+    The boxes of :func:`surface_block_boxes`, clipped to the grid's blocks.
+
+    Args:
+        frame: the prepared frame.
+        grid: the voxel grid.
+        truncation: truncation distance, metres.
+        block_size: block edge, voxels.
+        tile: pixel tile edge.
+
+    Returns:
+        ``(B, 3)`` int64 distinct block coordinates (block ``(a, b, c)`` holds voxels
+        ``[a*bs, (a+1)*bs) x ...``), sorted in C order.
+    """
+    lo, hi = surface_block_boxes(frame, grid, truncation, block_size, tile)
     nb = [math.ceil(s / block_size) for s in grid.dims]
-    nbt = torch.tensor(nb, device=dev)
-    lo = torch.floor((q - hv) / block_size).long().clamp_(min=0)
-    hi = torch.minimum(torch.floor((q + hv) / block_size).long(), nbt - 1)
+    lo = lo.clamp_(min=0)
+    hi = torch.minimum(hi, torch.tensor(nb, device=hi.device) - 1)
+    lo, hi = distinct_boxes(lo, hi)
+    return _mark_boxes(lo, hi, nb)
+
+
+def distinct_boxes(lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+    """The non-empty boxes of :func:`surface_block_boxes`, a tile's maximum-depth box dropped
+    where it equals its minimum-depth box (they often coincide)."""
     n = lo.shape[0] // 2
-    # a tile's min- and max-depth boxes often coincide: mark those once
     same = (lo[:n] == lo[n:]).all(-1) & (hi[:n] == hi[n:]).all(-1)
     keep = (lo <= hi).all(dim=-1) & torch.cat([torch.ones_like(same), ~same])
-    lo, hi = lo[keep], hi[keep]
-    return _mark_boxes(lo, hi, nb)
+    sel = keep.nonzero().squeeze(1)
+    return lo.index_select(0, sel), hi.index_select(0, sel)
 
 
 def tile_depth_range(depth: Tensor, tile: int) -> tuple[Tensor, Tensor]:
