@@ -46,10 +46,13 @@ def test_every_component_option_instantiates(compose, kind: str, tmp_path) -> No
     regs = plugins.registries()
     for option in _options(compose, kind):
         overrides = [f"{kind}={option}"]
-        if kind == "dataset" and option != "synthetic":
+        if kind == "dataset" and option not in ("synthetic", "synthetic_floor"):
             overrides.append(f"dataset.root={_export(option, tmp_path)}")
         if kind == "dataset" and option == "synthetic":
             overrides += ["dataset.num_frames=2", "dataset.width=64", "dataset.height=48"]
+        if kind == "dataset" and option == "synthetic_floor":  # generated, nothing to export
+            overrides += ["dataset.rooms=2", "dataset.size=[8.0,4.0]", "dataset.num_frames=2"]
+            overrides += ["dataset.width=64", "dataset.height=48"]
         cfg = (
             compose("fuse", overrides)
             if kind in ("dataset", "backend", "renderer", "uncertainty")

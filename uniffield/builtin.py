@@ -21,6 +21,13 @@ def _synthetic(**kw: Any) -> Any:
     return SyntheticScene(**kw)
 
 
+def _synthetic_floor(**kw: Any) -> Any:
+    """A scan through a procedural multi-room building floor (rooms joined by doors)."""
+    from uniffield.data.synthetic.floor import SyntheticFloor
+
+    return SyntheticFloor(**kw)
+
+
 def _sevenscenes(**kw: Any) -> Any:
     """Microsoft 7-Scenes sequence folders (frame-NNNNNN.{color.jpg,depth.png,pose.txt})."""
     from uniffield.data.sevenscenes import SevenScenes
@@ -298,6 +305,7 @@ def _mesh_renderer(**kw: Any) -> Any:
 @hookimpl
 def uniffield_register(registry: Registries) -> None:
     registry.dataset.register("synthetic", _synthetic)
+    registry.dataset.register("synthetic_floor", _synthetic_floor)
     registry.dataset.register("sevenscenes", _sevenscenes)
     for name, (module, cls, doc) in READERS.items():
         registry.dataset.register(name, _reader(module, cls, doc))

@@ -83,7 +83,7 @@ class ThreadGovernor:
         self.others_busy = 0.0
         self.threads = self.max_threads
         self._mark()
-        time.sleep(self.interval_s if self.interval_s < 0.25 else 0.25)
+        time.sleep(min(self.interval_s, 0.1))  # the first measurement
         self._measure()
 
     def _mark(self) -> None:
