@@ -54,7 +54,7 @@ def test_keys_and_hash() -> None:
 
 
 def test_same_volumes_and_mesh_as_dense(frames, grid) -> None:
-    dense, sparse = DenseBackend(grid), SparseBackend(grid, initial_blocks=4)
+    dense, sparse = DenseBackend(grid), SparseBackend(grid, segment_blocks=64)
     for f in frames:
         dense.integrate(f)
         sparse.integrate(f)
@@ -62,10 +62,10 @@ def test_same_volumes_and_mesh_as_dense(frames, grid) -> None:
         assert sparse.last_updated >= dense.last_updated
     for name in ("tsdf", "weight", "color"):
         assert torch.equal(sparse.volume(name), dense.volume(name)), name  # bit for bit
-    # memory follows the allocated blocks (capacity doubles as the map grows), not the grid
-    assert sparse.num_blocks <= sparse._capacity < 2 * sparse.num_blocks
+    # memory follows the allocated blocks (segments of 64 added as the map grows), not the grid
+    assert sparse.num_blocks <= sparse.capacity < sparse.num_blocks + 64
     per_block = 512 * (1 + 1 + 3) * 4
-    assert sparse.memory_bytes() == sparse._capacity * per_block + 16 * sparse.num_blocks
+    assert sparse.memory_bytes() == sparse.capacity * per_block + 16 * sparse.num_blocks
     md, ms = dense.extract_mesh(), sparse.extract_mesh(slab=16)  # several seams
     # the same vertices (the slabs' seams welded), up to float rounding of the offsets
     from scipy.spatial import cKDTree
@@ -105,7 +105,7 @@ def test_map_grows_past_the_grid(frames, grid) -> None:
 
 
 def test_budget_refuses_before_allocating(frames, grid) -> None:
-    b = SparseBackend(grid, initial_blocks=1, max_gb=1e-9 * 6000)  # about one block
+    b = SparseBackend(grid, segment_blocks=1, max_gb=1e-9 * 6000)  # about one block
     before = {k: v.clone() for k, v in b.state_dict().items()}
     with pytest.raises(MemoryBudgetError, match="max_gb"):
         b.integrate(frames[0])

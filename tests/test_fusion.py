@@ -232,9 +232,11 @@ def test_named_volumes(make, grid) -> None:
     if make is DenseBackend:
         assert v.shape == (4, *grid.dims)
         assert b.memory_bytes() == (1 + 1 + 3 + 4) * grid.num_voxels * 4
-    else:  # the pools' capacity, nothing per voxel of the grid
-        assert v.shape == (4, b._capacity * 512)
-        assert b.memory_bytes() == (1 + 1 + 3 + 4) * b._capacity * 512 * 4
+    else:  # the pools' segments, nothing per voxel of the grid
+        assert v.shape == (4, *grid.dims) and b.num_blocks == b.capacity == 0
+        assert b.memory_bytes() == 0
+        b.integrate(scene_frames(1)[0])
+        assert b.memory_bytes() == (1 + 1 + 3 + 4) * b.capacity * 512 * 4 + 16 * b.num_blocks
 
 
 # ------------------------------------------------------------------ marching cubes

@@ -2,7 +2,8 @@
 
 Voxels live in ``block_size``:sup:`3` blocks (8 voxels per edge by default, like Open3D's
 ``VoxelBlockGrid``). A :class:`BlockHash` maps block coordinates to slots of one pool per
-volume, ``(C, capacity * bs^3)``, and a frame allocates the blocks within the truncation
+volume (fixed-size segments of ``segment_blocks`` blocks, added as the map grows, never
+copied), and a frame allocates the blocks within the truncation
 distance of its depth points (:func:`uniffield.fusion.tsdf.surface_block_boxes`) before it
 fuses into them with the dense backend's arithmetic (:func:`uniffield.fusion.tsdf.
 integrate_voxels`). The grid gives the origin and voxel size; its ``dims`` only bound the
@@ -129,7 +130,8 @@ class SparseBackend(VolumeBackend):
         tile: pixel tile edge used to find a frame's blocks.
         max_gb: memory budget of the pools and the hash, GB (1e9 bytes); a frame whose new blocks
             would exceed it is refused before anything is allocated.
-        initial_blocks: pool capacity allocated up front (it doubles as needed).
+        segment_blocks: blocks per pool segment: the pools grow by whole segments (never copied;
+            at most one segment unused).
 
     >>> from uniffield.types import VoxelGrid
     >>> b = SparseBackend(VoxelGrid((0, 0, 0), 0.04, (16, 16, 16)))
@@ -149,24 +151,31 @@ class SparseBackend(VolumeBackend):
         block_size: int = 8,
         tile: int = 8,
         max_gb: float = 8.0,
-        initial_blocks: int = 1024,
+        segment_blocks: int = 1024,
     ) -> None:
         if int(block_size) < 1 or int(tile) < 1:
             raise InputError(f"backend: block_size and tile must be >= 1, got {block_size}, {tile}")
         if not (max_gb > 0):
             raise InputError(f"backend.max_gb must be > 0, got {max_gb}")
+        if int(segment_blocks) < 1:
+            raise InputError(f"backend.segment_blocks must be >= 1, got {segment_blocks}")
         self.block_size = int(block_size)
         self.tile = int(tile)
         self.max_gb = float(max_gb)
         self.voxels_per_block = self.block_size**3
-        self._capacity = max(1, int(initial_blocks))
+        #: blocks per pool segment: the pools grow by whole segments, never copied
+        self.segment_blocks = int(segment_blocks)
+        self._segments: dict[str, list[Tensor]] = {}
         self._fills: dict[str, float] = {}
+        self._dtypes: dict[str, torch.dtype] = {}
         self._hash = BlockHash(torch.device(device))
         #: voxels updated by the last :meth:`integrate`.
         self.last_updated = 0
         super().__init__(grid, truncation, max_weight, depth_min, depth_max, device, dtype)
         r = torch.arange(self.block_size, device=self.device)
         self._local = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)
+        bs = self.block_size
+        self._local_lin = fusion.linear_index(self._local, (bs, bs, bs))
 
     # ----------------------------------------------------------------- storage
     @property
@@ -174,45 +183,53 @@ class SparseBackend(VolumeBackend):
         """Allocated blocks."""
         return len(self._hash)
 
+    @property
+    def capacity(self) -> int:
+        """Blocks the allocated segments hold."""
+        segs = next(iter(self._segments.values()), [])
+        return len(segs) * self.segment_blocks
+
     def _bytes_per_block(self) -> int:
         """Bytes one block takes: every pool's channels at their dtypes, and its hash entry."""
-        per_voxel = sum(v.shape[0] * v.element_size() for v in self._volumes.values())
+        per_voxel = sum(v.shape[0] * self._dtypes[k].itemsize for k, v in self._volumes.items())
         return per_voxel * self.voxels_per_block + 16
 
     def add_volume(
         self, name: str, channels: int, fill: float = 0.0, dtype: torch.dtype | None = None
     ) -> Tensor:
-        """Allocate a pool of ``channels`` for every block (present and future), filled with
-        ``fill``; returns the pool ``(channels, capacity * bs^3)``."""
+        """Add a volume of ``channels`` to every block (present and future), filled with
+        ``fill``; returns its dense view over the grid (a copy, see :meth:`volume`)."""
         if name in self._volumes:
             raise InputError(f"backend: volume {name!r} exists already")
         if int(channels) < 1:
             raise InputError(f"backend: volume {name!r} needs >= 1 channel, got {channels}")
-        pool = torch.full(
-            (int(channels), self._capacity * self.block_size**3),
-            float(fill),
-            dtype=dtype or self.dtype,
+        dt = dtype or self.dtype
+        self._fills[name], self._dtypes[name] = float(fill), dt
+        # the registry entry of the base class (names, channels); the storage is the segments
+        segments = self.capacity // self.segment_blocks  # of the volumes there are
+        self._volumes[name] = torch.empty((int(channels), 0), dtype=dt, device=self.device)
+        self._segments[name] = [self._new_segment(name) for _ in range(segments)]
+        return self.dense(name)
+
+    def _new_segment(self, name: str) -> Tensor:
+        c = self._volumes[name].shape[0]
+        return torch.full(
+            (c, self.segment_blocks * self.voxels_per_block),
+            self._fills[name],
+            dtype=self._dtypes[name],
             device=self.device,
         )
-        self._volumes[name] = pool
-        self._fills[name] = float(fill)
-        return pool
 
     def _reserve(self, blocks: int) -> None:
-        """Grow the pools to hold ``blocks`` blocks (capacity doubles), within ``max_gb``.
+        """Add pool segments until ``blocks`` blocks fit, within ``max_gb``.
 
         Raises:
             MemoryBudgetError: before allocating anything, when the pools would exceed the budget.
         """
-        if blocks <= self._capacity:
+        if blocks <= self.capacity:
             return
-        cap = self._capacity
-        while cap < blocks:
-            cap *= 2
-        per = self._bytes_per_block()
-        if cap * per > self.max_gb * 1e9:
-            cap = blocks  # exactly what is needed, if that fits
-        need = cap * per
+        segments = -(-blocks // self.segment_blocks)
+        need = segments * self.segment_blocks * self._bytes_per_block()
         if need > self.max_gb * 1e9:
             raise MemoryBudgetError(
                 f"sparse backend: {blocks:,} blocks of {self.block_size}^3 voxels need about "
@@ -222,37 +239,37 @@ class SparseBackend(VolumeBackend):
                 "(backend.depth_max), a 16-bit storage dtype (backend.dtype=float16), or a "
                 "larger budget"
             )
-        grow = (cap - self._capacity) * self.voxels_per_block
-        for name, pool in self._volumes.items():
-            extra = torch.full(
-                (pool.shape[0], grow), self._fills[name], dtype=pool.dtype, device=pool.device
-            )
-            self._volumes[name] = torch.cat([pool, extra], dim=1)
-        self._capacity = cap
+        while self.capacity < blocks:
+            for name in self._volumes:
+                self._segments[name].append(self._new_segment(name))
 
     def memory_bytes(self) -> int:
-        """Bytes held by the pools (their allocated capacity) and the hash."""
-        return super().memory_bytes() + self._hash.memory_bytes()
+        """Bytes held by the pools' segments and the hash."""
+        held = sum(t.numel() * t.element_size() for segs in self._segments.values() for t in segs)
+        return held + self._hash.memory_bytes()
+
+    def _by_segment(self, slots: Tensor) -> list[tuple[int, int, int]]:
+        """``(segment, first, stop)``: the rows of sorted ``slots`` in each segment."""
+        seg = slots // self.segment_blocks
+        ids, counts = torch.unique_consecutive(seg, return_counts=True)
+        stops = torch.cumsum(counts, 0).tolist()
+        starts = [0, *stops[:-1]]
+        return list(zip(ids.tolist(), starts, stops))
 
     # ----------------------------------------------------------------- fusion
     def frame_blocks(self, ff: fusion.FusionFrame) -> Tensor:
         """``(B, 3)`` distinct block coordinates within the truncation distance of a prepared
-        frame's depth points (not clipped to the grid)."""
+        frame's depth points (not clipped to the grid), in C order."""
         lo, hi = fusion.surface_block_boxes(
             ff, self.grid, self.truncation_m, self.block_size, self.tile
         )
         lo, hi = fusion.distinct_boxes(lo, hi)
         if lo.numel() == 0:
             return lo
-        ext = hi - lo + 1  # [P, 3]
-        sizes = ext.prod(dim=1)
-        owner = torch.repeat_interleave(torch.arange(len(sizes), device=lo.device), sizes)
-        start = torch.cumsum(sizes, 0) - sizes
-        k = torch.arange(int(sizes.sum()), device=lo.device) - start.index_select(0, owner)
-        e = ext.index_select(0, owner)
-        off = torch.stack([k // (e[:, 1] * e[:, 2]), (k // e[:, 2]) % e[:, 1], k % e[:, 2]], -1)
-        keys = torch.unique(pack_keys(lo.index_select(0, owner) + off))
-        return unpack_keys(keys)
+        # the dense path's difference array over the frame's own box of blocks
+        first = lo.min(dim=0).values
+        nb = (hi.max(dim=0).values - first + 1).tolist()
+        return fusion._mark_boxes(lo - first, hi - first, nb) + first
 
     @torch.no_grad()
     def integrate(self, frame: RGBDFrame) -> None:
@@ -267,25 +284,28 @@ class SparseBackend(VolumeBackend):
         new = self._hash.missing(keys)
         self._reserve(self.num_blocks + int(new.numel()))  # may refuse: nothing changed yet
         self._hash.insert(new)
-        slots = self._hash.find(keys)
+        slots, order = torch.sort(self._hash.find(keys))
+        blocks = blocks.index_select(0, order)
         a, b = fusion.index_to_camera(self.grid, ff.world_to_camera)
-        base = blocks * self.block_size
-        cam = fusion.voxel_camera_points(
-            base.float()[:, None, :], self._local.float()[None], a, b
-        ).view(-1, 3)
-        bs = self.block_size
-        local_lin = fusion.linear_index(self._local, (bs, bs, bs))
-        lin = (slots[:, None] * self.voxels_per_block + local_lin[None]).view(-1)
-        self.last_updated = fusion.integrate_voxels(
-            self._volumes["tsdf"][0],
-            self._volumes["weight"][0],
-            self._volumes["color"],
-            lin,
-            cam,
-            ff,
-            self.truncation_m,
-            self.max_weight,
-        )
+        base = (blocks * self.block_size).float()
+        local = self._local.float()[None]
+        updated = 0
+        tsdf, weight, color = (self._segments[k] for k in ("tsdf", "weight", "color"))
+        for seg, i0, i1 in self._by_segment(slots):
+            cam = fusion.voxel_camera_points(base[i0:i1, None, :], local, a, b).view(-1, 3)
+            rel = (slots[i0:i1] - seg * self.segment_blocks) * self.voxels_per_block
+            lin = (rel[:, None] + self._local_lin[None]).view(-1)
+            updated += fusion.integrate_voxels(
+                tsdf[seg][0],
+                weight[seg][0],
+                color[seg],
+                lin,
+                cam,
+                ff,
+                self.truncation_m,
+                self.max_weight,
+            )
+        self.last_updated = updated
         self.frames_integrated += 1
 
     # ----------------------------------------------------------------- dense views
@@ -298,41 +318,45 @@ class SparseBackend(VolumeBackend):
     ) -> Tensor:
         """Volume ``name`` as a dense ``(C, *dims)`` tensor over voxels ``[lo, lo + dims)``
         (default the grid), the volume's fill value where no block is allocated (a copy)."""
-        pool = self.volume_pool(name)
+        if name not in self._volumes:
+            super().volume(name)  # the error naming the volumes
+        c = self._volumes[name].shape[0]
         dims = tuple(int(v) for v in (dims or self.grid.dims))
-        out = torch.full(
-            (pool.shape[0], *dims), self._fills[name], dtype=pool.dtype, device=self.device
-        )
+        dt = self._dtypes[name]
+        out = torch.full((c, *dims), self._fills[name], dtype=dt, device=self.device)
         if self.num_blocks == 0:
             return out
         lo_t = torch.tensor(lo, device=self.device)
         dims_t = torch.tensor(dims, device=self.device)
-        bs = self.block_size
-        blocks = self.block_coords()
-        first = blocks * bs - lo_t
+        bs, per = self.block_size, self.voxels_per_block
+        first = self.block_coords() * bs - lo_t  # by slot
         near = ((first + bs > 0) & (first < dims_t)).all(dim=1).nonzero().squeeze(1)
-        if near.numel() == 0:
-            return out
-        coords = (first.index_select(0, near)[:, None, :] + self._local[None]).view(-1, 3)
-        inside = ((coords >= 0) & (coords < dims_t)).all(dim=1)
-        src = (
-            near[:, None] * self.voxels_per_block
-            + torch.arange(self.voxels_per_block, device=self.device)[None]
-        ).view(-1)
-        keep = inside.nonzero().squeeze(1)
-        dst = fusion.linear_index(coords.index_select(0, keep), dims)
-        flat = out.view(pool.shape[0], -1)
-        flat.index_copy_(1, dst, pool.index_select(1, src.index_select(0, keep)))
+        flat = out.view(c, -1)
+        ar = torch.arange(per, device=self.device)
+        for seg, i0, i1 in self._by_segment(near):
+            rows = near[i0:i1]
+            coords = (first.index_select(0, rows)[:, None, :] + self._local[None]).view(-1, 3)
+            keep = ((coords >= 0) & (coords < dims_t)).all(dim=1).nonzero().squeeze(1)
+            src = ((rows - seg * self.segment_blocks)[:, None] * per + ar[None]).view(-1)
+            dst = fusion.linear_index(coords.index_select(0, keep), dims)
+            pool = self._segments[name][seg]
+            flat.index_copy_(1, dst, pool.index_select(1, src.index_select(0, keep)))
         return out
 
     def volume_pool(self, name: str) -> Tensor:
-        """The pool ``(C, capacity * bs^3)`` of volume ``name`` (live: slot ``s``'s voxels are
-        columns ``[s * bs^3, (s + 1) * bs^3)`` in C order)."""
-        return super().volume(name)
+        """Volume ``name`` of every allocated block ``(C, num_blocks * bs^3)``, slot ``s``'s
+        voxels in columns ``[s * bs^3, (s + 1) * bs^3)`` in C order (a copy)."""
+        if name not in self._volumes:
+            super().volume(name)
+        used = self.num_blocks * self.voxels_per_block
+        segs = self._segments[name]
+        if not segs:
+            return self._volumes[name]
+        return torch.cat(segs, dim=1)[:, :used]
 
     def volume(self, name: str) -> Tensor:
         """Volume ``name`` over the grid's dims as a dense ``(C, X, Y, Z)`` **copy** (writes do
-        not reach the backend; :meth:`volume_pool` is the live storage)."""
+        not reach the backend)."""
         return self.dense(name)
 
     def extract_mesh(self, min_weight: float = 0.0, slab: int = 64) -> Mesh:
@@ -372,8 +396,7 @@ class SparseBackend(VolumeBackend):
     def state_dict(self) -> dict[str, Tensor]:
         """The hash (``hash.keys``, ``hash.slots``), the used part of every pool as
         ``pools.<name>``, the grid and the settings."""
-        used = self.num_blocks * self.voxels_per_block
-        sd: dict[str, Tensor] = {f"pools.{k}": v[:, :used] for k, v in self._volumes.items()}
+        sd: dict[str, Tensor] = {f"pools.{k}": self.volume_pool(k) for k in self._volumes}
         sd["hash.keys"] = self._hash.keys
         sd["hash.slots"] = self._hash.slots
         sd["grid.origin"] = torch.tensor(self.grid.origin, dtype=torch.float64)
@@ -424,10 +447,19 @@ class SparseBackend(VolumeBackend):
                     f"sparse backend state: pool {name!r} is {tuple(v.shape)}, expected "
                     f"(C, {n * self.voxels_per_block})"
                 )
-        self._capacity = max(1, n)
-        self._volumes = {k: v.to(self.device).clone() for k, v in pools.items()}
-        for name in self._volumes:
+        sb, per = self.segment_blocks, self.voxels_per_block
+        self._volumes, self._segments = {}, {}
+        for name, v in pools.items():
             self._fills.setdefault(name, 0.0)
+            self._dtypes[name] = v.dtype
+            self._volumes[name] = torch.empty((v.shape[0], 0), dtype=v.dtype, device=self.device)
+            segs = []
+            for start in range(0, n, sb):
+                seg = self._new_segment(name)
+                part = v[:, start * per : min(n, start + sb) * per].to(self.device)
+                seg[:, : part.shape[1]] = part
+                segs.append(seg)
+            self._segments[name] = segs
         self._hash.keys, self._hash.slots = keys.clone(), slots.clone()
         s = torch.as_tensor(state["settings"]).tolist()
         self.truncation, self.max_weight, self.depth_min, self.depth_max = map(float, s)

@@ -9,4 +9,4 @@ dtype: float32         # storage dtype of the volumes (arithmetic is float32)
 block_size: 8          # block edge in voxels
 tile: 8                # pixel tile edge used to find a frame's blocks
 max_gb: 8.0            # memory budget of the blocks (GB); a frame that would exceed it is refused
-initial_blocks: 1024   # blocks allocated up front (the pools double as the map grows)
+segment_blocks: 1024   # the pools grow by segments of this many blocks (about 10 MB at float32)
