@@ -21,8 +21,10 @@ weights random: speed does not depend on them). One JSON line per figure: ``ours
   400x400x104 field (float16 storage), integrates frames, refines, meshes and renders.
 
 Accuracy of the fast renderer (``fast_render_accuracy``): with the trained shipped checkpoint on
-an unseen test scene, PSNR of fast and full renders against the ground truth, their gap, and the
-feature cosine distance between them.
+an unseen test scene (and with its beta scaled by ``--sharper``, a sharper density), PSNR of
+fast and full renders against the ground truth, their gap view by view (``psnr_gap_db`` the
+median, ``psnr_gap_max_db`` the largest in magnitude), and the feature cosine distance between
+them.
 
 Usage::
 
@@ -178,14 +180,26 @@ def speed(args) -> None:
         emit(name, ours, ref, size=[cam.width, cam.height])
 
 
-def accuracy(args) -> None:
-    """Fast vs full rendering of the trained checkpoint on an unseen scene (its training size)."""
+def set_beta(field, beta: float) -> None:
+    """Set the renderer's VolSDF beta (``beta_min + softplus(raw)``), metres."""
+    import math
+
+    bm = field.model.renderer.beta_module
+    with torch.no_grad():
+        bm.raw.fill_(math.log(math.expm1(beta - bm.beta_min)))
+
+
+def accuracy(args, beta_scale: float = 1.0) -> None:
+    """Fast vs full rendering of the trained checkpoint on an unseen scene (its training size);
+    ``beta_scale < 1``: the same weights with a sharper density (beta scaled)."""
     from uniffield.eval.images import psnr
     from uniffield.field import FeatureField
     from uniffield.training.data import scene_grid
 
     scene, frames = scene_frames(30, 160, 120, "test", 1, noise=True)
     field = FeatureField.from_checkpoint(args.checkpoint, grid=scene_grid(scene, 0.08, 4))
+    if beta_scale != 1.0:
+        set_beta(field, float(field.model.renderer.beta) * beta_scale)
     for f in frames[::2]:
         field.integrate(f)
     rows = []
@@ -208,7 +222,9 @@ def accuracy(args) -> None:
     for mode in ("per_sample", "composite_then_decode"):
         sel = [r for r in rows if r["mode"] == mode]
         med = {k: statistics.median(r[k] for r in sel) for k in sel[0] if k != "mode"}
-        med["psnr_gap_db"] = med["psnr_full"] - med["psnr_fast"]
+        gaps = [r["psnr_full"] - r["psnr_fast"] for r in sel]  # paired, view by view
+        med["psnr_gap_db"] = statistics.median(gaps)
+        med["psnr_gap_max_db"] = max(gaps, key=abs)
         print(
             json.dumps(
                 {
@@ -217,7 +233,9 @@ def accuracy(args) -> None:
                     "views": len(sel),
                     "size": [320, 240],
                     **{k: round(v, 4) for k, v in med.items()},
-                    "goal": "psnr_gap_db <= 0.5, feature_cos_fast_vs_full <= 0.01",
+                    "beta": round(float(field.model.renderer.beta), 5),
+                    "beta_scale": beta_scale,
+                    "goal": "|psnr_gap| <= 0.5 dB on every view, feature_cos <= 0.01",
                 }
             ),
             flush=True,
@@ -287,6 +305,12 @@ def main() -> None:
         action="store_true",
         help="only integrate_s (a minute): no refinement, mesh, render, accuracy or peak figures",
     )
+    ap.add_argument(
+        "--sharper",
+        type=float,
+        default=0.25,
+        help="also the accuracy with the checkpoint's beta scaled by this (0: not)",
+    )
     ap.add_argument("--skip-peak", action="store_true")
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--skip-speed", action="store_true")
@@ -304,6 +328,8 @@ def main() -> None:
         speed(args)
     if not (args.skip_accuracy or args.quick):
         accuracy(args)
+        if args.sharper:
+            accuracy(args, args.sharper)
     if not (args.skip_peak or args.quick):
         peak(args)
 

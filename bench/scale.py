@@ -63,8 +63,10 @@ def child(args) -> None:
     import torch
 
     from uniffield.geometry.mesh import write_ply
+    from uniffield.threads import configure_threads, tick
     from uniffield.types import VoxelGrid
 
+    configure_threads("auto")  # as uniffield fuse does: the cores other processes leave free
     scene = make_scene(args)
     lo, hi = scene.bounds()
     vs = args.voxel
@@ -83,6 +85,7 @@ def child(args) -> None:
         )
         for i in range(len(scene)):
             f = scene.get_frame(i)
+            tick()
             t = time.perf_counter()
             b.integrate(f)
             times.append(time.perf_counter() - t)
@@ -118,6 +121,7 @@ def child(args) -> None:
         field.model.image_size = tuple(field.config["model"].get("image_size") or (160, 120))
         for i in range(len(scene)):
             f = scene.get_frame(i)
+            tick()
             t = time.perf_counter()
             field.integrate(f)
             times.append(time.perf_counter() - t)
@@ -141,6 +145,7 @@ def child(args) -> None:
         "rss_growth_gb": round((vm_kb("VmHWM") - rss0) / 1e6, 3),
         "observed_m3": round(observed * vs**3, 3),
         "bytes_per_observed_m3": round(volume / max(observed * vs**3, 1e-9)),
+        "torch_threads": torch.get_num_threads(),
         "mesh": str(out),
     }
     if args.child == "learned":

@@ -186,10 +186,13 @@ def test_sphere_background_and_depth() -> None:
     disc = (b**2 - (c @ c - 0.25)).reshape(30, 40).numpy()  # r^2 - (closest approach)^2
     t = ((b - (b**2 - (c @ c - 0.25)).clamp(min=0).sqrt()) * rays.z_scale).reshape(30, 40)
     assert (disc > 0).mean() > 0.2 and (disc < 0).mean() > 0.2
-    # misses: background; by default rays passing within 5 beta (the window's front level) of
-    # the sphere get a window around their closest approach (VolSDF's halo), so only farther
-    # ones are background
-    for maps, miss in ((strict, disc < -0.02), (fast, disc < 0.25 - (0.5 + 0.11) ** 2)):
+    # misses: background; by default rays passing within the window's front level (7 betas, at
+    # least a voxel) of the sphere get a window around their closest approach (VolSDF's halo),
+    # so only farther ones are background
+    from uniffield.rendering.fast.window import effective_window
+
+    halo = effective_window((7.0, 6.0), 0.02, field.grid.voxel_size)[0] * 0.02 + 0.01
+    for maps, miss in ((strict, disc < -0.02), (fast, disc < 0.25 - (0.5 + halo) ** 2)):
         for k in ("rgb", "feature", "opacity", "depth", "surface_depth", "u_rgb"):
             assert np.all(maps[k][miss] == 0), k
     core = disc > 0.03

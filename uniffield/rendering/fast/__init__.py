@@ -13,14 +13,18 @@ per ray. Here a ray costs one cheap march and a handful of heavy evaluations.
    below ``dip_level``, 2 betas: a surface the field approaches without crossing zero, e.g. a
    wall on the last voxel of the grid: half the rays of the shipped checkpoint's scenes end on
    one, with nearly all of their density), or, on rays with neither, the lowest cached TSDF if
-   it is below the window's front level (5 betas: VolSDF's halo around silhouettes). Rays with
+   it is below the window's front level (7 betas: VolSDF's halo around silhouettes). Rays with
    no surface have only free space (below).
 2. **Heavy pass.** Every head runs at only ``n_samples`` samples of a window around the surface:
    from where the cached TSDF last rises above ``min(window[0] * beta / truncation, 0.9)``
    before it (about ``window[0]`` betas, or the truncation band when beta is large; between
    ``1x`` and ``4x`` that distance at slope 1) to ``window[1] * beta / g`` behind it (``g`` the
    cached TSDF's slope along the ray at the crossing, clamped into ``[0.25, 1]``), denser near
-   the surface (:data:`WINDOW_POWER`).
+   the surface (:data:`WINDOW_POWER`). The window is never narrower than
+   :data:`MIN_WINDOW_VOXELS` voxels (front, back): the cached TSDF's crossing can be a fraction
+   of a voxel off the decoded one, which matters when beta is small against the voxel (at 8 cm,
+   a checkpoint with a quarter of the shipped beta rendered 1.35 dB below the full renderer
+   with a (7, 6)-beta window and within 0.5 dB with a one-voxel one, ``bench/field.py``).
 3. **Compositing** with VolSDF weights (:func:`~uniffield.rendering.volsdf.composite`): each
    interval between two window samples gets the exact optical depth of the Laplace-CDF density
    along a linear SDF (:func:`segment_optical_depth`: a few samples integrate a plane exactly),
@@ -76,6 +80,7 @@ from uniffield.rendering.fast.render import (
     render_surface_guided,
 )
 from uniffield.rendering.fast.window import MAX_FRONT_LEVEL as MAX_FRONT_LEVEL
+from uniffield.rendering.fast.window import MIN_WINDOW_VOXELS as MIN_WINDOW_VOXELS
 from uniffield.rendering.fast.window import SLOPE_RANGE as SLOPE_RANGE
 from uniffield.rendering.fast.window import WINDOW_POWER as WINDOW_POWER
 

@@ -26,7 +26,7 @@ from uniffield.rendering.fast.optical_depth import (
     _optical_depth_curve,
     segment_optical_depth,
 )
-from uniffield.rendering.fast.window import WINDOW_POWER, _Window, _window
+from uniffield.rendering.fast.window import WINDOW_POWER, _Window, _window, effective_window
 from uniffield.rendering.rays import camera_rays_torch
 from uniffield.rendering.volsdf import (
     LOGVAR_MODES,
@@ -84,7 +84,7 @@ def render_rays_surface_guided(
     mode: str = "per_sample",
     n_samples: int = 8,
     n_free: int = 2,
-    window: tuple[float, float] = (5.0, 4.0),
+    window: tuple[float, float] = (7.0, 6.0),
     step: float = 0.5,
     block: int = 24,
     dip_level: float | None | str = "auto",
@@ -105,7 +105,8 @@ def render_rays_surface_guided(
         n_free: heavy samples for the free space before the window (0: none; the ray then
             starts at the window with full transmittance, and rays without a surface are
             background; see :mod:`uniffield.rendering.fast`).
-        window: ``(front, back)`` half-widths of the window in betas (see
+        window: ``(front, back)`` half-widths of the window in betas, at least
+            :data:`~uniffield.rendering.fast.window.MIN_WINDOW_VOXELS` voxels (see
             :mod:`uniffield.rendering.fast`).
         step: march step of the cheap pass, voxels.
         block: march steps per block (rays stop marching after their first crossing).
@@ -140,10 +141,11 @@ def render_rays_surface_guided(
 
     # cheap pass
     t_in, t_out, _ = _box_clip(origins, directions, lo, hi, field.grid)
-    step_m = step * field.grid.voxel_size
+    vs = field.grid.voxel_size
+    step_m = step * vs
     vol = field.tsdf_volume
     t, c = _march(vol, field.grid, origins, directions, t_in, t_out, step_m, block)
-    win = _window(t, c, lo, hi, t_in, b, trunc, window, dip)
+    win = _window(t, c, lo, hi, t_in, b, trunc, effective_window(window, b, vs), dip)
     cheap = _Cheap(t, c, t_in, t_out, win)
 
     args = (field, b, mode, logvar_mode, normalize_depth)
@@ -360,7 +362,7 @@ def render_surface_guided(
     mode: str = "per_sample",
     n_samples: int = 8,
     n_free: int = 2,
-    window: tuple[float, float] = (5.0, 4.0),
+    window: tuple[float, float] = (7.0, 6.0),
     step: float = 0.5,
     dip_level: float | None | str = "auto",
     chunk: int = 4096,

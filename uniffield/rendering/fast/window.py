@@ -20,8 +20,23 @@ SLOPE_RANGE = (0.25, 1.0)
 #: Window samples sit at ``surface + sign(x) |x|^WINDOW_POWER * (front or back)`` for ``n_samples``
 #: evenly spaced ``x`` in ``[-1, 1]``: denser near the surface, where the weights peak.
 WINDOW_POWER = 2.0
+#: The sample window's smallest (front, back) half-widths, voxels (see
+#: :func:`effective_window`).
+MIN_WINDOW_VOXELS = (1.0, 0.8)
 #: The window starts where the cached TSDF drops below at most this level.
 MAX_FRONT_LEVEL = 0.9
+
+
+def effective_window(
+    window: tuple[float, float], beta: float, voxel_size: float
+) -> tuple[float, float]:
+    """The window's ``(front, back)`` half-widths in betas: ``window``, widened to at least
+    :data:`MIN_WINDOW_VOXELS` voxels (the cached TSDF's crossing can be a fraction of a voxel off
+    the decoded field's, so a window of a few betas misses the surface when beta is small)."""
+    return (
+        max(float(window[0]), MIN_WINDOW_VOXELS[0] * voxel_size / beta),
+        max(float(window[1]), MIN_WINDOW_VOXELS[1] * voxel_size / beta),
+    )
 
 
 def _first(mask: Tensor) -> tuple[Tensor, Tensor]:
