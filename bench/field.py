@@ -199,7 +199,7 @@ def accuracy(args, beta_scale: float = 1.0) -> None:
     scene, frames = scene_frames(30, 160, 120, "test", 1, noise=True)
     field = FeatureField.from_checkpoint(args.checkpoint, grid=scene_grid(scene, 0.08, 4))
     if beta_scale != 1.0:
-        set_beta(field, float(field.model.renderer.beta) * beta_scale)
+        set_beta(field, float(field.model.renderer.beta.detach()) * beta_scale)
     for f in frames[::2]:
         field.integrate(f)
     rows = []
@@ -233,7 +233,7 @@ def accuracy(args, beta_scale: float = 1.0) -> None:
                     "views": len(sel),
                     "size": [320, 240],
                     **{k: round(v, 4) for k, v in med.items()},
-                    "beta": round(float(field.model.renderer.beta), 5),
+                    "beta": round(float(field.model.renderer.beta.detach()), 5),
                     "beta_scale": beta_scale,
                     "goal": "|psnr_gap| <= 0.5 dB on every view, feature_cos <= 0.01",
                 }
@@ -285,6 +285,9 @@ def peak(args) -> None:
 
 
 def main() -> None:
+    from uniffield.threads import tune_allocator
+
+    tune_allocator()  # as the commands do (uniffield/threads.py)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument(

@@ -123,6 +123,9 @@ def measure(frames, grid, vs, trunc, depth_max, args, threads_setting) -> dict:
 
 
 def main() -> None:
+    from uniffield.threads import tune_allocator
+
+    tune_allocator()  # as the commands do (uniffield/threads.py)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--frames", type=int, default=50)

@@ -206,6 +206,9 @@ def room_compare(args) -> dict:
 
 
 def main() -> None:
+    from uniffield.threads import tune_allocator
+
+    tune_allocator()  # as the commands do (uniffield/threads.py)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=600)
     ap.add_argument("--voxel", type=float, default=0.04)

@@ -58,3 +58,14 @@ def test_governor_does_not_count_its_own_process():
     assert gov.others_busy < before + 0.5
     with pytest.raises(ConfigError, match="interval_s"):
         threads.ThreadGovernor(interval_s=0)
+
+
+def test_tune_allocator_switch(monkeypatch):
+    monkeypatch.setenv("UNIFFIELD_MALLOC", "default")
+    assert threads.tune_allocator() is False
+    monkeypatch.delenv("UNIFFIELD_MALLOC")
+    import ctypes.util
+
+    # on glibc (this project's Linux machines) the settings are accepted
+    if ctypes.util.find_library("c") and "glibc" in " ".join(__import__("platform").libc_ver()):
+        assert threads.tune_allocator() is True

@@ -182,8 +182,9 @@ def _hydra_command(name: str, args: list[str]) -> int:
         fn: Callable[[DictConfig], Any] = importlib.import_module(f"uniffield.commands.{name}").run
         logging.captureWarnings(True)  # warnings (skipped frames...) into the run's log too
         try:
-            from uniffield.threads import configure_threads
+            from uniffield.threads import configure_threads, tune_allocator
 
+            tune_allocator()
             configure_threads(cfg.get("threads"))  # fuse, eval, render, ...: auto
             result["value"] = fn(cfg)
         except UniFFieldError as e:

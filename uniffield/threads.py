@@ -13,6 +13,13 @@ The commands apply it through the ``threads`` setting of every primary config: `
 governor, re-evaluated as frames stream), an integer (that many threads, fixed) or ``null``
 (torch's own default, every core).
 
+:func:`tune_allocator` keeps glibc's ``malloc`` from handing each multi-megabyte temporary back
+to the operating system and faulting it in again: a frame's fusion allocates and frees its
+working tensors chunk after chunk, and with glibc's defaults a 640x480 frame into a 240x240x96
+field took 0.56 s (280 000 page faults for 7 frames) against 0.36 s (800) with the allocator
+tuned (one thread, ``bench/field.py``'s set-up). The commands apply it at start
+(``UNIFFIELD_MALLOC=default`` leaves glibc's defaults).
+
 >>> gov = ThreadGovernor(interval_s=0.05)
 >>> 1 <= gov.threads <= available_cores()
 True
@@ -31,6 +38,32 @@ import torch
 from uniffield.errors import ConfigError
 
 log = logging.getLogger(__name__)
+
+
+#: ``mallopt`` parameters: allocations up to this size come from the heap, not fresh ``mmap``s,
+#: and up to ``TRIM_THRESHOLD`` of freed heap memory is kept for reuse.
+MMAP_THRESHOLD = 32 << 20
+TRIM_THRESHOLD = 1 << 30
+
+
+def tune_allocator() -> bool:
+    """Tune glibc's ``malloc`` for large, short-lived tensors (see the module docstring).
+
+    Returns whether it was applied: not off glibc (macOS, musl), nor with
+    ``UNIFFIELD_MALLOC=default``. The process's resident memory then stays near its peak after
+    large frees (up to :data:`TRIM_THRESHOLD` more than it would otherwise hold).
+    """
+    if os.environ.get("UNIFFIELD_MALLOC", "tuned").strip().lower() == "default":
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+        ok = libc.mallopt(m_mmap_threshold, MMAP_THRESHOLD) == 1
+        return bool(libc.mallopt(m_trim_threshold, TRIM_THRESHOLD) == 1 and ok)
+    except (OSError, AttributeError):
+        return False
 
 
 def available_cores() -> int:
