@@ -159,3 +159,12 @@ def test_registered_and_configured() -> None:
     assert isinstance(b, SparseBackend) and b.max_gb == 0.5 and b.dtype == torch.float16
     with pytest.raises(InputError, match="max_gb"):
         SparseBackend(VoxelGrid((0, 0, 0), 0.05, (8, 8, 8)), max_gb=0)
+
+
+def test_feature_fusion_needs_live_volumes() -> None:
+    from uniffield.fusion.features import FeatureFusion
+
+    grid = VoxelGrid((0, 0, 0), 0.05, (8, 8, 8))
+    FeatureFusion(DenseBackend(grid), 4)  # live volumes: fine
+    with pytest.raises(InputError, match="backend=dense"):
+        FeatureFusion(SparseBackend(grid), 4)

@@ -76,6 +76,9 @@ def check_memory_budget(
 class VolumeBackend(ABC):
     """Storage of named voxel volumes and TSDF + colour fusion into them.
 
+    :attr:`live_volumes` says whether :meth:`volume` returns the storage itself (writes reach
+    the backend: the dense backend) or a dense copy (the sparse one).
+
     Args:
         grid: the voxel grid.
         truncation: truncation distance in voxels (metres: ``truncation * grid.voxel_size``).
@@ -87,6 +90,9 @@ class VolumeBackend(ABC):
         device: torch device of the volumes.
         dtype: storage dtype of the float volumes (arithmetic is float32).
     """
+
+    #: :meth:`volume` returns live storage (see the class docstring).
+    live_volumes: bool = True
 
     def __init__(
         self,

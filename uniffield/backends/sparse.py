@@ -139,6 +139,9 @@ class SparseBackend(VolumeBackend):
     (0, torch.Size([16, 16, 16]))
     """
 
+    #: :meth:`volume` returns dense copies.
+    live_volumes = False
+
     def __init__(
         self,
         grid: VoxelGrid,

@@ -698,6 +698,11 @@ class FeatureFusion:
             raise InputError(
                 f"FeatureFusion: block_size and chunk must be >= 1, got {block_size}, {chunk}"
             )
+        if not getattr(backend, "live_volumes", True):
+            raise InputError(
+                f"FeatureFusion: the {type(backend).__name__} backend's volumes are copies, not "
+                "live storage; feature fusion needs a dense backend (backend=dense)"
+            )
         self.backend = backend
         self.grid = backend.grid
         self.device = backend.device
