@@ -212,14 +212,43 @@ class VolumeBackend(ABC):
     def state_dict(self) -> dict[str, Tensor]:
         """Plain tensors: every volume as ``volumes.<name>``, the grid and the settings."""
         sd: dict[str, Tensor] = {f"volumes.{k}": v for k, v in self._volumes.items()}
-        sd["grid.origin"] = torch.tensor(self.grid.origin, dtype=torch.float64)
-        sd["grid.voxel_size"] = torch.tensor(self.grid.voxel_size, dtype=torch.float64)
-        sd["grid.dims"] = torch.tensor(self.grid.dims, dtype=torch.int64)
-        sd["frames_integrated"] = torch.tensor(self.frames_integrated, dtype=torch.int64)
-        sd["settings"] = torch.tensor(
-            [self.truncation, self.max_weight, self.depth_min, self.depth_max], dtype=torch.float64
-        )
-        return sd
+        return {**sd, **self._state_header()}
+
+    def _state_header(self) -> dict[str, Tensor]:
+        """The entries of every backend's state: the grid, the frame count and the settings."""
+        return {
+            "grid.origin": torch.tensor(self.grid.origin, dtype=torch.float64),
+            "grid.voxel_size": torch.tensor(self.grid.voxel_size, dtype=torch.float64),
+            "grid.dims": torch.tensor(self.grid.dims, dtype=torch.int64),
+            "frames_integrated": torch.tensor(self.frames_integrated, dtype=torch.int64),
+            "settings": torch.tensor(
+                [self.truncation, self.max_weight, self.depth_min, self.depth_max],
+                dtype=torch.float64,
+            ),
+        }
+
+    @staticmethod
+    def _state_grid(state: dict[str, Any], who: str) -> VoxelGrid:
+        """The grid of a state.
+
+        Raises:
+            InputError: naming ``who`` and the missing key.
+        """
+        try:
+            return VoxelGrid(
+                tuple(torch.as_tensor(state["grid.origin"]).tolist()),
+                float(state["grid.voxel_size"]),
+                tuple(torch.as_tensor(state["grid.dims"]).tolist()),
+            )
+        except KeyError as e:
+            raise InputError(f"{who}: missing key {e}") from None
+
+    def _restore_header(self, state: dict[str, Any]) -> None:
+        """The settings and the frame count of a state (after it was checked)."""
+        if "settings" in state:
+            s = torch.as_tensor(state["settings"]).tolist()
+            self.truncation, self.max_weight, self.depth_min, self.depth_max = map(float, s)
+        self.frames_integrated = int(state.get("frames_integrated", 0))
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` output (volumes are copied to this backend's device).
@@ -228,14 +257,7 @@ class VolumeBackend(ABC):
             InputError: when the state's grid differs from this backend's or a volume has the
                 wrong spatial shape.
         """
-        try:
-            grid = VoxelGrid(
-                tuple(torch.as_tensor(state["grid.origin"]).tolist()),
-                float(state["grid.voxel_size"]),
-                tuple(torch.as_tensor(state["grid.dims"]).tolist()),
-            )
-        except KeyError as e:
-            raise InputError(f"backend state: missing key {e}") from None
+        grid = self._state_grid(state, "backend state")
         if grid != self.grid:
             raise InputError(f"backend state: grid {grid} differs from this backend's {self.grid}")
         vols = {k[len("volumes.") :]: v for k, v in state.items() if k.startswith("volumes.")}
@@ -246,7 +268,4 @@ class VolumeBackend(ABC):
                     f"expected (C, {', '.join(map(str, self.grid.dims))})"
                 )
         self._volumes = {k: v.to(self.device).clone() for k, v in vols.items()}
-        if "settings" in state:
-            s = torch.as_tensor(state["settings"]).tolist()
-            self.truncation, self.max_weight, self.depth_min, self.depth_max = map(float, s)
-        self.frames_integrated = int(state.get("frames_integrated", 0))
+        self._restore_header(state)

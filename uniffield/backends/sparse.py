@@ -402,15 +402,8 @@ class SparseBackend(VolumeBackend):
         sd: dict[str, Tensor] = {f"pools.{k}": self.volume_pool(k) for k in self._volumes}
         sd["hash.keys"] = self._hash.keys
         sd["hash.slots"] = self._hash.slots
-        sd["grid.origin"] = torch.tensor(self.grid.origin, dtype=torch.float64)
-        sd["grid.voxel_size"] = torch.tensor(self.grid.voxel_size, dtype=torch.float64)
-        sd["grid.dims"] = torch.tensor(self.grid.dims, dtype=torch.int64)
         sd["block_size"] = torch.tensor(self.block_size, dtype=torch.int64)
-        sd["frames_integrated"] = torch.tensor(self.frames_integrated, dtype=torch.int64)
-        sd["settings"] = torch.tensor(
-            [self.truncation, self.max_weight, self.depth_min, self.depth_max], dtype=torch.float64
-        )
-        return sd
+        return {**sd, **self._state_header()}
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         """Restore :meth:`state_dict` output.
@@ -418,12 +411,8 @@ class SparseBackend(VolumeBackend):
         Raises:
             InputError: a state of another grid or block size, or inconsistent pools and hash.
         """
+        grid = self._state_grid(state, "sparse backend state")
         try:
-            grid = VoxelGrid(
-                tuple(torch.as_tensor(state["grid.origin"]).tolist()),
-                float(state["grid.voxel_size"]),
-                tuple(torch.as_tensor(state["grid.dims"]).tolist()),
-            )
             keys = torch.as_tensor(state["hash.keys"]).to(self.device, torch.long)
             slots = torch.as_tensor(state["hash.slots"]).to(self.device, torch.long)
             bsz = int(state["block_size"])
@@ -464,9 +453,7 @@ class SparseBackend(VolumeBackend):
                 segs.append(seg)
             self._segments[name] = segs
         self._hash.keys, self._hash.slots = keys.clone(), slots.clone()
-        s = torch.as_tensor(state["settings"]).tolist()
-        self.truncation, self.max_weight, self.depth_min, self.depth_max = map(float, s)
-        self.frames_integrated = int(state.get("frames_integrated", 0))
+        self._restore_header(state)
 
 
 def weld(parts: list[Mesh], tol: float) -> Mesh:
