@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
+from uniffield.errors import InputError
 from uniffield.types import Camera, Mesh, RGBDFrame
 
 
@@ -26,6 +28,18 @@ class Scene(ABC):
     @abstractmethod
     def get_frame(self, index: int) -> RGBDFrame:
         """Frame ``index`` (0-based). Raises :class:`uniffield.errors.InputError` on bad data."""
+
+    def check_index(self, index: Any) -> int:
+        """``index`` as an ``int`` in ``[0, len(self))``.
+
+        Raises:
+            InputError: naming the scene, for a non-integer or out-of-range index.
+        """
+        if isinstance(index, bool) or not isinstance(index, int | np.integer):
+            raise InputError(f"{self.name}: frame index must be an integer, got {index!r}")
+        if not 0 <= index < len(self):
+            raise InputError(f"{self.name}: frame index {index} out of range [0, {len(self)})")
+        return int(index)
 
     def __iter__(self) -> Iterator[RGBDFrame]:
         for i in range(len(self)):

@@ -1004,13 +1004,7 @@ class SyntheticFloor(Scene):
         Raises:
             InputError: when ``index`` is out of range.
         """
-        if isinstance(index, bool) or not isinstance(index, int | np.integer):
-            raise InputError(f"{self.name}: frame index must be an integer, got {index!r}")
-        if not 0 <= index < self.num_frames:
-            raise InputError(
-                f"{self.name}: frame index {index} out of range [0, {self.num_frames})"
-            )
-        index = int(index)
+        index = self.check_index(index)
         pose = self.poses[index]
         out = self.renderer().render(self.intrinsics, pose, self.width, self.height, self.depth_max)
         cam = Camera(self.intrinsics.copy(), self.width, self.height, pose.copy())

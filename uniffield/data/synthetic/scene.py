@@ -223,13 +223,7 @@ class SyntheticScene(Scene):
         Raises:
             InputError: when ``index`` is out of range.
         """
-        if isinstance(index, bool) or not isinstance(index, int | np.integer):
-            raise InputError(f"{self.name}: frame index must be an integer, got {index!r}")
-        if not 0 <= index < self.num_frames:
-            raise InputError(
-                f"{self.name}: frame index {index} out of range [0, {self.num_frames})"
-            )
-        index = int(index)
+        index = self.check_index(index)
         path = self.frame_path(index)
         data = self._load(path) if path is not None else None
         if data is None:
