@@ -175,8 +175,7 @@ class SparseBackend(VolumeBackend):
         #: voxels updated by the last :meth:`integrate`.
         self.last_updated = 0
         super().__init__(grid, truncation, max_weight, depth_min, depth_max, device, dtype)
-        r = torch.arange(self.block_size, device=self.device)
-        self._local = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)
+        self._local = fusion.block_offsets(self.block_size, self.device)
         bs = self.block_size
         self._local_lin = fusion.linear_index(self._local, (bs, bs, bs))
 

@@ -42,7 +42,6 @@ from torch import Tensor
 from uniffield.errors import InputError
 from uniffield.fusion import tsdf as tsdf_fusion
 from uniffield.fusion.features import (
-    block_voxel_coords,
     coords_points_camera,
     feature_intrinsics,
     project_camera_points,
@@ -345,7 +344,7 @@ class InputStatistics:
         per = max(1, fuse_chunk(dev) // bs**3)
         for start in range(0, blocks.shape[0], per):
             chunk = blocks[start : start + per]
-            index, coords, inside = block_voxel_coords(chunk, bs, grid.dims)
+            index, coords, inside = tsdf_fusion.block_voxel_coords(chunk, bs, grid.dims)
             pts = coords_points_camera(grid, cam, coords, dev)
             proj = project_camera_points(pts, k, feat_hw, m.depth_min, m.depth_max)
             valid = proj.valid if inside is None else proj.valid & inside
@@ -356,8 +355,9 @@ class InputStatistics:
             self.mark_blocks(chunk, valid)
 
     def mark_blocks(self, blocks: Tensor, changed: Tensor) -> None:
-        """Mark as changed the ``(B, 3)`` blocks (of :attr:`block_size`) whose voxels, laid out as
-        :func:`block_voxel_coords` lays them, have a ``changed`` ``(B * bs^3,)`` entry."""
+        """Mark as changed the ``(B, 3)`` blocks (of :attr:`block_size`) whose voxels, laid out
+        as :func:`~uniffield.fusion.tsdf.block_voxel_coords` lays them, have a ``changed``
+        ``(B * bs^3,)`` entry."""
         hit = blocks[changed.view(blocks.shape[0], -1).any(dim=1)]
         self.dirty[hit[:, 0], hit[:, 1], hit[:, 2]] = True
 
@@ -375,14 +375,12 @@ class InputStatistics:
         tsdf, weight = self.tsdf.view(-1), self.weight.view(-1)
         color = None if self.color is None else self.color.view(3, -1)
         per = max(1, fuse_chunk(dev) // bs**3)
-        local = None
+        local = tsdf_fusion.block_offsets(bs, dev).float()[None]  # offsets inside a block
         for start in range(0, blocks.shape[0], per):
             chunk = blocks[start : start + per]
-            index, coords, inside = block_voxel_coords(chunk, bs, grid.dims)
-            if local is None:
-                local = coords[: bs**3] - coords[:1]  # offsets inside a block
+            index, _, inside = tsdf_fusion.block_voxel_coords(chunk, bs, grid.dims)
             base = (chunk * bs).float()[:, None, :]
-            pts = tsdf_fusion.voxel_camera_points(base, local.float()[None], a, b).view(-1, 3)
+            pts = tsdf_fusion.voxel_camera_points(base, local, a, b).view(-1, 3)
             before = weight.index_select(0, index)
             tsdf_fusion.integrate_voxels(
                 tsdf, weight, color, index, pts, ff, trunc_m, math.inf, inside

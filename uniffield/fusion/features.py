@@ -55,7 +55,7 @@ from torch import Tensor
 
 from uniffield.backends.base import VolumeBackend
 from uniffield.errors import InputError
-from uniffield.fusion.tsdf import affine_points, index_to_camera, linear_index
+from uniffield.fusion.tsdf import affine_points, block_offsets, index_to_camera, linear_index
 from uniffield.geometry.projection import as_tensor, nearest_pixel, project_points
 from uniffield.networks.sampling import grid_sample_points
 from uniffield.types import Camera, VoxelGrid, scale_intrinsics
@@ -282,33 +282,9 @@ def visible_blocks(
     return blocks[(reach >= -tol).all(dim=1)]
 
 
-def block_voxel_coords(
-    blocks: Tensor, block_size: int, dims: tuple[int, int, int]
-) -> tuple[Tensor, Tensor, Tensor | None]:
-    """Every voxel of ``(B, 3)`` blocks, block by block (``bs^3`` voxels each, C order inside).
-
-    Returns:
-        ``(index, coords, inside)``: ``(B * bs^3,)`` int64 C-order linear indices, their
-        ``(B * bs^3, 3)`` coordinates and a ``(B * bs^3,)`` bool mask of the voxels inside the
-        grid (``None`` when the grid's dims are multiples of ``block_size``, so all are); indices
-        of voxels outside are 0 (legal, to be masked).
-    """
-    dev = blocks.device
-    r = torch.arange(block_size, device=dev)
-    local = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)
-    base = blocks * block_size
-    coords = (base[:, None, :] + local[None]).reshape(-1, 3)
-    index = (linear_index(base, dims)[:, None] + linear_index(local, dims)[None]).reshape(-1)
-    if not any(s % block_size for s in dims):
-        return index, coords, None
-    inside = (coords < torch.tensor(dims, device=dev)).all(dim=-1)
-    return torch.where(inside, index, 0), coords, inside
-
-
 def block_voxels(blocks: Tensor, block_size: int, dims: tuple[int, int, int]) -> Tensor:
     """``(M,)`` int64 C-order linear indices of the voxels of ``(B, 3)`` blocks, inside the grid."""
-    r = torch.arange(block_size, device=blocks.device)
-    local = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)
+    local = block_offsets(block_size, blocks.device)
     coords = (blocks[:, None, :] * block_size + local[None]).reshape(-1, 3)
     inside = (coords < torch.tensor(dims, device=blocks.device)).all(dim=-1)
     return linear_index(coords[inside], dims)

@@ -461,10 +461,32 @@ def _mark_boxes(lo: Tensor, hi: Tensor, nb: list[int]) -> Tensor:
     return (count > 0).nonzero()
 
 
-def _block_offsets(block_size: int, device: torch.device) -> Tensor:
+def block_offsets(block_size: int, device: str | torch.device = "cpu") -> Tensor:
+    """``(bs^3, 3)`` int64 offsets of a block's voxels from its corner, in C order."""
     r = torch.arange(block_size, device=device)
     g = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1)
-    return g.reshape(-1, 3)  # [bs^3, 3]
+    return g.reshape(-1, 3)
+
+
+def block_voxel_coords(
+    blocks: Tensor, block_size: int, dims: tuple[int, int, int]
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Every voxel of ``(B, 3)`` blocks, block by block (``bs^3`` voxels each, C order inside).
+
+    Returns:
+        ``(index, coords, inside)``: ``(B * bs^3,)`` int64 C-order linear indices, their
+        ``(B * bs^3, 3)`` coordinates and a ``(B * bs^3,)`` bool mask of the voxels inside the
+        grid (``None`` when the grid's dims are multiples of ``block_size``, so all are); indices
+        of voxels outside are 0 (legal, to be masked).
+    """
+    local = block_offsets(block_size, blocks.device)
+    base = blocks * block_size
+    coords = (base[:, None, :] + local[None]).reshape(-1, 3)
+    index = (linear_index(base, dims)[:, None] + linear_index(local, dims)[None]).reshape(-1)
+    if not any(s % block_size for s in dims):
+        return index, coords, None
+    inside = (coords < torch.tensor(dims, device=blocks.device)).all(dim=-1)
+    return torch.where(inside, index, 0), coords, inside
 
 
 def integrate_surface_blocks(
@@ -495,16 +517,9 @@ def integrate_surface_blocks(
     blocks = surface_blocks(frame, grid, truncation, block_size, tile)
     if blocks.numel() == 0:
         return 0
-    dev = tsdf.device
-    local = _block_offsets(block_size, dev)  # [L, 3]
+    local = block_offsets(block_size, tsdf.device)  # [L, 3]
     base = blocks * block_size  # [B, 3]
     a, b = index_to_camera(grid, frame.world_to_camera)
     cam = voxel_camera_points(base.float()[:, None, :], local.float()[None], a, b).view(-1, 3)
-    lin = (linear_index(base, grid.dims)[:, None] + linear_index(local, grid.dims)[None]).view(-1)
-    mask = None
-    if any(s % block_size for s in grid.dims):
-        dims = torch.tensor(grid.dims, device=dev)
-        coords = base[:, None, :] + local[None]
-        mask = (coords < dims).all(dim=-1).view(-1)
-        lin = torch.where(mask, lin, 0)  # keep indices legal; masked out below
+    lin, _, mask = block_voxel_coords(blocks, block_size, grid.dims)  # outside: masked below
     return integrate_voxels(tsdf, weight, color, lin, cam, frame, truncation, max_weight, mask)
