@@ -58,19 +58,34 @@ def make_scene(args):
     )
 
 
+def fuse_timed(scene, integrate, prepare=None) -> list[float]:
+    """Render every frame of ``scene``, ``prepare`` it (untimed) and time ``integrate`` on it;
+    the seconds per frame. The thread governor re-measures between frames."""
+    from uniffield.threads import tick
+
+    times = []
+    for i in range(len(scene)):
+        frame = scene.get_frame(i)
+        item = frame if prepare is None else prepare(frame)
+        tick()
+        t = time.perf_counter()
+        integrate(item)
+        times.append(time.perf_counter() - t)
+    return times
+
+
 def child(args) -> None:
     """Runs in a child process: fuse the floor with ``args.child``; one JSON line."""
     import torch
 
     from uniffield.geometry.mesh import write_ply
-    from uniffield.threads import configure_threads, tick
+    from uniffield.threads import configure_threads
     from uniffield.types import VoxelGrid
 
     configure_threads("auto")  # as uniffield fuse does: the cores other processes leave free
     scene = make_scene(args)
     lo, hi = scene.bounds()
     vs = args.voxel
-    times: list[float] = []
     rss0 = vm_kb("VmRSS")
     if args.child == "ours":
         from uniffield.backends.sparse import SparseBackend
@@ -83,26 +98,16 @@ def child(args) -> None:
             depth_max=args.depth_max,
             max_gb=args.max_gb,
         )
-        for i in range(len(scene)):
-            f = scene.get_frame(i)
-            tick()
-            t = time.perf_counter()
-            b.integrate(f)
-            times.append(time.perf_counter() - t)
+        times = fuse_timed(scene, b.integrate)
         mesh = b.extract_mesh()
         volume = b.memory_bytes()
-        observed = 0
-        w = b.volume_pool("weight")[0, : b.num_blocks * b.voxels_per_block]
-        observed = int((w > 0).sum())
+        observed = int((b.volume_pool("weight") > 0).sum())  # the allocated blocks' voxels
     elif args.child == "open3d":
         from uniffield.fusion.open3d_reference import Open3DFusion
 
         fusion = Open3DFusion(vs, truncation=3.0, depth_max=args.depth_max, block_count=10000)
-        for i in range(len(scene)):
-            prepared = fusion.prepare(scene.get_frame(i))
-            t = time.perf_counter()
-            fusion.integrate_prepared(*prepared)
-            times.append(time.perf_counter() - t)
+        # the conversion to Open3D's images is not timed
+        times = fuse_timed(scene, lambda p: fusion.integrate_prepared(*p), fusion.prepare)
         mesh = fusion.extract_mesh()
         hm = fusion.vbg.hashmap()
         block_bytes = 8**3 * (1 + 1 + 3) * 4
@@ -111,6 +116,7 @@ def child(args) -> None:
         observed = int((wt[: int(hm.size())] > 0).sum()) if wt.size else 0
     elif args.child == "learned":
         from uniffield.field import FeatureField
+        from uniffield.model import resolve_image_size
         from uniffield.shipped import checkpoint_path
 
         field = FeatureField.from_checkpoint(
@@ -118,13 +124,9 @@ def child(args) -> None:
             grid=VoxelGrid.from_bounds(tuple(lo), tuple(hi), vs),
             dtype=torch.float16,
         )
-        field.model.image_size = tuple(field.config["model"].get("image_size") or (160, 120))
-        for i in range(len(scene)):
-            f = scene.get_frame(i)
-            tick()
-            t = time.perf_counter()
-            field.integrate(f)
-            times.append(time.perf_counter() - t)
+        # the encoder at the checkpoint's training size, as uniffield fuse does
+        field.model.image_size = resolve_image_size("trained", field.config)
+        times = fuse_timed(scene, field.integrate)
         t = time.perf_counter()
         mesh = field.mesh(color=None)
         times_refine = time.perf_counter() - t

@@ -172,9 +172,8 @@ def configure_threads(value: Any, key: str = "threads") -> ThreadGovernor | None
     if isinstance(value, str) and value.strip().lower() == "auto":
         _CURRENT = ThreadGovernor()
         return _CURRENT
-    if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
-        raise ConfigError(f"{key}: expected auto, null or a number of threads >= 1, got {value!r}")
-    if int(value) < 1:
+    number = not isinstance(value, bool) and isinstance(value, int | float)
+    if not number or int(value) != value or int(value) < 1:
         raise ConfigError(f"{key}: expected auto, null or a number of threads >= 1, got {value!r}")
     torch.set_num_threads(int(value))
     return None
