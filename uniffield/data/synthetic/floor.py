@@ -53,12 +53,9 @@ from uniffield.data.synthetic.layout import (
     Rect,
     Room,
     SceneObject,
-    _box,
     _Builder,
-    _local_rect_to_world,
     _Mats,
     _rect_overlap,
-    transform,
 )
 from uniffield.data.synthetic.materials import Material
 from uniffield.data.synthetic.paths import look_pose
@@ -722,38 +719,12 @@ def _door_edge(room: PlanRoom, door: Door) -> tuple[int, float] | None:
 def _wall_decor(b: _Builder, room: PlanRoom) -> None:
     """Windows (some with a radiator below) on the room's exterior walls and pictures on any
     wall, in the single-room generator's style (``_Builder.wall_items`` without its door)."""
-    rng, m, r = b.rng, b.mats, room.room
+    rng, r = b.rng, room.room
     ext = [k for k in range(4) if room.exterior[k]]
     for _ in range(int(rng.integers(1, 4)) if ext else 0):
-        ww = rng.uniform(0.8, 1.5)
-        z1 = min(2.2, r.height - 0.25)
-        slot = b._wall_slot(r, ww + 0.1, 0.0, z1, edge=ext[int(rng.integers(len(ext)))])
-        if slot is None:
-            continue
-        yaw, t = b._edge_frame(r, *slot)
-        frame = m.make("paint", "plain")
-        glass = Material(
-            "noise", (0.55, 0.7, 0.85), (0.8, 0.9, 1.0), 3.0, int(rng.integers(1 << 20))
-        )
-        parts: list[tuple[Primitive, Material]] = [
-            (transform(_box(-ww / 2, -0.02, 0.9, ww / 2, 0.02, z1), yaw, t), glass),
-            (transform(_box(-ww / 2 - 0.05, -0.02, 0.86, ww / 2 + 0.05, 0.08, 0.9), yaw, t), frame),
-        ]
-        b.add("window", parts)
-        if rng.random() < 0.6:
-            rad = _box(-ww / 2 + 0.05, 0.0, 0.15, ww / 2 - 0.05, 0.1, 0.65)
-            b.add("radiator", [(transform(rad, yaw, t), m.make("paint", "stripes", 0.1, 20.0))])
-            b.footprints.append(_local_rect_to_world((-ww / 2, 0.0, ww / 2, 0.12), yaw, t))
+        b.window(r, edges=ext)
     for _ in range(int(rng.integers(1, 4))):
-        pw, ph = rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.7)
-        zc = rng.uniform(1.4, 1.7)
-        slot = b._wall_slot(r, pw, zc - ph / 2, zc + ph / 2)
-        if slot is None:
-            continue
-        yaw, t = b._edge_frame(r, *slot)
-        pat = str(rng.choice(["marble", "stripes", "noise"]))
-        pic = _box(-pw / 2, -0.01, zc - ph / 2, pw / 2, 0.02, zc + ph / 2)
-        b.add("picture", [(transform(pic, yaw, t), m.make("bright", pat, 0.6, 6.0))])
+        b.picture(r)
 
 
 def _keep_out(plan: FloorPlan, path: ScanPath) -> list[Rect]:

@@ -617,57 +617,50 @@ class _Builder:
             self.footprints.append(_local_rect_to_world((-0.55, 0.0, 0.55, 1.0), yaw, t))
         # windows (with a sill and sometimes a radiator below)
         for _ in range(int(rng.integers(1, 3))):
-            ww = rng.uniform(0.8, 1.5)
-            z1 = min(2.2, room.height - 0.25)
-            slot = self._wall_slot(room, ww + 0.1, 0.0, z1)
-            if slot is None:
-                continue
-            yaw, t = self._edge_frame(room, *slot)
-            frame = m.make("paint", "plain")
-            glass = Material(
-                "noise", (0.55, 0.7, 0.85), (0.8, 0.9, 1.0), 3.0, int(rng.integers(1 << 20))
-            )
-            parts = [
-                (transform(_box(-ww / 2, -0.02, 0.9, ww / 2, 0.02, z1), yaw, t), glass),
-                (
-                    transform(_box(-ww / 2 - 0.05, -0.02, 0.86, ww / 2 + 0.05, 0.08, 0.9), yaw, t),
-                    frame,
-                ),
-            ]
-            self.add("window", parts)
-            if rng.random() < 0.6:
-                rad = [
-                    (
-                        transform(
-                            _box(-ww / 2 + 0.05, 0.0, 0.15, ww / 2 - 0.05, 0.1, 0.65), yaw, t
-                        ),
-                        m.make("paint", "stripes", 0.1, 20.0),
-                    )
-                ]
-                self.add("radiator", rad)
-                self.footprints.append(_local_rect_to_world((-ww / 2, 0.0, ww / 2, 0.12), yaw, t))
+            self.window(room)
         # pictures
         for _ in range(int(rng.integers(1, 4))):
-            pw, ph = rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.7)
-            zc = rng.uniform(1.4, 1.7)
-            if zc + ph / 2 > room.height - 0.1:
-                continue
-            slot = self._wall_slot(room, pw, zc - ph / 2, zc + ph / 2)
-            if slot is None:
-                continue
-            yaw, t = self._edge_frame(room, *slot)
-            pat = str(rng.choice(["marble", "stripes", "noise"]))
-            self.add(
-                "picture",
-                [
-                    (
-                        transform(
-                            _box(-pw / 2, -0.01, zc - ph / 2, pw / 2, 0.02, zc + ph / 2), yaw, t
-                        ),
-                        m.make("bright", pat, 0.6, 6.0),
-                    )
-                ],
-            )
+            self.picture(room)
+
+    def window(self, room: Room, edges: list[int] | None = None) -> None:
+        """One try at a window (glass, sill, and 60 % of the time a radiator below it) on a free
+        stretch of wall (of a wall drawn from ``edges`` when given)."""
+        rng, m = self.rng, self.mats
+        ww = rng.uniform(0.8, 1.5)
+        z1 = min(2.2, room.height - 0.25)
+        edge = None if edges is None else edges[int(rng.integers(len(edges)))]
+        slot = self._wall_slot(room, ww + 0.1, 0.0, z1, edge=edge)
+        if slot is None:
+            return
+        yaw, t = self._edge_frame(room, *slot)
+        frame = m.make("paint", "plain")
+        glass = Material(
+            "noise", (0.55, 0.7, 0.85), (0.8, 0.9, 1.0), 3.0, int(rng.integers(1 << 20))
+        )
+        parts: list[tuple[Primitive, Material]] = [
+            (transform(_box(-ww / 2, -0.02, 0.9, ww / 2, 0.02, z1), yaw, t), glass),
+            (transform(_box(-ww / 2 - 0.05, -0.02, 0.86, ww / 2 + 0.05, 0.08, 0.9), yaw, t), frame),
+        ]
+        self.add("window", parts)
+        if rng.random() < 0.6:
+            rad = _box(-ww / 2 + 0.05, 0.0, 0.15, ww / 2 - 0.05, 0.1, 0.65)
+            self.add("radiator", [(transform(rad, yaw, t), m.make("paint", "stripes", 0.1, 20.0))])
+            self.footprints.append(_local_rect_to_world((-ww / 2, 0.0, ww / 2, 0.12), yaw, t))
+
+    def picture(self, room: Room) -> None:
+        """One try at a picture on a free stretch of wall, 1.4 to 1.7 m high at its centre."""
+        rng, m = self.rng, self.mats
+        pw, ph = rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.7)
+        zc = rng.uniform(1.4, 1.7)
+        if zc + ph / 2 > room.height - 0.1:
+            return
+        slot = self._wall_slot(room, pw, zc - ph / 2, zc + ph / 2)
+        if slot is None:
+            return
+        yaw, t = self._edge_frame(room, *slot)
+        pat = str(rng.choice(["marble", "stripes", "noise"]))
+        pic = _box(-pw / 2, -0.01, zc - ph / 2, pw / 2, 0.02, zc + ph / 2)
+        self.add("picture", [(transform(pic, yaw, t), m.make("bright", pat, 0.6, 6.0))])
 
     # -- furniture -------------------------------------------------------------------------
 
