@@ -319,9 +319,57 @@ class InputStatistics:
     def fuse(self, prep: PreparedFrame) -> None:
         """Fuse a prepared frame: its features, then (with depth guidance) its depth and colour;
         mark the blocks that changed."""
-        self.fuse_features(prep)
-        if self.tsdf is not None:
-            self.fuse_depth(prep)
+        fb = self.feature_blocks(prep)
+        db = self.depth_blocks(prep) if self.tsdf is not None else None
+        self.reserve(fb, db)  # a storage that allocates refuses here, before any write
+        self.fuse_features(prep, fb)
+        if db is not None:
+            self.fuse_depth(prep, db)
+
+    # the storage layout: where a frame's blocks are and where their voxels are stored (a
+    # sparse layout overrides these, :class:`uniffield.field.sparse.SparseStatistics`)
+    def frame_blocks(
+        self, camera: Camera, hw: tuple[int, int], depth_min: float, depth_max: float, bs: int
+    ) -> Tensor:
+        """``(B, 3)`` blocks of edge ``bs`` that may hold a voxel centre in the view."""
+        return frustum_blocks(self.grid, camera, hw, depth_min, depth_max, bs, self.device)
+
+    def feature_blocks(self, prep: PreparedFrame) -> Tensor:
+        """The blocks a frame's features may reach (:attr:`block_size`)."""
+        m, feats = self.model, prep.features
+        hw = (int(feats.shape[1]), int(feats.shape[2]))
+        return self.frame_blocks(prep.color_camera, hw, m.depth_min, m.depth_max, self.block_size)
+
+    def depth_blocks(self, prep: PreparedFrame) -> Tensor:
+        """The blocks (:data:`TSDF_BLOCK`) a frame's depth may reach."""
+        dcam, m = prep.depth_camera, self.model
+        hw = (dcam.height, dcam.width)
+        return self.frame_blocks(dcam, hw, 0.0, m.depth_max + self.truncation, TSDF_BLOCK)
+
+    def reserve(self, feature_blocks: Tensor, depth_blocks: Tensor | None) -> None:
+        """Make room for a frame's blocks (the dense layout holds every voxel already)."""
+
+    def block_voxels(self, blocks: Tensor, bs: int) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``(index, coords, inside)`` of the voxels of ``(B, 3)`` blocks, laid out as
+        :func:`~uniffield.fusion.tsdf.block_voxel_coords` lays them: storage rows, integer
+        voxel coordinates, and which exist (``None``: all)."""
+        return tsdf_fusion.block_voxel_coords(blocks, bs, self.grid.dims)
+
+    def flat(self) -> dict[str, Tensor | None]:
+        """The storage as flat rows: ``count (N,)``, ``mean (N, C)``, ``m2 (N, G)``, ``tsdf``,
+        ``weight (N,)``, ``color (3, N)`` (``None`` where absent)."""
+        return {
+            "count": self.count.view(-1),
+            "mean": self.mean_vm.view(-1, self.channels),
+            "m2": self.m2_vm.view(-1, self.groups),
+            "tsdf": None if self.tsdf is None else self.tsdf.view(-1),
+            "weight": None if self.weight is None else self.weight.view(-1),
+            "color": None if self.color is None else self.color.view(3, -1),
+        }
+
+    def mark_hit(self, blocks: Tensor) -> None:
+        """Mark ``(B, 3)`` blocks (of :attr:`block_size`) as changed."""
+        self.dirty[blocks[:, 0], blocks[:, 1], blocks[:, 2]] = True
 
     def mark_dirty(self, index: Tensor) -> None:
         """Mark the blocks of the ``(K,)`` flat voxel indices as changed."""
@@ -329,22 +377,24 @@ class InputStatistics:
             bc = voxel_coords(index, self.grid.dims) // self.block_size
             self.dirty[bc[:, 0], bc[:, 1], bc[:, 2]] = True
 
-    def fuse_features(self, prep: PreparedFrame) -> None:
-        """The frame's encoder features into ``V_c`` and ``V_u`` (Welford, per group)."""
+    def fuse_features(self, prep: PreparedFrame, blocks: Tensor | None = None) -> None:
+        """The frame's encoder features into ``V_c`` and ``V_u`` (Welford, per group), over
+        ``blocks`` (default :meth:`feature_blocks`)."""
         m, grid, dev = self.model, self.grid, self.device
         # channels-last storage: grid_sample's faster kernel, the same values
         feats = prep.features
         feat_hw = (int(feats.shape[1]), int(feats.shape[2]))
         cam = prep.color_camera
         bs = self.block_size
-        blocks = frustum_blocks(grid, cam, feat_hw, m.depth_min, m.depth_max, bs, dev)
+        if blocks is None:
+            blocks = self.feature_blocks(prep)
         k = feature_intrinsics(cam, feat_hw, dev).float()
-        count, mean = self.count.view(-1), self.mean_vm.view(-1, self.channels)
-        m2 = self.m2_vm.view(-1, self.groups)
+        flat = self.flat()
+        count, mean, m2 = flat["count"], flat["mean"], flat["m2"]
         per = max(1, fuse_chunk(dev) // bs**3)
         for start in range(0, blocks.shape[0], per):
             chunk = blocks[start : start + per]
-            index, coords, inside = tsdf_fusion.block_voxel_coords(chunk, bs, grid.dims)
+            index, coords, inside = self.block_voxels(chunk, bs)
             pts = coords_points_camera(grid, cam, coords, dev)
             proj = project_camera_points(pts, k, feat_hw, m.depth_min, m.depth_max)
             valid = proj.valid if inside is None else proj.valid & inside
@@ -358,27 +408,27 @@ class InputStatistics:
         """Mark as changed the ``(B, 3)`` blocks (of :attr:`block_size`) whose voxels, laid out
         as :func:`~uniffield.fusion.tsdf.block_voxel_coords` lays them, have a ``changed``
         ``(B * bs^3,)`` entry."""
-        hit = blocks[changed.view(blocks.shape[0], -1).any(dim=1)]
-        self.dirty[hit[:, 0], hit[:, 1], hit[:, 2]] = True
+        self.mark_hit(blocks[changed.view(blocks.shape[0], -1).any(dim=1)])
 
-    def fuse_depth(self, prep: PreparedFrame) -> None:
-        """The frame's depth (and colour) into ``V_d``."""
+    def fuse_depth(self, prep: PreparedFrame, blocks: Tensor | None = None) -> None:
+        """The frame's depth (and colour) into ``V_d``, over ``blocks`` (default
+        :meth:`depth_blocks`)."""
         assert self.tsdf is not None and self.weight is not None
         m, grid, dev = self.model, self.grid, self.device
         ff = tsdf_fusion.prepare_frame(prep.tsdf_frame, dev, TSDF_DEPTH_MIN, m.depth_max)
         trunc_m = self.truncation
-        dcam = prep.depth_camera
-        hw = (dcam.height, dcam.width)
         bs = TSDF_BLOCK
-        blocks = frustum_blocks(grid, dcam, hw, 0.0, m.depth_max + trunc_m, bs, dev)
+        if blocks is None:
+            blocks = self.depth_blocks(prep)
         a, b = tsdf_fusion.index_to_camera(grid, ff.world_to_camera)
-        tsdf, weight = self.tsdf.view(-1), self.weight.view(-1)
-        color = None if self.color is None else self.color.view(3, -1)
+        flat = self.flat()
+        tsdf, weight, color = flat["tsdf"], flat["weight"], flat["color"]
+        assert tsdf is not None and weight is not None
         per = max(1, fuse_chunk(dev) // bs**3)
         local = tsdf_fusion.block_offsets(bs, dev).float()[None]  # offsets inside a block
         for start in range(0, blocks.shape[0], per):
             chunk = blocks[start : start + per]
-            index, _, inside = tsdf_fusion.block_voxel_coords(chunk, bs, grid.dims)
+            index, _, inside = self.block_voxels(chunk, bs)
             base = (chunk * bs).float()[:, None, :]
             pts = tsdf_fusion.voxel_camera_points(base, local, a, b).view(-1, 3)
             before = weight.index_select(0, index)
@@ -402,22 +452,46 @@ class InputStatistics:
         lo = (0, 0, 0) if lo is None else tuple(int(v) for v in lo)
         hi = self.grid.dims if hi is None else tuple(int(v) for v in hi)
         sl = tuple(slice(a, b) for a, b in zip(lo, hi))
-        count = self.count[sl]
-        parts = [self.mean[(slice(None), *sl)].float()]
-        if self.tsdf is not None:
+        cs = (slice(None), *sl)
+        return self.assemble(
+            self.count[sl],
+            self.mean[cs],
+            self.m2[cs],
+            None if self.tsdf is None else self.tsdf[sl],
+            None if self.weight is None else self.weight[sl],
+            None if self.color is None else self.color[cs],
+        )
+
+    def assemble(
+        self,
+        count: Tensor,
+        mean: Tensor,
+        m2: Tensor,
+        tsdf: Tensor | None,
+        weight: Tensor | None,
+        color: Tensor | None,
+    ) -> Tensor:
+        """The model's input volumes ``(1, in_channels, x, y, z)`` float32 of a box's raw
+        statistics (``count (x, y, z)``, ``mean (C, ...)``, ``m2 (G, ...)``, ``tsdf``,
+        ``weight``, ``color (3, ...)``)."""
+        parts = [mean.float()]
+        if tsdf is not None:
             from uniffield.model import guidance_tsdf
 
-            assert self.weight is not None
-            seen = (self.weight[sl] > 0)[None]
+            assert weight is not None
+            seen = (weight > 0)[None]
             m = self.model
-            tsdf = self.tsdf[sl].float()[None]
-            parts.append(guidance_tsdf(tsdf, seen, count > 0, m.unobserved_tsdf, m.occluded_tsdf))
-            if self.color is not None:
-                col = self.color[(slice(None), *sl)].float()
+            parts.append(
+                guidance_tsdf(
+                    tsdf.float()[None], seen, count > 0, m.unobserved_tsdf, m.occluded_tsdf
+                )
+            )
+            if color is not None:
+                col = color.float()
                 parts.append(torch.where(seen, col, torch.full_like(col, 0.5)))
-        var = group_variance(count, self.m2[(slice(None), *sl)], self.channels // self.groups)
+        var = group_variance(count, m2, self.channels // self.groups)
         parts += [torch.log1p(count)[None], var]
         if getattr(self.model, "weight_channels", 0):
-            assert self.weight is not None
-            parts.append(self.weight[sl].float()[None])
+            assert weight is not None
+            parts.append(weight.float()[None])
         return torch.cat(parts, dim=0)[None]
