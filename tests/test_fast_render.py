@@ -134,6 +134,33 @@ def test_segment_optical_depth_is_the_exact_integral() -> None:
     torch.testing.assert_close(got.double(), want, rtol=1e-4, atol=1e-7)
 
 
+def test_one_exponential_maths_equals_the_two_branch_formulas() -> None:
+    """The renderer's one-exponential ``G``, Laplace CDF and chained segments are the two-branch
+    formulas' values bit for bit (signed zeros, ties and both branches included)."""
+    from uniffield.rendering.fast.optical_depth import (
+        _chain_optical_depth,
+        _laplace_cdf,
+        _laplace_cdf_integral,
+    )
+    from uniffield.rendering.volsdf import laplace_cdf
+
+    beta = 0.03
+    gen = torch.Generator().manual_seed(0)
+    x = torch.cat([torch.randn(4000, generator=gen) * 0.1, torch.tensor([0.0, -0.0, 1.0, -1.0])])
+    neg = 0.5 * beta * torch.exp(x.clamp(max=0.0) / beta)
+    xp = x.clamp(min=0.0)
+    two_branch = torch.where(x <= 0, neg, xp + 0.5 * beta * torch.exp(-xp / beta))
+    assert torch.equal(_laplace_cdf_integral(x, beta), two_branch)
+    assert torch.equal(_laplace_cdf(x, beta), laplace_cdf(x, beta))
+    # knots: random, repeated (equal ends, the midpoint branch) and clamped at +-1
+    s = (torch.randn(64, 40, generator=gen) * 0.5).clamp(-1, 1) * 0.12
+    s[:, 10:20] = 0.12
+    s[:, 25] = s[:, 24]
+    length = torch.rand(64, 39, generator=gen) * 0.02
+    want = segment_optical_depth(s[:, :-1], s[:, 1:], length, beta)
+    assert torch.equal(_chain_optical_depth(s, length, beta), want)
+
+
 @pytest.mark.parametrize("mode", ["per_sample", "composite_then_decode"])
 def test_plane_matches_converged_reference(mode: str) -> None:
     """A sharp surface (beta = truncation / 10): 8 heavy samples match 2048 stratified ones."""

@@ -11,18 +11,24 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from uniffield.rendering.volsdf import laplace_cdf, laplace_cdf_density
+from uniffield.rendering.volsdf import laplace_cdf_density
 
 __all__ = ["segment_optical_depth"]
 
 
 def _laplace_cdf_integral(x: Tensor, beta: Tensor | float) -> Tensor:
     """``G(x) = integral of Psi_beta from -inf to x``: ``beta/2 exp(x/beta)`` for ``x <= 0``,
-    ``x + beta/2 exp(-x/beta)`` above."""
-    neg = 0.5 * beta * torch.exp(x.clamp(max=0.0) / beta)
-    xp = x.clamp(min=0.0)
-    pos = xp + 0.5 * beta * torch.exp(-xp / beta)
-    return torch.where(x <= 0, neg, pos)
+    ``x + beta/2 exp(-x/beta)`` above; one exponential, ``exp(-|x| / beta)``, serves both
+    branches (the same values, bit for bit, as evaluating each branch)."""
+    return x.clamp(min=0.0) + 0.5 * beta * torch.exp(-x.abs() / beta)
+
+
+def _laplace_cdf(x: Tensor, beta: Tensor | float) -> Tensor:
+    """:func:`~uniffield.rendering.volsdf.laplace_cdf`'s values (bit for bit) with one
+    exponential, for the renderer's no-gradient maths (its derivative at 0 is not the one
+    ``laplace_cdf`` documents)."""
+    half = 0.5 * torch.exp(-x.abs() / beta)
+    return torch.where(x <= 0, half, 1.0 - half)
 
 
 def segment_optical_depth(
@@ -45,11 +51,27 @@ def segment_optical_depth(
         ``(...)`` non-negative optical depths.
     """
     x0, x1 = -sdf0, -sdf1
+    g0, g1 = _laplace_cdf_integral(x0, beta), _laplace_cdf_integral(x1, beta)
+    return _segments_from_integrals(x0, x1, g0, g1, length, beta)
+
+
+def _chain_optical_depth(sdf: Tensor, length: Tensor, beta: Tensor | float) -> Tensor:
+    """``segment_optical_depth(sdf[:, :-1], sdf[:, 1:], length, beta)`` (the same values, bit for
+    bit) for the consecutive segments of ``(R, N)`` knots: ``G`` once per knot, not twice."""
+    x = -sdf
+    g = _laplace_cdf_integral(x, beta)
+    return _segments_from_integrals(x[:, :-1], x[:, 1:], g[:, :-1], g[:, 1:], length, beta)
+
+
+def _segments_from_integrals(
+    x0: Tensor, x1: Tensor, g0: Tensor, g1: Tensor, length: Tensor, beta: Tensor | float
+) -> Tensor:
+    """:func:`segment_optical_depth` from ``x = -sdf`` at the ends and ``G`` there."""
     dx = x1 - x0
     small = dx.abs() < 1e-3 * beta
     safe = torch.where(small, torch.ones_like(dx), dx)
-    mean_psi = (_laplace_cdf_integral(x1, beta) - _laplace_cdf_integral(x0, beta)) / safe
-    mean_psi = torch.where(small, laplace_cdf(0.5 * (x0 + x1), beta), mean_psi)
+    mean_psi = (g1 - g0) / safe
+    mean_psi = torch.where(small, _laplace_cdf(0.5 * (x0 + x1), beta), mean_psi)
     return (length * mean_psi.clamp(min=0.0) / beta).clamp(min=0.0)
 
 
@@ -67,7 +89,7 @@ def _optical_depth_curve(
     ``(t, tau)`` of a piecewise-linear non-decreasing function: ``tsdf = +1`` before ``t_in``
     and after ``t_out``, the cached TSDF (linear between march samples) in between."""
     s = c * truncation
-    tau = segment_optical_depth(s[:, :-1], s[:, 1:], t[:, 1:] - t[:, :-1], beta)
+    tau = _chain_optical_depth(s, t[:, 1:] - t[:, :-1], beta)
     free = float(laplace_cdf_density(torch.tensor(truncation), beta))
     c_in = free * (t_in - lo).clamp(min=0.0)
     cum = c_in[:, None] + torch.cat([torch.zeros_like(t[:, :1]), torch.cumsum(tau, dim=1)], 1)

@@ -20,11 +20,11 @@ from uniffield.errors import ConfigError, InputError
 from uniffield.rendering.fast.field import SplitField
 from uniffield.rendering.fast.march import _box_clip, _march
 from uniffield.rendering.fast.optical_depth import (
+    _chain_optical_depth,
     _curve_masses,
     _exponential_centroid,
     _interp_rows,
     _optical_depth_curve,
-    segment_optical_depth,
 )
 from uniffield.rendering.fast.window import WINDOW_POWER, _Window, _window, effective_window
 from uniffield.rendering.rays import camera_rays_torch
@@ -228,7 +228,7 @@ def _heavy_pass(
         tsdf_w = field.decode_tsdf(zw, inw)
     sdf = torch.ones(r, n_samples, dtype=t.dtype, device=t.device) * trunc
     sdf[rows] = tsdf_w.reshape(len(rows), n_samples).to(t.dtype) * trunc
-    tau_w = segment_optical_depth(sdf[:, :-1], sdf[:, 1:], tw[:, 1:] - tw[:, :-1], b)
+    tau_w = _chain_optical_depth(sdf, tw[:, 1:] - tw[:, :-1], b)
     tau_w = torch.where(win.has[:, None], tau_w, torch.zeros_like(tau_w))
     # the tail [last sample, far]: behind a crossing, the last sample's density (inside the
     # surface, whatever is left is absorbed, as in the reference); behind a dip the ray goes on
