@@ -161,6 +161,28 @@ def test_one_exponential_maths_equals_the_two_branch_formulas() -> None:
     assert torch.equal(_chain_optical_depth(s, length, beta), want)
 
 
+@pytest.mark.parametrize("shape", ["plane", "sphere"])
+def test_trimmed_march_columns_equal_the_full_width(shape: str, monkeypatch) -> None:
+    """The window read from the march's used columns only, the free space's curve up to t_a
+    only and the tails' curves on their dip rows only: the same maps as on every column."""
+    import uniffield.rendering.fast.render as fast_render
+
+    field = AnalyticField(shape).split()
+    cam = Camera(Camera.from_fov(40, 30, 30.0), 40, 30) if shape == "sphere" else _camera()
+    runs = []
+    for full in (False, True):
+        if full:
+            monkeypatch.setattr(fast_render, "_used_columns", lambda c: c.shape[1])
+            monkeypatch.setattr(fast_render, "_free_width", lambda t, t_a: t.shape[1])
+        for beta, dip in ((0.02, "auto"), (0.1, 0.9)):
+            kw = dict(beta=beta, far=4.0, dip_level=dip, surface_depth=True, chunk=300)
+            runs.append(render_surface_guided(field, cam, **kw))
+    for trimmed, full in zip(runs[:2], runs[2:], strict=True):
+        assert trimmed.keys() == full.keys()
+        for k in full:
+            np.testing.assert_allclose(trimmed[k], full[k], rtol=1e-6, atol=1e-6, err_msg=k)
+
+
 @pytest.mark.parametrize("mode", ["per_sample", "composite_then_decode"])
 def test_plane_matches_converged_reference(mode: str) -> None:
     """A sharp surface (beta = truncation / 10): 8 heavy samples match 2048 stratified ones."""

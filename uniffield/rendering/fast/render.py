@@ -145,7 +145,9 @@ def render_rays_surface_guided(
     step_m = step * vs
     vol = field.tsdf_volume
     t, c = _march(vol, field.grid, origins, directions, t_in, t_out, step_m, block)
-    win = _window(t, c, lo, hi, t_in, b, trunc, effective_window(window, b, vs), dip)
+    # past the columns the march wrote every cached TSDF is +1: the window reads the rest only
+    w = _used_columns(c)
+    win = _window(t[:, :w], c[:, :w], lo, hi, t_in, b, trunc, effective_window(window, b, vs), dip)
     cheap = _Cheap(t, c, t_in, t_out, win)
 
     args = (field, b, mode, logvar_mode, normalize_depth)
@@ -175,6 +177,29 @@ def render_rays_surface_guided(
     return out
 
 
+def _used_columns(c: Tensor) -> int:
+    """The columns of the march ``c`` ``(R, N)`` that :func:`_window` needs: up to one past the
+    last that holds a value other than +1 (its results are the same on them as on all ``N``:
+    no crossing, dip or minimum below the front level lies in a run of +1s at the end)."""
+    n = c.shape[1]
+    if c.shape[0] == 0:
+        return n
+    cols = torch.nonzero((c != 1.0).any(dim=0))
+    last = int(cols[-1, 0]) if cols.numel() else -1
+    return min(n, last + 2)
+
+
+def _free_width(t: Tensor, t_a: Tensor) -> int:
+    """The columns of the march ``t`` ``(R, N)`` (sorted rows) that the free space ``[near,
+    t_a]`` reads: up to the first sample at or past ``t_a`` on every row (all ``N`` when a row
+    ends before its ``t_a``)."""
+    n = t.shape[1]
+    if t.shape[0] == 0:
+        return n
+    need = torch.searchsorted(t, t_a[:, None].contiguous())
+    return min(n, int(need.max()) + 1)
+
+
 @dataclass
 class _Cheap:
     """The cheap pass of ``R`` rays: march samples, clip range and window."""
@@ -187,8 +212,12 @@ class _Cheap:
 
     def rows(self, rows: Tensor) -> _Cheap:
         w = self.win
-        win = _Window(w.surface[rows], w.t_a[rows], w.t_b[rows], w.has[rows], w.dip[rows])
-        return _Cheap(self.t[rows], self.c[rows], self.t_in[rows], self.t_out[rows], win)
+
+        def sel(x: Tensor) -> Tensor:
+            return x.index_select(0, rows)
+
+        win = _Window(sel(w.surface), sel(w.t_a), sel(w.t_b), sel(w.has), sel(w.dip))
+        return _Cheap(sel(self.t), sel(self.c), sel(self.t_in), sel(self.t_out), win)
 
 
 def _heavy_pass(
@@ -236,11 +265,25 @@ def _heavy_pass(
     tail_len = (hi - tw[:, -1]).clamp(min=0.0)
     tail_sigma = laplace_cdf_density(sdf[:, -1], b)
     tail = torch.where(win.has & ~win.dip, tail_len * tail_sigma, torch.zeros_like(tail_len))
-    curve = None
-    if n_free > 0 or bool(win.dip.any()):
-        curve = _optical_depth_curve(t, c, lo, hi, t_in, t_out, b, trunc)
-        dip_tail = _curve_masses(*curve, tw[:, -1], hi)
-        tail = torch.where(win.dip, dip_tail[2], tail)
+    # behind a dip: the cheap pass's optical depth curve over the whole ray (its dip rows only)
+    dips = torch.nonzero(win.dip)[:, 0]
+    if dips.numel():
+
+        def at_dips(x: Tensor) -> Tensor:
+            return x.index_select(0, dips)
+
+        curve_dip = _optical_depth_curve(
+            at_dips(t),
+            at_dips(c),
+            at_dips(lo),
+            at_dips(hi),
+            at_dips(t_in),
+            at_dips(t_out),
+            b,
+            trunc,
+        )
+        m_dip, t_dip, tau_dip = _curve_masses(*curve_dip, at_dips(tw[:, -1]), at_dips(hi))
+        tail = tail.index_copy(0, dips, tau_dip)
 
     starts = [tw[:, :-1], tw[:, -1:]]
     taus = [tau_w, tail[:, None]]
@@ -248,8 +291,10 @@ def _heavy_pass(
     if n_free > 0:
         # free space [near, t_a]: n_free segments of equal cached mass, each sampled at its
         # mass median (the optical depth from the cheap pass, the values from heavy samples)
-        assert curve is not None
-        kt, kc = curve
+        # the curve up to t_a only (the columns past it hold no free-space mass)
+        width = _free_width(t, win.t_a)
+        end = t_out if width == t.shape[1] else t[:, width - 1]
+        kt, kc = _optical_depth_curve(t[:, :width], c[:, :width], lo, hi, t_in, end, b, trunc)
         tau_a = _interp_rows(win.t_a[:, None], kt, kc)  # (R, 1)
         mass_a = -torch.expm1(-tau_a)
         q = torch.arange(2 * n_free + 1, dtype=t.dtype, device=t.device) / (2 * n_free)
@@ -281,11 +326,6 @@ def _heavy_pass(
     tail_rep = tw[:, -1] + _exponential_centroid(tail_sigma, tail_len)
     w_parts = [w[:, n_free:-1], torch.where(cross_tail[:, None], w_tail, 0.0)]
     t_parts = [0.5 * (tw[:, :-1] + tw[:, 1:]), tail_rep[:, None]]
-    if curve is not None:
-        m_dip, t_dip, _ = dip_tail
-        t_enter = comp.transmittance[:, -1:]  # transmittance at the start of the tail
-        w_parts.append(torch.where(win.dip[:, None], t_enter * m_dip, 0.0))
-        t_parts.append(t_dip)
     if n_free > 0:
         m_free, t_free, _ = _curve_masses(kt, kc, lo, win.t_a)
         w_parts.append(m_free)
@@ -293,10 +333,17 @@ def _heavy_pass(
     w_depth = torch.cat(w_parts, dim=1)
     t_depth = torch.cat(t_parts, dim=1)
     depth = (w_depth * t_depth).sum(dim=-1)
+    if dips.numel():
+        # the dip rows' tails, entered at the transmittance at the start of the tail
+        w_dip = comp.transmittance.index_select(0, dips)[:, -1:] * m_dip
+        depth = depth.index_add(0, dips, (w_dip * t_dip).sum(dim=-1))
     eps = 1e-10
     if normalize_depth:
         depth = depth / opacity.clamp(min=eps)
     var = (w_depth * (t_depth - depth[:, None]) ** 2).sum(dim=-1)
+    if dips.numel():
+        d_dip = depth.index_select(0, dips)[:, None]
+        var = var.index_add(0, dips, (w_dip * (t_dip - d_dip) ** 2).sum(dim=-1))
     if normalize_depth:
         var = var / opacity.clamp(min=eps)
 
