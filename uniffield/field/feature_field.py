@@ -805,6 +805,10 @@ class FeatureField:
         hit = (opacity > 0.5) & (depth > 0)
         return np.where(hit, depth / np.maximum(opacity, 1e-6), 0.0).astype(np.float32), hit
 
+    def propagation_features(self) -> Callable[[Tensor], tuple[Tensor, Tensor]]:
+        """``points -> (z, inside)``: the unified features of the up-to-date ``V_psi``."""
+        return self._decoder.features_fn(self.refined())
+
     def propagation_terms(
         self,
         camera: Camera,
@@ -819,7 +823,7 @@ class FeatureField:
         and colour when ``colour``), masked like the renders (+1 outside :meth:`surface_mask`),
         and the view term with :attr:`uncertainty`'s ``view_error_deg``."""
         decoder = self._decoder
-        features = decoder.features_fn(self.refined())
+        features = self.propagation_features()
         outputs = ["rgb"] if colour else []
         fn = self._masked(lambda p: decoder.decode(*features(p), outputs))
         return view_terms(
@@ -980,6 +984,10 @@ class FeatureField:
             InputError: a file that is not a field, or whose tensors do not fit its config.
         """
         tensors, meta = fileformat.read_field(path)
+        if meta.get("backend", "dense") == "sparse":
+            from uniffield.field.sparse import SparseFeatureField
+
+            return SparseFeatureField.from_file(path, tensors, meta, device, **kw)
         model, grid, args = fileformat.field_arguments(path, tensors, meta)
         rdtype = args["refined_dtype"]  # what a stored V_psi is kept in, whatever kw says
         field = cls(model, grid, **{**args, "device": device, **kw})

@@ -355,6 +355,21 @@ def _chunk_dims(
     return tuple(out)  # type: ignore[return-value]
 
 
+def empty_response(model: Any, channels: int, side: Sequence[int], device: torch.device) -> Tensor:
+    """``(C_psi,)``: the refiner's output at the centre of a box of ``side`` voxels that no frame
+    observed (every input voxel as :meth:`InputStatistics.input_volumes` gives an unobserved
+    one): far from every observation and every grid face, the field's ``V_psi``."""
+    m = model
+    n_guide = int(m.guidance_channels)
+    inp = torch.zeros((1, int(m.in_channels), *[int(v) for v in side]), device=device)
+    if n_guide:
+        inp[:, channels] = m.unobserved_tsdf  # unobserved TSDF
+        inp[:, channels + 1 : channels + n_guide] = 0.5  # unobserved colour
+    with torch.no_grad():
+        out = m.refine(inp)[0]
+    return out[:, side[0] // 2, side[1] // 2, side[2] // 2]
+
+
 # ----------------------------------------------------------------------------- the field's V_psi
 class RefinedVolume:
     """The field's ``V_psi`` and its upkeep: lazy (refresh the chunks whose inputs changed) or
@@ -460,16 +475,9 @@ class RefinedVolume:
     # ------------------------------------------------------------------ average
     def empty_response(self) -> Tensor:
         """``(C_psi, X, Y, Z)`` filled with the refiner's output far inside an empty volume."""
-        m, plan = self.model, self.plan
+        plan = self.plan
         side = [min(d, 2 * plan.halo + plan.multiple_of) for d in self.grid.dims]
-        n_guide = int(m.guidance_channels)
-        inp = torch.zeros((1, int(m.in_channels), *side), device=self.device)
-        if n_guide:
-            inp[:, self.channels] = m.unobserved_tsdf  # unobserved TSDF
-            inp[:, self.channels + 1 : self.channels + n_guide] = 0.5  # unobserved colour
-        with torch.no_grad():
-            out = m.refine(inp)[0]
-        centre = out[:, side[0] // 2, side[1] // 2, side[2] // 2]
+        centre = empty_response(self.model, self.channels, side, self.device)
         return centre[:, None, None, None].expand(-1, *self.grid.dims).contiguous()
 
     def add(self, prep: PreparedFrame) -> Tensor | None:
