@@ -172,7 +172,7 @@ def test_trimmed_march_columns_equal_the_full_width(shape: str, monkeypatch) -> 
     runs = []
     for full in (False, True):
         if full:
-            monkeypatch.setattr(fast_render, "_used_columns", lambda c: c.shape[1])
+            monkeypatch.setattr(fast_render, "_window_width", lambda n, written: n)
             monkeypatch.setattr(fast_render, "_free_width", lambda t, t_a: t.shape[1])
         for beta, dip in ((0.02, "auto"), (0.1, 0.9)):
             kw = dict(beta=beta, far=4.0, dip_level=dip, surface_depth=True, chunk=300)

@@ -37,16 +37,6 @@ def _box_clip(
     return t_in, t_out, hit
 
 
-def _sample_cache(vol: Tensor, idx: Tensor) -> Tensor:
-    """Trilinear samples ``(M,)`` of a ``(1, 1, X, Y, Z)`` volume at voxel coordinates ``(M, 3)``
-    (centres at integers), clamped to the border: :func:`~uniffield.networks.sampling.
-    sample_volume`'s convention without its inside test (the march stays inside)."""
-    dims = torch.tensor(vol.shape[2:], dtype=idx.dtype, device=idx.device)
-    scale = torch.where(dims > 1, 2.0 / (dims - 1).clamp(min=1), torch.zeros_like(dims))
-    g = (idx * scale - (dims > 1).to(idx.dtype)).flip(-1)
-    return grid_sample_points(vol, g, "bilinear", "border", align_corners=True).reshape(-1)
-
-
 def _march(
     cache: Tensor,
     grid: VoxelGrid,
@@ -56,15 +46,20 @@ def _march(
     t_out: Tensor,
     step: float,
     block: int,
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, int]:
     """Sample the cached TSDF at ``t_in + i * step`` (the last sample at ``t_out``).
 
     Marches in blocks of ``block`` steps and stops a ray at its first zero crossing (rays without
     one march to their end, for the dips and their tails); samples past a ray's end or after its
-    stop are +1.
+    stop are +1. The cache is sampled trilinearly at voxel coordinates ``(p - lower) / voxel -
+    0.5`` (centres at integers), clamped to the border: :func:`~uniffield.networks.sampling.
+    sample_volume`'s convention without its inside test (the march stays inside); the points are
+    built in ``grid_sample``'s axis order ``(z, y, x)`` from the start (the same values as
+    reversing them after).
 
     Returns:
-        ``t`` ``(R, N)`` sorted (clamped to ``t_out``) and ``tsdf`` ``(R, N)``.
+        ``t`` ``(R, N)`` sorted (clamped to ``t_out``), ``tsdf`` ``(R, N)`` and the number of
+        columns the march wrote (every later ``tsdf`` is +1).
     """
     r = origins.shape[0]
     dev, dt = origins.device, origins.dtype
@@ -73,25 +68,35 @@ def _march(
     n_max = int(n_i.max()) if r else 1
     steps = torch.arange(n_max, device=dev, dtype=dt)
     t = torch.minimum(t_in[:, None] + steps * step, t_out[:, None])
-    t[torch.arange(r, device=dev), n_i - 1] = t_out
+    t.scatter_(1, (n_i - 1)[:, None], t_out[:, None])
     c = torch.ones(r, n_max, device=dev, dtype=dt)
-    lower = torch.as_tensor(grid.lower, dtype=dt, device=dev)
     vol = cache.to(device=dev, dtype=dt)[None, None]
-    active = n_i > 1
+    # grid_sample's normalised coordinates (align_corners: -1 and 1 the end centres), (z, y, x)
+    lower = torch.as_tensor(grid.lower, dtype=dt, device=dev).flip(0)
+    dims = torch.tensor(vol.shape[2:], dtype=dt, device=dev).flip(0)
+    scale = torch.where(dims > 1, 2.0 / (dims - 1).clamp(min=1), torch.zeros_like(dims))
+    shift = (dims > 1).to(dt)
+    o_zyx, d_zyx = origins.flip(-1), directions.flip(-1)
+    rows = torch.nonzero(n_i > 1)[:, 0]
+    written = 0
     for start in range(0, n_max, block):
-        rows = torch.nonzero(active)[:, 0]
         if rows.numel() == 0:
             break
         stop = min(start + block, n_max)
-        tb = t[rows, start:stop]
-        pts = origins[rows, None, :] + tb[..., None] * directions[rows, None, :]
-        idx = (pts.reshape(-1, 3) - lower) / grid.voxel_size - 0.5
-        vals = _sample_cache(vol, idx)
+        written = stop
+        tb = t[:, start:stop].index_select(0, rows)
+        g = tb[..., None] * d_zyx.index_select(0, rows)[:, None, :]
+        g.add_(o_zyx.index_select(0, rows)[:, None, :]).sub_(lower).div_(grid.voxel_size)
+        g.sub_(0.5).mul_(scale).sub_(shift)
+        vals = grid_sample_points(vol, g.view(-1, 3), "bilinear", "border", align_corners=True)
+        vals = vals.view(len(rows), -1)
+        n_rows = n_i.index_select(0, rows)
         cols = torch.arange(start, stop, device=dev)
-        valid = cols[None, :] < n_i[rows, None]
-        c[rows, start:stop] = torch.where(valid, vals.reshape(len(rows), -1), 1.0)
+        vals.masked_fill_(cols[None, :] >= n_rows[:, None], 1.0)
+        c[:, start:stop].index_copy_(0, rows, vals)
         # stop the rays whose first crossing is now known
-        seg = c[rows, max(start - 1, 0) : stop]
-        found = ((seg[:, :-1] > 0) & (seg[:, 1:] <= 0)).any(dim=1)
-        active[rows] = active[rows] & ~found & (stop < n_i[rows])
-    return t, c
+        if start > 0:
+            vals = torch.cat([c[:, start - 1].index_select(0, rows)[:, None], vals], dim=1)
+        found = ((vals[:, :-1] > 0) & (vals[:, 1:] <= 0)).any(dim=1)
+        rows = rows[~found & (stop < n_rows)]
+    return t, c, written

@@ -144,9 +144,9 @@ def render_rays_surface_guided(
     vs = field.grid.voxel_size
     step_m = step * vs
     vol = field.tsdf_volume
-    t, c = _march(vol, field.grid, origins, directions, t_in, t_out, step_m, block)
+    t, c, written = _march(vol, field.grid, origins, directions, t_in, t_out, step_m, block)
     # past the columns the march wrote every cached TSDF is +1: the window reads the rest only
-    w = _used_columns(c)
+    w = _window_width(t.shape[1], written)
     win = _window(t[:, :w], c[:, :w], lo, hi, t_in, b, trunc, effective_window(window, b, vs), dip)
     cheap = _Cheap(t, c, t_in, t_out, win)
 
@@ -177,16 +177,12 @@ def render_rays_surface_guided(
     return out
 
 
-def _used_columns(c: Tensor) -> int:
-    """The columns of the march ``c`` ``(R, N)`` that :func:`_window` needs: up to one past the
-    last that holds a value other than +1 (its results are the same on them as on all ``N``:
-    no crossing, dip or minimum below the front level lies in a run of +1s at the end)."""
-    n = c.shape[1]
-    if c.shape[0] == 0:
-        return n
-    cols = torch.nonzero((c != 1.0).any(dim=0))
-    last = int(cols[-1, 0]) if cols.numel() else -1
-    return min(n, last + 2)
+def _window_width(n: int, written: int) -> int:
+    """The columns of an ``n``-column march that :func:`_window` needs when the march wrote the
+    first ``written`` (the rest +1): those and one more. Its results are the same on them as on
+    all ``n``: no crossing, dip or minimum below the front level lies in a run of +1s at the
+    end, and it reads at most one column past a candidate."""
+    return min(n, written + 1)
 
 
 def _free_width(t: Tensor, t_a: Tensor) -> int:
