@@ -338,11 +338,13 @@ def surface_from_sdf(t: Tensor, sdf: Tensor) -> Tensor:
 def image_maps(parts: Mapping[str, list[Tensor]], camera: Camera) -> dict[str, np.ndarray]:
     """Per-ray outputs of a whole image, rendered in chunks (``name -> [(R_i, C) ...]`` in pixel
     order), as ``(H, W)`` maps for scalars (``u_*``, depth, opacity) and ``(H, W, C)`` otherwise
-    (``feature`` always keeps its channel axis)."""
+    (``feature`` always keeps its channel axis); one part is used as it is (no copy when it
+    is a float32 CPU tensor)."""
     h, w = camera.height, camera.width
     maps = {}
     for k, vs in parts.items():
-        v = torch.cat(list(vs), dim=0).float().cpu()
+        vs = list(vs)
+        v = (vs[0] if len(vs) == 1 else torch.cat(vs, dim=0)).float().cpu()
         if v.ndim == 2 and (k.startswith("u_") or (v.shape[1] == 1 and k != "feature")):
             v = v[:, 0]
         maps[k] = v.reshape(h, w, *v.shape[1:]).numpy()

@@ -459,9 +459,12 @@ def render_surface_guided(
     if not 0 <= lo < hi:
         raise ConfigError(f"render_surface_guided: need 0 <= near < far, got {lo} and {hi}")
     rays = camera_rays_torch(camera, device=field.tsdf_volume.device)
-    parts: dict[str, list[Tensor]] = {}
+    n = rays.origins.shape[0]
+    # each chunk's outputs go straight into the image's (a 640x480 feature map is 470 MB: no
+    # list of chunks concatenated at the end)
+    maps: dict[str, Tensor] = {}
     with torch.no_grad():
-        for start in range(0, rays.origins.shape[0], chunk):
+        for start in range(0, n, chunk):
             sl = slice(start, start + chunk)
             out = render_rays_surface_guided(
                 field,
@@ -484,6 +487,13 @@ def render_surface_guided(
             st = out.pop("surface_t")
             if surface_depth:
                 out["surface_depth"] = torch.nan_to_num(st * zs, nan=0.0)
+            if start == 0:
+                maps = {k: v.new_empty((n, *v.shape[1:])) for k, v in out.items()}
+            if out.keys() != maps.keys():
+                raise InputError(
+                    f"render_surface_guided: the field's outputs changed between chunks: "
+                    f"{sorted(maps)} then {sorted(out)}"
+                )
             for k, v in out.items():
-                parts.setdefault(k, []).append(v)
-    return image_maps(parts, camera)
+                maps[k][sl] = v
+    return image_maps({k: [v] for k, v in maps.items()}, camera)
