@@ -228,3 +228,25 @@ def test_what_sparse_blocks_refuse(tiny_model, grid, pair) -> None:
     with pytest.raises(InputError, match="McDropout"):
         sparse.uncertainty_method = McDropout(samples=2)
     assert sparse.stats()["input_blocks"] == sparse.num_blocks
+
+
+@pytest.mark.parametrize("clip", ["z", "grid"])
+def test_clip_keeps_the_frames_inside_the_grid_along_its_axes(tiny_model, scene40, clip) -> None:
+    g = scene_grid(scene40, 0.12, tiny_model.refiner.multiple_of)  # tight: frames see past it
+    dense = FeatureField(tiny_model, g, chunk=16)
+    field = SparseFeatureField(tiny_model, g, chunk=32, clip=clip)
+    free = SparseFeatureField(tiny_model, g, chunk=32)
+    for f in (dense, field, free):
+        f.integrate(scene40.get_frame(0))
+    coords = field.statistics.pools.blocks()[:, None, :] * BLOCK + field.statistics.pools.local
+    n = field.statistics.pools.per * field.num_blocks
+    seen = (field.statistics.count[:n] > 0).reshape(-1)
+    pts = coords.reshape(-1, 3)[seen]
+    axes = [2] if clip == "z" else [0, 1, 2]
+    for a in axes:
+        assert int(pts[:, a].min()) >= 0 and int(pts[:, a].max()) < g.dims[a]
+    assert field.num_blocks < free.num_blocks
+    if clip == "grid":
+        assert torch.equal(dense.statistics.count, field.statistics.box("count", (0, 0, 0), g.dims))
+    with pytest.raises(InputError, match="clip"):
+        SparseFeatureField(tiny_model, g, clip="xy")

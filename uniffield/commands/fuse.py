@@ -464,13 +464,22 @@ def learned_field(cfg: DictConfig, module: Any, grid: VoxelGrid) -> Any:
     from uniffield.field import FeatureField
 
     mcfg = cfg.model
-    field = FeatureField(
+    kind: Any = FeatureField
+    extra: dict[str, Any] = {}
+    if str(cfg.backend.get("name", "dense")) == "sparse":  # the learned field on blocks too
+        from uniffield.field.sparse import SparseFeatureField
+
+        kind = SparseFeatureField
+        extra["max_gb"] = float(cfg.backend.get("max_gb", 8.0))
+        extra["clip"] = str(mcfg.get("clip", "z"))
+    field = kind(
         module.model,
         grid,
         mode=str(mcfg.get("mode", "lazy")),
         dtype=getattr(torch, str(mcfg.get("dtype", "float32"))),
         device=check_device(cfg.device),
         config=module.config,
+        **extra,
     )
     field.extend = mesh_extend(mcfg.get("mesh_extend"), "model.mesh_extend")
     field.uncertainty = Propagation.from_config(mcfg.get("uncertainty"))
@@ -498,6 +507,8 @@ def attach_fused_teacher(field: Any, mcfg: Any, teacher: Any, scene: Scene) -> b
     )
     if enabled is False or (enabled == "auto" and not runs):
         return False
+    if enabled == "auto" and not getattr(field, "live_volumes", True):
+        return False  # a sparse field has no fused teacher features yet
     if not runs:
         why = "the model has no feature head" if teacher is None else "its frames have no labels"
         raise ConfigError(

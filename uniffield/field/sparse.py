@@ -49,7 +49,7 @@ from uniffield.errors import InputError, MemoryBudgetError
 from uniffield.field import fileformat
 from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, Decoder
 from uniffield.field.feature_field import FeatureField, _check_mesh_color
-from uniffield.field.scheduler import empty_response
+from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, empty_response
 from uniffield.field.statistics import TSDF_BLOCK, InputStatistics, feature_groups, frustum_blocks
 from uniffield.fusion import tsdf as tsdf_fusion
 from uniffield.types import Camera, Mesh, VoxelGrid
@@ -62,6 +62,10 @@ BLOCK = TSDF_BLOCK
 DEFAULT_CHUNK = 64
 #: Blocks added at least when a pool grows (it grows by half of what it holds, copied once).
 MIN_GROWTH = 64
+#: Where frames fuse (``clip``): anywhere (``none``), within the grid's z range (``z``: a floor's
+#: height is known, its extent not), within the grid (``grid``: the dense field's voxels, stored
+#: where frames look).
+CLIPS = ("none", "z", "grid")
 #: The 26 neighbours of a block and itself.
 _NEIGHBOURS = torch.stack(
     torch.meshgrid(*[torch.arange(-1, 2)] * 3, indexing="ij"), dim=-1
@@ -310,11 +314,23 @@ class SparseStatistics(InputStatistics):
         dtype: torch.dtype,
         device: torch.device,
         budget: Callable[[int], None] | None = None,
+        clip: str = "none",
     ) -> None:
+        if clip not in CLIPS:
+            raise InputError(f"SparseFeatureField: clip must be one of {list(CLIPS)}, got {clip!r}")
         self.model = model
         self.grid = grid
         self.device = device
         self.block_size = BLOCK
+        self.clip = clip
+        big = 1 << 40
+        lo, hi = [-big] * 3, [big] * 3
+        axes = {"none": (), "z": (2,), "grid": (0, 1, 2)}[clip]
+        for a in axes:
+            lo[a], hi[a] = 0, int(grid.dims[a])
+        #: voxel box ``[lo, hi)`` that frames fuse into (the grid's along the clipped axes)
+        self.clip_lo = torch.tensor(lo, device=device)
+        self.clip_hi = torch.tensor(hi, device=device)
         self.channels, self.groups = feature_groups(model)
         f32 = torch.float32
         specs: dict[str, tuple[tuple[int, ...], torch.dtype, float]] = {
@@ -365,7 +381,11 @@ class SparseStatistics(InputStatistics):
     def frame_blocks(
         self, camera: Camera, hw: tuple[int, int], depth_min: float, depth_max: float, bs: int
     ) -> Tensor:
-        return frustum_box_blocks(self.grid, camera, hw, depth_min, depth_max, bs, self.device)
+        b = frustum_box_blocks(self.grid, camera, hw, depth_min, depth_max, bs, self.device)
+        if self.clip == "none":
+            return b
+        keep = ((b * bs + bs > self.clip_lo) & (b * bs < self.clip_hi)).all(dim=1)
+        return b[keep]
 
     def reserve(self, feature_blocks: Tensor, depth_blocks: Tensor | None) -> None:
         blocks = (
@@ -380,7 +400,10 @@ class SparseStatistics(InputStatistics):
         assert bs == BLOCK, "the sparse statistics fuse in blocks of their own size"
         slots = self.pools.find(blocks)
         coords = (blocks[:, None, :] * bs + self.pools.local[None]).reshape(-1, 3)
-        return self.pools.rows(slots), coords, None
+        if self.clip == "none":
+            return self.pools.rows(slots), coords, None
+        inside = ((coords >= self.clip_lo) & (coords < self.clip_hi)).all(dim=1)
+        return self.pools.rows(slots), coords, inside
 
     def flat(self) -> dict[str, Tensor | None]:
         color = self.color
@@ -463,6 +486,7 @@ class SparseRefined:
         dtype: storage dtype of ``V_psi``.
         device: torch device.
         budget: as for :class:`BlockPools`.
+        max_window_voxels: runs of chunks along x share one window while it stays under this.
 
     Attributes:
         pools: ``psi`` (``V_psi``, voxel-major) and ``tsdf`` (the TSDF head at the voxel
@@ -478,6 +502,7 @@ class SparseRefined:
         dtype: torch.dtype,
         device: torch.device,
         budget: Callable[[int], None] | None = None,
+        max_window_voxels: int = DEFAULT_MAX_WINDOW_VOXELS,
     ) -> None:
         refiner = model.refiner
         radius = getattr(refiner, "receptive_radius", None)
@@ -496,6 +521,7 @@ class SparseRefined:
         self.halo = -(-self.receptive_radius // mo) * mo
         step = math.lcm(mo, BLOCK)
         self.chunk = -(-max(int(chunk), 1) // step) * step
+        self.max_window_voxels = int(max_window_voxels)
         specs: dict[str, tuple[tuple[int, ...], torch.dtype, float]] = {
             "psi": ((int(model.field_channels),), dtype, 0.0),
             "tsdf": ((), torch.float32, 1.0),
@@ -554,40 +580,75 @@ class SparseRefined:
         if chunks.numel() == 0 or need.numel() == 0:
             self.stats.dirty.zero_()
             return 0
-        t, h = self.chunk, self.halo
+        t = self.chunk
         of = floor_div(need * BLOCK, t)  # the chunk of each needed block
         order = torch.argsort(pack_keys(of))
         need, of_keys = need[order], pack_keys(of)[order]
         keys = pack_keys(chunks)
-        start = torch.searchsorted(of_keys, keys)
-        stop = torch.searchsorted(of_keys, keys, right=True)
-        local = self.pools.local
-        psi = self.pools.pools
-        refined = 0
-        for c, a, b in zip(chunks.tolist(), start.tolist(), stop.tolist()):
+        start = torch.searchsorted(of_keys, keys).tolist()
+        stop = torch.searchsorted(of_keys, keys, right=True).tolist()
+        # each chunk's output box: the box of its blocks that can be asked about
+        boxes = []
+        for c, a, b in zip(chunks.tolist(), start, stop):
             if a == b:
                 continue  # no block here can be asked about
             blocks = need[a:b]
-            lo = [v * t - h for v in c]
-            hi = [(v + 1) * t + h for v in c]
-            self.pools.ensure(blocks)  # may refuse (budget) before this chunk is written
-            if self.stale.numel() < self.pools.capacity:
-                more = self.pools.capacity - self.stale.numel()
-                self.stale = torch.cat([self.stale, self.stale.new_zeros(more)])
-            y = self.model.refine(self.stats.input_volumes(lo, hi))[0]
-            dims = tuple(y.shape[1:])
-            coords = (blocks[:, None, :] * BLOCK + local[None]).reshape(-1, 3)
-            coords = coords - torch.tensor(lo, device=coords.device)
-            lin = tsdf_fusion.linear_index(coords, dims)  # type: ignore[arg-type]
-            vals = y.reshape(y.shape[0], -1).index_select(1, lin).T
-            slots = self.pools.find(blocks)
-            psi["psi"].index_copy_(0, self.pools.rows(slots), vals.to(psi["psi"].dtype))
-            self.stale[slots] = True
-            refined += 1
+            lo = (blocks.min(dim=0).values * BLOCK).tolist()
+            hi = ((blocks.max(dim=0).values + 1) * BLOCK).tolist()
+            boxes.append((c, blocks, lo, hi))
+        windows = self.windows(boxes)
+        for lo, hi, blocks, _ in windows:
+            self._refine_window(lo, hi, blocks)
         self.stats.dirty.zero_()
-        self.last_refined_chunks = self.last_refined_windows = refined
-        self.total_refined_chunks += refined
-        return refined
+        self.last_refined_chunks = sum(w[3] for w in windows)
+        self.last_refined_windows = len(windows)
+        self.total_refined_chunks += self.last_refined_chunks
+        return self.last_refined_chunks
+
+    def _voxels(self, lo: Sequence[int], hi: Sequence[int]) -> int:
+        """Voxels of the input window of the output box ``[lo, hi)``."""
+        return int(np.prod([b - a + 2 * self.halo for a, b in zip(lo, hi)]))
+
+    def windows(self, boxes: list) -> list[tuple[list[int], list[int], Tensor, int]]:
+        """``(lo, hi, blocks, chunks)`` output boxes to refine: the chunks' boxes (``(chunk,
+        blocks, lo, hi)``), runs of consecutive chunks along x merged while the window stays
+        under :attr:`max_window_voxels`."""
+        boxes = sorted(boxes, key=lambda g: (g[0][1], g[0][2], g[0][0]))
+        out: list[tuple[list[int], list[int], Tensor, int]] = []
+        cur: list[Any] | None = None  # [chunk, lo, hi, [blocks], n]
+        for c, blocks, lo, hi in boxes:
+            if cur is not None and cur[0][1:] == c[1:] and c[0] == cur[0][0] + 1:
+                mlo = [min(a, b) for a, b in zip(cur[1], lo)]
+                mhi = [max(a, b) for a, b in zip(cur[2], hi)]
+                if self._voxels(mlo, mhi) <= self.max_window_voxels:
+                    cur = [c, mlo, mhi, [*cur[3], blocks], cur[4] + 1]
+                    continue
+            if cur is not None:
+                out.append((cur[1], cur[2], torch.cat(cur[3]), cur[4]))
+            cur = [c, lo, hi, [blocks], 1]
+        if cur is not None:
+            out.append((cur[1], cur[2], torch.cat(cur[3]), cur[4]))
+        return out
+
+    def _refine_window(self, lo: Sequence[int], hi: Sequence[int], blocks: Tensor) -> None:
+        """Refine the output box ``[lo, hi)`` over its window and store ``blocks``' voxels."""
+        h, mo = self.halo, self.multiple_of
+        wlo = [(a - h) // mo * mo for a in lo]  # window origins on the refiner's lattice
+        whi = [-(-(b + h) // mo) * mo for b in hi]
+        self.pools.ensure(blocks)  # may refuse (budget) before this window is written
+        if self.stale.numel() < self.pools.capacity:
+            more = self.pools.capacity - self.stale.numel()
+            self.stale = torch.cat([self.stale, self.stale.new_zeros(more)])
+        y = self.model.refine(self.stats.input_volumes(wlo, whi))[0]
+        dims = tuple(y.shape[1:])
+        coords = (blocks[:, None, :] * BLOCK + self.pools.local[None]).reshape(-1, 3)
+        coords = coords - torch.tensor(wlo, device=coords.device)
+        lin = tsdf_fusion.linear_index(coords, dims)  # type: ignore[arg-type]
+        vals = y.reshape(y.shape[0], -1).index_select(1, lin).T
+        slots = self.pools.find(blocks)
+        psi = self.pools.pools["psi"]
+        psi.index_copy_(0, self.pools.rows(slots), vals.to(psi.dtype))
+        self.stale[slots] = True
 
     def empty(self) -> Tensor:
         """``(C_psi,)`` float32: ``V_psi`` far from every observation (computed once)."""
@@ -669,7 +730,14 @@ class SparseFeatureField(FeatureField):
             whose new blocks would exceed it is refused before anything is allocated
             (:class:`~uniffield.errors.MemoryBudgetError`); a refinement that would is refused
             before the chunk is written.
+        max_window_voxels: bound on a refinement window (runs of chunks along x share one
+            window under it; a chunk's own window may exceed it).
+        clip: where frames fuse (:data:`CLIPS`): ``"none"`` (default: anywhere, the map grows in
+            every direction), ``"z"`` (within the grid's z range), ``"grid"`` (within the grid).
     """
+
+    #: its volumes are blocks, not dense tensors (what needs dense ones refuses it)
+    live_volumes = False
 
     def __init__(
         self,
@@ -685,6 +753,8 @@ class SparseFeatureField(FeatureField):
         block_size: int = BLOCK,
         max_gb: float = 8.0,
         query_chunk: int = DEFAULT_QUERY_CHUNK,
+        max_window_voxels: int = DEFAULT_MAX_WINDOW_VOXELS,
+        clip: str = "none",
         **unused: Any,
     ) -> None:
         from uniffield.model import UniFFieldModel
@@ -733,12 +803,13 @@ class SparseFeatureField(FeatureField):
         self.max_gb = float(max_gb)
         self.query_chunk = int(query_chunk)
         self.average_batch = 1
-        self.max_window_voxels = 0
+        self.max_window_voxels = int(max_window_voxels)
         self.extend = 0
         self.uncertainty = Propagation()
         self._stats = SparseStatistics(
-            self.model, grid, dtype=dtype, device=self.device, budget=self._budget_stats
+            self.model, grid, dtype=dtype, device=self.device, budget=self._budget_stats, clip=clip
         )
+        self.clip = clip
         self._volume = SparseRefined(
             self.model,
             self._stats,
@@ -746,6 +817,7 @@ class SparseFeatureField(FeatureField):
             dtype=self.refined_dtype,
             device=self.device,
             budget=self._budget_refined,
+            max_window_voxels=int(max_window_voxels),
         )
         self._decoder = Decoder(self.model, grid, self.device)
         self._plan = None
@@ -1055,7 +1127,7 @@ class SparseFeatureField(FeatureField):
                 "SparseFeatureField.from_checkpoint or pass config=<the training config>"
             )
         meta = fileformat.field_metadata(self, include_refined)
-        meta.update(backend="sparse", max_gb=self.max_gb)
+        meta.update(backend="sparse", max_gb=self.max_gb, clip=self.clip)
         tensors = {
             k: v.detach().cpu().contiguous() for k, v in self.state_tensors(include_refined).items()
         }
@@ -1074,6 +1146,7 @@ class SparseFeatureField(FeatureField):
         """The field of a read sparse field file (what :meth:`FeatureField.load` calls)."""
         model, grid, args = fileformat.field_arguments(path, tensors, meta)
         args["max_gb"] = float(meta.get("max_gb", 8.0))
+        args["clip"] = str(meta.get("clip", "none"))
         field = cls(model, grid, **{**args, "device": device, **kw})
         field._stats.pools.load(tensors, "stats", str(path))
         n = len(field._stats.pools)
