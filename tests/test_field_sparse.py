@@ -246,7 +246,14 @@ def test_clip_keeps_the_frames_inside_the_grid_along_its_axes(tiny_model, scene4
     for a in axes:
         assert int(pts[:, a].min()) >= 0 and int(pts[:, a].max()) < g.dims[a]
     assert field.num_blocks < free.num_blocks
-    if clip == "grid":
+    if clip == "grid":  # the dense field's voxels, faces included
         assert torch.equal(dense.statistics.count, field.statistics.box("count", (0, 0, 0), g.dims))
+        obs = dense.observed()
+        vd, vs = dense.refined()[0], field.refined()[0]
+        assert (vd[:, obs] - vs[:, obs]).abs().max() < 1e-5
+        md, ms = dense.mesh(color=None), field.mesh(color=None)
+        assert abs(len(ms.faces) - len(md.faces)) <= 0.01 * len(md.faces)
+        d, _ = cKDTree(ms.vertices).query(md.vertices)
+        assert d.max() < 1e-4
     with pytest.raises(InputError, match="clip"):
         SparseFeatureField(tiny_model, g, clip="xy")

@@ -537,12 +537,18 @@ class SparseRefined:
         return self.pools.memory_bytes() + self.stale.numel()
 
     def needed_blocks(self) -> Tensor:
-        """``(M, 3)``: the allocated input blocks and their 26 neighbours, distinct."""
+        """``(M, 3)``: the allocated input blocks and their 26 neighbours, distinct (those with
+        a voxel inside the clip box)."""
         b = self.stats.pools.blocks()
         if b.numel() == 0:
             return b
         near = (b[:, None, :] + _NEIGHBOURS.to(b.device)[None]).reshape(-1, 3)
-        return unpack_keys(torch.unique(pack_keys(near)))
+        near = unpack_keys(torch.unique(pack_keys(near)))
+        st = self.stats
+        if st.clip == "none":
+            return near
+        keep = ((near * BLOCK + BLOCK > st.clip_lo) & (near * BLOCK < st.clip_hi)).all(dim=1)
+        return near[keep]
 
     def _chunks_near(self, blocks: Tensor, radius: int) -> Tensor:
         """``(K, 3)`` distinct chunks within ``radius`` voxels of ``(B, 3)`` blocks."""
@@ -633,8 +639,11 @@ class SparseRefined:
     def _refine_window(self, lo: Sequence[int], hi: Sequence[int], blocks: Tensor) -> None:
         """Refine the output box ``[lo, hi)`` over its window and store ``blocks``' voxels."""
         h, mo = self.halo, self.multiple_of
-        wlo = [(a - h) // mo * mo for a in lo]  # window origins on the refiner's lattice
-        whi = [-(-(b + h) // mo) * mo for b in hi]
+        clo, chi = self.stats.clip_lo.tolist(), self.stats.clip_hi.tolist()
+        # window origins on the refiner's lattice; at a clipped face the window stops there and
+        # the refiner pads it with zeros, as the dense field's at its grid's faces
+        wlo = [max(c, (a - h) // mo * mo) for a, c in zip(lo, clo)]
+        whi = [min(c, -(-(b + h) // mo) * mo) for b, c in zip(hi, chi)]
         self.pools.ensure(blocks)  # may refuse (budget) before this window is written
         if self.stale.numel() < self.pools.capacity:
             more = self.pools.capacity - self.stale.numel()
@@ -643,6 +652,8 @@ class SparseRefined:
         dims = tuple(y.shape[1:])
         coords = (blocks[:, None, :] * BLOCK + self.pools.local[None]).reshape(-1, 3)
         coords = coords - torch.tensor(wlo, device=coords.device)
+        # voxels past a clipped face take the face's values (a dense grid's border clamp)
+        coords = torch.minimum(coords.clamp(min=0), torch.tensor(dims, device=coords.device) - 1)
         lin = tsdf_fusion.linear_index(coords, dims)  # type: ignore[arg-type]
         vals = y.reshape(y.shape[0], -1).index_select(1, lin).T
         slots = self.pools.find(blocks)
