@@ -166,37 +166,61 @@ class BlockPools:
             self.hash.insert(new)
         return new
 
+    def box_index(self, lo: Sequence[int], dims: Sequence[int]) -> tuple[Tensor, Tensor] | None:
+        """``(dst, src)``: the C-order voxels of the box ``[lo, lo + dims)`` that allocated blocks
+        hold, and their pool rows (``None``: none); what :meth:`box` copies, reusable across
+        pools."""
+        dims = tuple(int(v) for v in dims)
+        if len(self) == 0 or min(dims) <= 0:
+            return None
+        bs, dev = self.block_size, self.device
+        lo_t = torch.tensor([int(v) for v in lo], device=dev)
+        dims_t = torch.tensor(dims, device=dev)
+        b0 = floor_div(lo_t, bs)
+        b1 = floor_div(lo_t + dims_t - 1, bs)
+        rng = [torch.arange(int(a), int(b) + 1, device=dev) for a, b in zip(b0, b1)]
+        cand = torch.stack(torch.meshgrid(*rng, indexing="ij"), dim=-1).reshape(-1, 3)
+        slots = self.find(cand)
+        hit = (slots >= 0).nonzero().squeeze(1)
+        if hit.numel() == 0:
+            return None
+        cand, slots = cand.index_select(0, hit), slots.index_select(0, hit)
+        first = cand * bs - lo_t  # (B, 3) the blocks' first voxels in the box
+        # linear index = block's base + the in-box offset of each local voxel
+        base = (first[:, 0] * dims[1] + first[:, 1]) * dims[2] + first[:, 2]
+        loc = self.local
+        off = (loc[:, 0] * dims[1] + loc[:, 1]) * dims[2] + loc[:, 2]
+        dst = (base[:, None] + off[None]).reshape(-1)
+        src = self.rows(slots)
+        inner = ((first >= 0) & (first + bs <= dims_t)).all(dim=1)
+        if not bool(inner.all()):  # blocks across the box's faces: their voxels inside only
+            coords = (first[:, None, :] + loc[None]).reshape(-1, 3)
+            keep = ((coords >= 0) & (coords < dims_t)).all(dim=1).nonzero().squeeze(1)
+            dst, src = dst.index_select(0, keep), src.index_select(0, keep)
+        return dst, src
+
     def box(
-        self, name: str, lo: Sequence[int], dims: Sequence[int], fill: Tensor | None = None
+        self,
+        name: str,
+        lo: Sequence[int],
+        dims: Sequence[int],
+        fill: Tensor | None = None,
+        index: tuple[Tensor, Tensor] | None | str = "compute",
     ) -> Tensor:
         """Pool ``name`` over voxels ``[lo, lo + dims)`` as a dense ``(*dims, *shape)`` copy,
-        ``fill`` (default the pool's fill value) where no block is allocated."""
+        ``fill`` (default the pool's fill value) where no block is allocated; ``index``: the
+        box's :meth:`box_index` when the caller has it."""
         shape, dt, value = self.specs[name]
         dims = tuple(int(v) for v in dims)
         if fill is None:
             out = torch.full((*dims, *shape), value, dtype=dt, device=self.device)
         else:
             out = fill.to(self.device, dt).expand(*dims, *shape).clone()
-        if len(self) == 0 or min(dims) <= 0:
+        where = self.box_index(lo, dims) if isinstance(index, str) else index
+        if where is None:
             return out
-        bs, dev = self.block_size, self.device
-        lo_t = torch.tensor([int(v) for v in lo], device=dev)
-        b0 = floor_div(lo_t, bs)
-        b1 = floor_div(lo_t + torch.tensor(dims, device=dev) - 1, bs)
-        rng = [torch.arange(int(a), int(b) + 1, device=dev) for a, b in zip(b0, b1)]
-        cand = torch.stack(torch.meshgrid(*rng, indexing="ij"), dim=-1).reshape(-1, 3)
-        slots = self.find(cand)
-        hit = (slots >= 0).nonzero().squeeze(1)
-        if hit.numel() == 0:
-            return out
-        cand, slots = cand.index_select(0, hit), slots.index_select(0, hit)
-        coords = (cand[:, None, :] * bs + self.local[None] - lo_t).reshape(-1, 3)
-        dims_t = torch.tensor(dims, device=dev)
-        keep = ((coords >= 0) & (coords < dims_t)).all(dim=1).nonzero().squeeze(1)
-        dst = tsdf_fusion.linear_index(coords.index_select(0, keep), dims)  # type: ignore[arg-type]
-        src = self.rows(slots).index_select(0, keep)
-        flat = out.view(-1, *shape)
-        flat.index_copy_(0, dst, self.pools[name].index_select(0, src))
+        dst, src = where
+        out.view(-1, *shape).index_copy_(0, dst, self.pools[name].index_select(0, src))
         return out
 
     def at_voxels(self, name: str, voxels: Tensor) -> tuple[Tensor, Tensor]:
@@ -435,10 +459,12 @@ class SparseStatistics(InputStatistics):
         dims = tuple(b - a for a, b in zip(lo, hi))
         p = self.pools
 
+        where = p.box_index(lo, dims)
+
         def box(name: str) -> Tensor | None:
             if name not in p.specs:
                 return None
-            v = p.box(name, lo, dims)
+            v = p.box(name, lo, dims, index=where)
             return v.permute(3, 0, 1, 2) if v.ndim == 4 else v
 
         return self.assemble(
@@ -611,14 +637,31 @@ class SparseRefined:
         self.total_refined_chunks += self.last_refined_chunks
         return self.last_refined_chunks
 
+    def _window(self, lo: Sequence[int], hi: Sequence[int]) -> tuple[list[int], list[int]]:
+        """The input window of the output box ``[lo, hi)``: the box and the halo, origins on the
+        refiner's lattice; at a clipped face the window stops there and the refiner pads it
+        with zeros, as the dense field's at its grid's faces."""
+        h, mo = self.halo, self.multiple_of
+        clo, chi = self.stats.clip_lo.tolist(), self.stats.clip_hi.tolist()
+        wlo = [max(c, (a - h) // mo * mo) for a, c in zip(lo, clo)]
+        whi = [min(c, -(-(b + h) // mo) * mo) for b, c in zip(hi, chi)]
+        return wlo, whi
+
     def _voxels(self, lo: Sequence[int], hi: Sequence[int]) -> int:
         """Voxels of the input window of the output box ``[lo, hi)``."""
-        return int(np.prod([b - a + 2 * self.halo for a, b in zip(lo, hi)]))
+        wlo, whi = self._window(lo, hi)
+        return int(np.prod([b - a for a, b in zip(wlo, whi)]))
 
     def windows(self, boxes: list) -> list[tuple[list[int], list[int], Tensor, int]]:
         """``(lo, hi, blocks, chunks)`` output boxes to refine: the chunks' boxes (``(chunk,
-        blocks, lo, hi)``), runs of consecutive chunks along x merged while the window stays
-        under :attr:`max_window_voxels`."""
+        blocks, lo, hi)``) in one window when it stays under :attr:`max_window_voxels`,
+        otherwise runs of consecutive chunks along x merged while it does."""
+        if not boxes:
+            return []
+        ulo = [min(g[2][i] for g in boxes) for i in range(3)]
+        uhi = [max(g[3][i] for g in boxes) for i in range(3)]
+        if self._voxels(ulo, uhi) <= self.max_window_voxels:  # all in one window
+            return [(ulo, uhi, torch.cat([g[1] for g in boxes]), len(boxes))]
         boxes = sorted(boxes, key=lambda g: (g[0][1], g[0][2], g[0][0]))
         out: list[tuple[list[int], list[int], Tensor, int]] = []
         cur: list[Any] | None = None  # [chunk, lo, hi, [blocks], n]
@@ -638,12 +681,7 @@ class SparseRefined:
 
     def _refine_window(self, lo: Sequence[int], hi: Sequence[int], blocks: Tensor) -> None:
         """Refine the output box ``[lo, hi)`` over its window and store ``blocks``' voxels."""
-        h, mo = self.halo, self.multiple_of
-        clo, chi = self.stats.clip_lo.tolist(), self.stats.clip_hi.tolist()
-        # window origins on the refiner's lattice; at a clipped face the window stops there and
-        # the refiner pads it with zeros, as the dense field's at its grid's faces
-        wlo = [max(c, (a - h) // mo * mo) for a, c in zip(lo, clo)]
-        whi = [min(c, -(-(b + h) // mo) * mo) for b, c in zip(hi, chi)]
+        wlo, whi = self._window(lo, hi)
         self.pools.ensure(blocks)  # may refuse (budget) before this window is written
         if self.stale.numel() < self.pools.capacity:
             more = self.pools.capacity - self.stale.numel()
