@@ -19,7 +19,11 @@ F-score difference. The first line compares the dense and the sparse backend on 
 room (60 frames of test scene 0 at the floor's image size, 4 cm): time per frame (the two
 alternate over ``--runs`` runs, medians), volume memory, and the F-score of each mesh against
 the room's ground truth (goal: difference <= 0.005). ``--learned`` adds the learned field
-(``FeatureField``, dense volumes, the 4 cm checkpoint by default) on the same frames.
+(the 4 cm checkpoint by default) on the same frames, dense (``FeatureField``) and on sparse
+blocks (``SparseFeatureField``, ``clip=z``: the floor's height bounds the blocks, its extent
+does not), a line of their ratios, and on the room the two fields on the same voxels
+(``clip=grid``): the largest difference of ``V_psi`` and of the queries at the observed
+voxels, the refinement's time ratio, the mesh F-scores.
 
 Usage::
 
@@ -114,15 +118,21 @@ def child(args) -> None:
         volume = int(hm.capacity()) * (block_bytes + 3 * 4)
         wt = fusion.vbg.attribute("weight").numpy()
         observed = int((wt[: int(hm.size())] > 0).sum()) if wt.size else 0
-    elif args.child == "learned":
+    elif args.child in ("learned", "learned_sparse"):
         from uniffield.field import FeatureField
+        from uniffield.field.sparse import SparseFeatureField
         from uniffield.model import resolve_image_size
         from uniffield.shipped import checkpoint_path
 
-        field = FeatureField.from_checkpoint(
+        sparse = args.child == "learned_sparse"
+        kind = SparseFeatureField if sparse else FeatureField
+        # sparse: the floor's height bounds the blocks (clip=z), its extent does not
+        extra = {"clip": "z", "max_gb": args.max_gb} if sparse else {}
+        field = kind.from_checkpoint(
             checkpoint_path(args.checkpoint),
             grid=VoxelGrid.from_bounds(tuple(lo), tuple(hi), vs),
             dtype=torch.float16,
+            **extra,
         )
         # the encoder at the checkpoint's training size, as uniffield fuse does
         field.model.image_size = resolve_image_size("trained", field.config)
@@ -131,7 +141,11 @@ def child(args) -> None:
         mesh = field.mesh(color=None)
         times_refine = time.perf_counter() - t
         volume = field.memory_bytes
-        observed = int(field.observed().sum())
+        if sparse:
+            st = field.statistics
+            observed = int((st.weight[: st.pools.per * field.num_blocks] > 0).sum())
+        else:
+            observed = int(field.observed().sum())
     else:
         raise SystemExit(f"unknown child {args.child}")
     out = Path(args.out) / f"{args.child}.ply"
@@ -150,7 +164,7 @@ def child(args) -> None:
         "torch_threads": torch.get_num_threads(),
         "mesh": str(out),
     }
-    if args.child == "learned":
+    if args.child.startswith("learned"):
         row["refine_and_mesh_s"] = round(times_refine, 2)
     print(json.dumps(row), flush=True)
 
@@ -207,6 +221,70 @@ def room_compare(args) -> dict:
     }
 
 
+def learned_room_compare(args) -> dict:
+    """The learned field, dense and on sparse blocks (``clip=grid``: the same voxels), on one
+    synthetic room, in this process: the same outputs, and the refinement's time ratio."""
+    import torch
+
+    from uniffield.data.synthetic import SyntheticScene
+    from uniffield.eval.mesh_metrics import cull_mesh_to_observed, mesh_metrics
+    from uniffield.field import FeatureField
+    from uniffield.field.sparse import SparseFeatureField
+    from uniffield.model import resolve_image_size
+    from uniffield.shipped import checkpoint_path
+
+    scene = SyntheticScene("test", 0, num_frames=60, width=args.width, height=args.height)
+    frames = [scene.get_frame(i) for i in range(len(scene))]
+    ckpt = checkpoint_path(args.checkpoint)
+    dense = FeatureField.from_checkpoint(ckpt, bounds=scene.bounds(), voxel_size=args.voxel)
+    sparse = SparseFeatureField.from_checkpoint(ckpt, grid=dense.grid, clip="grid")
+    size = resolve_image_size("trained", dense.config)
+    dense.model.image_size = sparse.model.image_size = size
+    gt = cull_mesh_to_observed(scene.gt_mesh(), frames, tolerance=0.05)
+    fuse: dict[str, list[float]] = {"dense": [], "sparse": []}
+    for f in frames:
+        for name, field in (("dense", dense), ("sparse", sparse)):
+            t = time.perf_counter()
+            field.integrate(f)
+            fuse[name].append(time.perf_counter() - t)
+    refine: dict[str, list[float]] = {"dense": [], "sparse": []}
+    for _ in range(args.runs):
+        for name, field in (("dense", dense), ("sparse", sparse)):
+            field.invalidate()
+            t = time.perf_counter()
+            field.refined() if name == "dense" else field.refresh()
+            refine[name].append(time.perf_counter() - t)
+    obs = dense.observed()
+    diff = float((dense.refined()[0][:, obs] - sparse.refined()[0][:, obs]).abs().max())
+    pts = torch.nonzero(obs).float()[:: max(1, int(obs.sum()) // 20000)]
+    pts = torch.as_tensor(dense.grid.origin) + (pts + 0.5) * dense.grid.voxel_size
+    qd, qs = dense.query(pts.numpy()), sparse.query(pts.numpy())
+    qdiff = max(float(np.abs(qd[k] - qs[k]).max()) for k in qd)
+    fs = {
+        name: float(mesh_metrics(field.mesh(color=None), gt, threshold=0.05)["mesh/fscore"])
+        for name, field in (("dense", dense), ("sparse", sparse))
+    }
+    med = {k: statistics.median(v) for k, v in refine.items()}
+    return {
+        "figure": "learned_dense_vs_sparse_room",
+        "scene": scene.name,
+        "grid": list(dense.grid.dims),
+        "checkpoint": args.checkpoint,
+        "integrate_ms": {k: round(1000 * statistics.median(v), 1) for k, v in fuse.items()},
+        "refine_s": {k: round(v, 3) for k, v in med.items()},
+        "refine_ratio_sparse_over_dense": round(med["sparse"] / med["dense"], 3),
+        "memory_mb": {
+            "dense": round(dense.memory_bytes / 1e6, 1),
+            "sparse": round(sparse.memory_bytes / 1e6, 1),
+        },
+        "v_psi_max_abs_diff_observed": diff,
+        "query_max_abs_diff": qdiff,
+        "fscore": {k: round(v, 4) for k, v in fs.items()},
+        "fscore_diff": round(fs["sparse"] - fs["dense"], 4),
+        "runs": args.runs,
+    }
+
+
 def main() -> None:
     from uniffield.threads import tune_allocator
 
@@ -219,7 +297,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--depth-max", type=float, default=5.0)
     ap.add_argument("--max-gb", type=float, default=8.0, help="the sparse backend's budget")
-    ap.add_argument("--learned", action="store_true", help="also the learned field (dense)")
+    ap.add_argument(
+        "--learned", action="store_true", help="also the learned field, dense and sparse"
+    )
     ap.add_argument("--checkpoint", default="shipped_4cm")
     ap.add_argument("--runs", type=int, default=3, help="runs of the dense vs sparse room")
     ap.add_argument("--skip-room", action="store_true", help="no dense vs sparse room figure")
@@ -237,6 +317,8 @@ def main() -> None:
 
     if not args.skip_room:
         print(json.dumps(room_compare(args)), flush=True)
+        if args.learned:
+            print(json.dumps(learned_room_compare(args)), flush=True)
     scene = make_scene(args)
     gt = scene.gt_mesh()
     lo, hi = scene.bounds()
@@ -254,7 +336,7 @@ def main() -> None:
     )
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
-        methods = ["ours", "open3d"] + (["learned"] if args.learned else [])
+        methods = ["ours", "open3d"] + (["learned", "learned_sparse"] if args.learned else [])
         for method in methods:
             row = run_child(args, method, tmp)
             if "error" not in row:
@@ -273,6 +355,23 @@ def main() -> None:
                     "rss_growth": round(ours["rss_growth_gb"] / max(o3d["rss_growth_gb"], 1e-6), 3),
                     "fscore_diff": round(ours["mesh/fscore"] - o3d["mesh/fscore"], 4),
                     "goal": "volume_memory <= 2",
+                }
+            ),
+            flush=True,
+        )
+    dense, sp = rows.get("learned", {}), rows.get("learned_sparse", {})
+    if dense and sp and "error" not in dense and "error" not in sp:
+        print(
+            json.dumps(
+                {
+                    "ratio": "learned sparse / learned dense",
+                    "time": round(sp["ms_per_frame"] / dense["ms_per_frame"], 3),
+                    "refine_and_mesh": round(
+                        sp["refine_and_mesh_s"] / dense["refine_and_mesh_s"], 3
+                    ),
+                    "volume_memory": round(sp["volume_gb"] / dense["volume_gb"], 3),
+                    "peak_rss": round(sp["peak_rss_gb"] / dense["peak_rss_gb"], 3),
+                    "fscore_diff": round(sp["mesh/fscore"] - dense["mesh/fscore"], 4),
                 }
             ),
             flush=True,
