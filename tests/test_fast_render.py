@@ -161,6 +161,29 @@ def test_one_exponential_maths_equals_the_two_branch_formulas() -> None:
     assert torch.equal(_chain_optical_depth(s, length, beta), want)
 
 
+def test_window_surface_and_dips_equal_the_reference_formulas() -> None:
+    """The window's surface (from the first crossing it finds once) is ``surface_from_sdf``'s,
+    and its dips are the local minima of the row padded with +1, bit for bit."""
+    from uniffield.rendering.fast.window import _crossing_at, _first, _local_minima
+    from uniffield.rendering.volsdf import surface_from_sdf
+
+    gen = torch.Generator().manual_seed(1)
+    for n in (1, 2, 30):
+        c = (torch.randn(500, n, generator=gen) * 0.6 + 0.6).clamp(-1, 1)
+        c[::3] = c[::3].abs() + 0.05  # rows without a crossing
+        c[::7, n // 2 :] = 1.0
+        c[::5, 1::2] = c[::5, ::2][:, : n // 2]  # ties
+        t = torch.cumsum(torch.rand(500, n, generator=gen) * 0.02, dim=1) + 0.1
+        k, has = _first((c[:, :-1] > 0) & (c[:, 1:] <= 0))
+        got, want = _crossing_at(t, c, k, has), surface_from_sdf(t, c)
+        assert torch.equal(got.isnan(), want.isnan()) and torch.equal(got[has], want[has])
+        ones = torch.ones_like(c[:, :1])
+        prev, nxt = torch.cat([ones, c[:, :-1]], 1), torch.cat([c[:, 1:], ones], 1)
+        for below in (0.5, 2.0):
+            want = (c < below) & (c <= prev) & (c < nxt)
+            assert torch.equal(_local_minima(c, below), want)
+
+
 @pytest.mark.parametrize("shape", ["plane", "sphere"])
 def test_trimmed_march_columns_equal_the_full_width(shape: str, monkeypatch) -> None:
     """The window read from the march's used columns only, the free space's curve up to t_a

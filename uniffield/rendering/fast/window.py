@@ -12,8 +12,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from uniffield.rendering.volsdf import surface_from_sdf
-
 #: Slope of the cached TSDF along a ray (metres of SDF per metre of ray) is clamped into this
 #: range when it sizes the window behind the surface (grazing rays get at most 4x wider windows).
 SLOPE_RANGE = (0.25, 1.0)
@@ -51,6 +49,30 @@ def _gather(x: Tensor, idx: Tensor) -> Tensor:
     return x.gather(1, idx.clamp(0, x.shape[1] - 1)[:, None])[:, 0]
 
 
+def _crossing_at(t: Tensor, c: Tensor, k: Tensor, has: Tensor) -> Tensor:
+    """:func:`~uniffield.rendering.volsdf.surface_from_sdf` (the same values) from the first
+    crossing's sample ``k`` ``(R,)`` and whether there is one, found once for the window."""
+    if c.shape[1] < 2:
+        return torch.full_like(t[:, 0], float("nan"))
+    i = k[:, None]
+    a0, a1 = c.gather(1, i), c.gather(1, i + 1)
+    t0, t1 = t.gather(1, i), t.gather(1, i + 1)
+    frac = (a0 / (a0 - a1).clamp(min=1e-12)).clamp(0.0, 1.0)
+    hit = t0 + frac * (t1 - t0)
+    return torch.where(has[:, None], hit, torch.nan)[:, 0]
+
+
+def _local_minima(c: Tensor, below: float) -> Tensor:
+    """``(R, N)`` bool: the samples of ``c`` ``(R, N)`` (``N >= 1``) below ``below`` that are no
+    higher than the one before and lower than the one after (+1 outside the row)."""
+    out = c < below
+    out[:, 1:] &= c[:, 1:] <= c[:, :-1]
+    out[:, :1] &= c[:, :1] <= 1.0
+    out[:, :-1] &= c[:, :-1] < c[:, 1:]
+    out[:, -1:] &= c[:, -1:] < 1.0
+    return out
+
+
 @dataclass
 class _Window:
     """Per ray: the surface, the window ``[t_a, t_b]`` and whether there is a surface."""
@@ -81,14 +103,11 @@ def _window(
     there)."""
     r, n = t.shape
     dev = t.device
-    surf = surface_from_sdf(t, c)
     crossing = (c[:, :-1] > 0) & (c[:, 1:] <= 0)
     k, has_cross = _first(crossing)
+    surf = _crossing_at(t, c, k, has_cross)
     if dip_level is not None and n >= 2:
-        ones = torch.ones_like(c[:, :1])
-        prev = torch.cat([ones, c[:, :-1]], dim=1)
-        nxt = torch.cat([c[:, 1:], ones], dim=1)
-        j, has_dip = _first((c < dip_level) & (c <= prev) & (c < nxt))
+        j, has_dip = _first(_local_minima(c, dip_level))
     else:
         j = torch.zeros(r, dtype=torch.long, device=dev)
         has_dip = torch.zeros(r, dtype=torch.bool, device=dev)
