@@ -200,7 +200,8 @@ def fuse_observations(
     Args:
         tsdf: ``(N,)`` flat TSDF volume.
         weight: ``(N,)`` flat weight volume.
-        color: optional ``(3, N)`` flat colour volume in ``[0, 1]``.
+        color: optional ``(3, N)`` flat colour volume in ``[0, 1]`` (or the transposed view of
+            voxel-major ``(N, 3)`` storage, updated row-wise).
         index: ``(M,)`` int64 distinct voxel indices to update.
         obs_tsdf: ``(M,)`` observed TSDF in ``[-1, 1]``.
         obs_color: ``(M, 3)`` observed colour in ``[0, 1]`` (needed when ``color`` is given).
@@ -212,8 +213,14 @@ def fuse_observations(
     t = tsdf.index_select(0, index).to(torch.float32)
     tsdf.index_copy_(0, index, ((t * w + obs_tsdf) / w1).to(tsdf.dtype))
     if color is not None and obs_color is not None:
-        c = color.index_select(1, index).to(torch.float32)
-        color.index_copy_(1, index, ((c * w + obs_color.T) / w1).to(color.dtype))
+        rows = color.T
+        if rows.is_contiguous():  # a view of voxel-major (N, 3) storage: gather whole rows
+            c = rows.index_select(0, index).to(torch.float32)
+            new = (c * w[:, None] + obs_color) / w1[:, None]
+            rows.index_copy_(0, index, new.to(rows.dtype))
+        else:
+            c = color.index_select(1, index).to(torch.float32)
+            color.index_copy_(1, index, ((c * w + obs_color.T) / w1).to(color.dtype))
     weight.index_copy_(0, index, w1.clamp_(max=max_weight).to(weight.dtype))
 
 
