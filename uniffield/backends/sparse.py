@@ -36,14 +36,15 @@ _KEY_OFFSET = 1 << 20
 _KEY_BITS = 21
 
 
-def pack_keys(blocks: Tensor) -> Tensor:
+def pack_keys(blocks: Tensor, check: bool = True) -> Tensor:
     """``(B,)`` int64 keys of ``(B, 3)`` block coordinates (each within ``+-2^20``), sorted as
-    the coordinates are in C order.
+    the coordinates are in C order; ``check=False`` skips the range check (for coordinates a
+    checked call already bounds).
 
     Raises:
         InputError: for coordinates out of range (a block about 335 km from the origin at 4 cm).
     """
-    if blocks.numel() and (blocks.min() < -_KEY_OFFSET or blocks.max() >= _KEY_OFFSET):
+    if check and blocks.numel() and (blocks.min() < -_KEY_OFFSET or blocks.max() >= _KEY_OFFSET):
         raise InputError(
             f"sparse backend: block coordinates {blocks.min().item()}..{blocks.max().item()} "
             f"are beyond +-{_KEY_OFFSET} blocks from the grid origin (a pose or depth in the "

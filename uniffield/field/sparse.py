@@ -66,6 +66,10 @@ MIN_GROWTH = 64
 #: height is known, its extent not), within the grid (``grid``: the dense field's voxels, stored
 #: where frames look).
 CLIPS = ("none", "z", "grid")
+#: Points per step of the trilinear sampling (bounds its ``(P, 8, C)`` gather).
+SAMPLE_CHUNK = 1 << 16
+#: The 8 corners of a trilinear cell, C order.
+_CORNERS = torch.tensor([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
 #: The 26 neighbours of a block and itself.
 _NEIGHBOURS = torch.stack(
     torch.meshgrid(*[torch.arange(-1, 2)] * 3, indexing="ij"), dim=-1
@@ -712,40 +716,49 @@ class SparseRefined:
         ``lower + (i + 0.5) * voxel_size``; 8-corner gather), and ``inside`` (all true: the map
         has no faces). Corners in no refined block hold :meth:`empty`, the refiner's response
         to empty space (what a dense field holds far from every observation)."""
+        p = self.pools
+        n = points.shape[0]
+        inside = torch.ones(n, dtype=torch.bool, device=points.device)
+        empty = self.empty()
+        if len(p) == 0:
+            return empty.expand(n, -1).clone(), inside
+        if n <= SAMPLE_CHUNK:
+            return self._sample(points, lower, voxel_size), inside
+        parts = [self._sample(q, lower, voxel_size) for q in points.split(SAMPLE_CHUNK)]
+        return torch.cat(parts), inside
+
+    def _sample(self, points: Tensor, lower: Tensor, voxel_size: float) -> Tensor:
+        p, dev = self.pools, points.device
         idx = (points.float() - lower) / voxel_size - 0.5
         i0f = idx.floor()
         f = idx - i0f
         i0 = i0f.long()
-        p = self.pools
-        inside = torch.ones(points.shape[0], dtype=torch.bool, device=points.device)
+        # the base corner's block; a +1 corner leaves it only where the base is on its last voxel
+        b0 = floor_div(i0, BLOCK)
+        l0 = i0 - b0 * BLOCK
+        hb = p.hash
+        s0 = hb.find(pack_keys(b0))
+        pack_keys(b0 + 1)  # the range check of the neighbours (raises far from the origin)
+        corners = _CORNERS.to(dev)  # (8, 3)
+        cross = (l0 == BLOCK - 1)[:, None, :] & corners.bool()[None]  # (P, 8, 3)
+        slots = s0[:, None].expand(-1, 8).clone()
+        leave = cross.any(dim=2).view(-1).nonzero().squeeze(1)
+        if leave.numel():
+            nb = b0.repeat_interleave(8, dim=0).index_select(0, leave)
+            nb = nb + cross.view(-1, 3).index_select(0, leave).long()
+            slots.view(-1)[leave] = hb.find(pack_keys(nb, check=False))
+        lj = l0[:, None, :] + corners[None] - cross.long() * BLOCK  # (P, 8, 3)
+        rows = slots.clamp(min=0) * p.per + (lj[..., 0] * BLOCK + lj[..., 1]) * BLOCK + lj[..., 2]
+        fw = torch.stack([1 - f, f], dim=1)  # (P, 2, 3): the weights of the 0 and 1 corners
+        ax = corners.T  # (3, 8)
+        w = fw[:, ax[0], 0] * fw[:, ax[1], 1] * fw[:, ax[2], 2]  # (P, 8)
+        gone = slots < 0
+        missing = torch.where(gone, w, torch.zeros((), device=dev)).sum(dim=1)
+        w = torch.where(gone, torch.zeros((), device=dev), w)
         pool = p.pools["psi"]
-        empty = self.empty()
-        if len(p) == 0:
-            return empty.expand(points.shape[0], -1).clone(), inside
-        z = torch.zeros((points.shape[0], pool.shape[1]), dtype=torch.float32, device=points.device)
-        missing = torch.zeros(points.shape[0], dtype=torch.float32, device=points.device)
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    j = i0 + torch.tensor([dx, dy, dz], device=i0.device)
-                    b = floor_div(j, BLOCK)
-                    slots = p.find(b)
-                    lj = j - b * BLOCK
-                    rows = (
-                        slots.clamp(min=0) * p.per
-                        + (lj[:, 0] * BLOCK + lj[:, 1]) * BLOCK
-                        + lj[:, 2]
-                    )
-                    wx = f[:, 0] if dx else 1 - f[:, 0]
-                    wy = f[:, 1] if dy else 1 - f[:, 1]
-                    wz = f[:, 2] if dz else 1 - f[:, 2]
-                    w = wx * wy * wz
-                    gone = slots < 0
-                    missing += torch.where(gone, w, torch.zeros((), device=w.device))
-                    w = torch.where(gone, torch.zeros((), device=w.device), w)
-                    z.addcmul_(w[:, None], pool.index_select(0, rows).float())
-        z.addcmul_(missing[:, None], empty[None])
-        return z, inside
+        vals = pool.index_select(0, rows.view(-1)).view(points.shape[0], 8, pool.shape[1]).float()
+        z = torch.bmm(w[:, None, :], vals)[:, 0]
+        return z.addcmul_(missing[:, None], self.empty()[None])
 
     @torch.no_grad()
     def decoded(self, decoder: Decoder, query_chunk: int = DEFAULT_QUERY_CHUNK) -> None:
