@@ -214,3 +214,36 @@ def test_uncertainty_methods_through_fuse_render_and_mesh(
         ]
     )
     assert r.returncode != 0 and "set the method before integrating" in r.stderr, r.stderr[-2000:]
+
+
+def test_fuse_backend_sparse_puts_the_learned_field_on_blocks(
+    tiny_checkpoint: Path, fused: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "sparse"
+    r = run(
+        [
+            "fuse",
+            f"model.checkpoint={tiny_checkpoint}",
+            *TINY_SCENE,
+            "backend=sparse",
+            "model.clip=grid",  # the dense run's voxels: the same field
+            "render.views=0",
+            f"out={out}",
+            "progress=false",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    from uniffield.field import FeatureField
+    from uniffield.field.sparse import SparseFeatureField
+
+    field = FeatureField.load(out / "field.uff")
+    assert isinstance(field, SparseFeatureField) and field.clip == "grid"
+    m = json.loads((out / "metrics.json").read_text())
+    dense = json.loads((fused / "metrics.json").read_text())
+    assert m["field/frames"] == dense["field/frames"] == 6
+    assert m["field/teacher_fusion"] is False  # not on blocks yet: skipped under auto
+    assert abs(m["mesh/fscore"] - dense["mesh/fscore"]) <= 0.005
+    out_m = tmp_path / "mesh"
+    r = run(["mesh", f"field={out / 'field.uff'}", "color=rgb", "extend=1", f"out={out_m}"])
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert (out_m / "mesh_rgb.ply").is_file()
