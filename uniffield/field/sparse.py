@@ -76,7 +76,7 @@ _NEIGHBOURS = torch.stack(
 ).reshape(-1, 3)
 
 
-def floor_div(a: Tensor, b: int) -> Tensor:
+def floor_div(a: Tensor, b: int | Tensor) -> Tensor:
     """Integer division rounding towards minus infinity (block of a voxel, chunk of a block)."""
     return torch.div(a, b, rounding_mode="floor")
 
@@ -551,6 +551,16 @@ class SparseRefined:
         self.halo = -(-self.receptive_radius // mo) * mo
         step = math.lcm(mo, BLOCK)
         self.chunk = -(-max(int(chunk), 1) // step) * step
+        # along a clipped axis at most two chunks long, one chunk spans it (its window does)
+        edges = []
+        for a in range(3):
+            lo, hi = int(stats.clip_lo[a]), int(stats.clip_hi[a])
+            span = hi - lo
+            one = lo == 0 and span <= 2 * self.chunk
+            edges.append(-(-span // step) * step if one else self.chunk)
+        #: output chunk edges per axis, voxels
+        self.edges = tuple(edges)
+        self._edges_t = torch.tensor(edges, device=device)
         self.max_window_voxels = int(max_window_voxels)
         specs: dict[str, tuple[tuple[int, ...], torch.dtype, float]] = {
             "psi": ((int(model.field_channels),), dtype, 0.0),
@@ -584,8 +594,8 @@ class SparseRefined:
         """``(K, 3)`` distinct chunks within ``radius`` voxels of ``(B, 3)`` blocks."""
         if blocks.numel() == 0:
             return blocks
-        lo = floor_div(blocks * BLOCK - radius, self.chunk)
-        hi = floor_div((blocks + 1) * BLOCK - 1 + radius, self.chunk)
+        lo = floor_div(blocks * BLOCK - radius, self._edges_t)
+        hi = floor_div((blocks + 1) * BLOCK - 1 + radius, self._edges_t)
         span = int((hi - lo).max()) + 1
         r = torch.arange(span, device=blocks.device)
         offs = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)
@@ -603,7 +613,8 @@ class SparseRefined:
         need = self.needed_blocks()
         missing = need[self.pools.find(need) < 0] if need.numel() else need
         if missing.numel():
-            more = unpack_keys(torch.unique(pack_keys(floor_div(missing * BLOCK, self.chunk))))
+            chunk_of = floor_div(missing * BLOCK, self._edges_t)
+            more = unpack_keys(torch.unique(pack_keys(chunk_of)))
             chunks = unpack_keys(torch.unique(pack_keys(torch.cat([chunks, more]))))
         return chunks
 
@@ -616,8 +627,7 @@ class SparseRefined:
         if chunks.numel() == 0 or need.numel() == 0:
             self.stats.dirty.zero_()
             return 0
-        t = self.chunk
-        of = floor_div(need * BLOCK, t)  # the chunk of each needed block
+        of = floor_div(need * BLOCK, self._edges_t)  # the chunk of each needed block
         order = torch.argsort(pack_keys(of))
         need, of_keys = need[order], pack_keys(of)[order]
         keys = pack_keys(chunks)
@@ -927,8 +937,7 @@ class SparseFeatureField(FeatureField):
 
     @property
     def chunk(self) -> tuple[int, int, int]:
-        c = self._volume.chunk
-        return (c, c, c)
+        return self._volume.edges  # type: ignore[return-value]
 
     @property
     def plan(self) -> Any:
@@ -940,7 +949,7 @@ class SparseFeatureField(FeatureField):
         b = self._volume.pools.blocks()
         if b.numel() == 0:
             return 0
-        return int(torch.unique(pack_keys(floor_div(b * BLOCK, self._volume.chunk))).numel())
+        return int(torch.unique(pack_keys(floor_div(b * BLOCK, self._volume._edges_t))).numel())
 
     @property
     def num_blocks(self) -> int:
@@ -995,7 +1004,7 @@ class SparseFeatureField(FeatureField):
             "voxel_size": self.grid.voxel_size,
             "mode": self.mode,
             "dtype": str(self.dtype).replace("torch.", ""),
-            "chunk": self._volume.chunk,
+            "chunk": list(self._volume.edges),
             "dirty_chunks": int(self._volume.stale_chunks().shape[0]),
             "last_refined_chunks": self.last_refined_chunks,
             "total_refined_chunks": self.total_refined_chunks,
@@ -1189,7 +1198,9 @@ class SparseFeatureField(FeatureField):
                 "SparseFeatureField.from_checkpoint or pass config=<the training config>"
             )
         meta = fileformat.field_metadata(self, include_refined)
-        meta.update(backend="sparse", max_gb=self.max_gb, clip=self.clip)
+        meta.update(
+            backend="sparse", max_gb=self.max_gb, clip=self.clip, sparse_chunk=self._volume.chunk
+        )
         tensors = {
             k: v.detach().cpu().contiguous() for k, v in self.state_tensors(include_refined).items()
         }
@@ -1209,6 +1220,7 @@ class SparseFeatureField(FeatureField):
         model, grid, args = fileformat.field_arguments(path, tensors, meta)
         args["max_gb"] = float(meta.get("max_gb", 8.0))
         args["clip"] = str(meta.get("clip", "none"))
+        args["chunk"] = int(meta.get("sparse_chunk", DEFAULT_CHUNK))
         field = cls(model, grid, **{**args, "device": device, **kw})
         field._stats.pools.load(tensors, "stats", str(path))
         n = len(field._stats.pools)
