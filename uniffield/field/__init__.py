@@ -26,7 +26,9 @@ The package, one part per module (each imports only those above it):
   teacher is attached (:meth:`FeatureField.attach_teacher`); its memory is ``4 (D + 3)`` bytes
   per fusion voxel that a depth point reached (``D`` teacher channels);
 - :mod:`~uniffield.field.fileformat`: the ``.uff`` container and the field's layout in it;
-- :mod:`~uniffield.field.feature_field`: :class:`FeatureField`, the facade that composes them.
+- :mod:`~uniffield.field.feature_field`: :class:`FeatureField`, the facade that composes them;
+- :mod:`~uniffield.field.sparse`: :class:`SparseFeatureField`, the same field on 8^3-voxel blocks
+  allocated where frames look (a map that grows; ``FeatureField.load`` opens its files too).
 
 Memory (dense volumes, bytes per voxel, ``C`` feature channels, ``G`` indicator groups,
 ``C_psi`` channels of ``V_psi``, ``b`` bytes of the storage ``dtype``): feature mean ``C b``, group
@@ -62,6 +64,7 @@ from uniffield.field.scheduler import (
     refine_windows,
 )
 from uniffield.field.semantic import TeacherFusion
+from uniffield.field.sparse import SparseFeatureField  # also registers its file loader
 from uniffield.field.statistics import (
     CULL_SLACK,
     FUSE_CHUNK,
@@ -95,6 +98,7 @@ __all__ = [
     "InputStatistics",
     "PreparedFrame",
     "RefinedVolume",
+    "SparseFeatureField",
     "TeacherFusion",
     "Window",
     "auto_chunk",

@@ -58,6 +58,12 @@ HEAD_OF_LAYER = {
 }
 
 
+#: ``backend -> from_file(path, tensors, metadata, device, **kw)``: the field classes of field
+#: files whose metadata names another storage than ``dense`` (:mod:`uniffield.field.sparse`
+#: adds ``sparse``); what :meth:`FeatureField.load` dispatches to.
+FIELD_LOADERS: dict[str, Callable[..., Any]] = {}
+
+
 def _check_mesh_color(color: object) -> None:
     """Refuse an unknown colouring name (:meth:`FeatureField.mesh`, before marching cubes)."""
     if isinstance(color, str) and color not in MESH_COLORS:
@@ -984,10 +990,12 @@ class FeatureField:
             InputError: a file that is not a field, or whose tensors do not fit its config.
         """
         tensors, meta = fileformat.read_field(path)
-        if meta.get("backend", "dense") == "sparse":
-            from uniffield.field.sparse import SparseFeatureField
-
-            return SparseFeatureField.from_file(path, tensors, meta, device, **kw)
+        backend = str(meta.get("backend", "dense"))
+        if backend != "dense":
+            loader = FIELD_LOADERS.get(backend)
+            if loader is None:
+                raise InputError(f"{path}: a field on backend {backend!r}, which this build lacks")
+            return loader(path, tensors, meta, device, **kw)
         model, grid, args = fileformat.field_arguments(path, tensors, meta)
         rdtype = args["refined_dtype"]  # what a stored V_psi is kept in, whatever kw says
         field = cls(model, grid, **{**args, "device": device, **kw})

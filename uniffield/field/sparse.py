@@ -48,7 +48,7 @@ from uniffield.backends.sparse import BlockHash, pack_keys, unpack_keys, weld
 from uniffield.errors import InputError, MemoryBudgetError
 from uniffield.field import fileformat
 from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, Decoder
-from uniffield.field.feature_field import FeatureField, _check_mesh_color
+from uniffield.field.feature_field import FIELD_LOADERS, FeatureField, _check_mesh_color
 from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, empty_response
 from uniffield.field.statistics import TSDF_BLOCK, InputStatistics, feature_groups, frustum_blocks
 from uniffield.fusion import tsdf as tsdf_fusion
@@ -1235,3 +1235,6 @@ class SparseFeatureField(FeatureField):
         field._stats.dirty[n:] = False
         field.frames_integrated = int(meta.get("frames_integrated", 0))
         return field
+
+
+FIELD_LOADERS["sparse"] = SparseFeatureField.from_file
