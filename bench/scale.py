@@ -21,9 +21,10 @@ alternate over ``--runs`` runs, medians), volume memory, and the F-score of each
 the room's ground truth (goal: difference <= 0.005). ``--learned`` adds the learned field
 (the 4 cm checkpoint by default) on the same frames, dense (``FeatureField``) and on sparse
 blocks (``SparseFeatureField``, ``clip=z``: the floor's height bounds the blocks, its extent
-does not), a line of their ratios, and on the room the two fields on the same voxels
-(``clip=grid``): the largest difference of ``V_psi`` and of the queries at the observed
-voxels, the refinement's time ratio, the mesh F-scores.
+does not; ``learned_sparse`` allocates the frustum's blocks, the dense field's voxels, and
+``learned_observed`` those the depth observes), a line of ratios for each, and on the room
+the two fields on the same voxels (``clip=grid``): the largest difference of ``V_psi`` and of
+the queries at the observed voxels, the refinement's time ratio, the mesh F-scores.
 
 Usage::
 
@@ -118,16 +119,19 @@ def child(args) -> None:
         volume = int(hm.capacity()) * (block_bytes + 3 * 4)
         wt = fusion.vbg.attribute("weight").numpy()
         observed = int((wt[: int(hm.size())] > 0).sum()) if wt.size else 0
-    elif args.child in ("learned", "learned_sparse"):
+    elif args.child in ("learned", "learned_sparse", "learned_observed"):
         from uniffield.field import FeatureField
         from uniffield.field.sparse import SparseFeatureField
         from uniffield.model import resolve_image_size
         from uniffield.shipped import checkpoint_path
 
-        sparse = args.child == "learned_sparse"
+        sparse = args.child != "learned"
         kind = SparseFeatureField if sparse else FeatureField
-        # sparse: the floor's height bounds the blocks (clip=z), its extent does not
+        # sparse: the floor's height bounds the blocks (clip=z), its extent does not; the
+        # frustum's blocks (the dense field's voxels) or those the depth observes
         extra = {"clip": "z", "max_gb": args.max_gb} if sparse else {}
+        if sparse:
+            extra["allocate"] = "observed" if args.child == "learned_observed" else "frustum"
         field = kind.from_checkpoint(
             checkpoint_path(args.checkpoint),
             grid=VoxelGrid.from_bounds(tuple(lo), tuple(hi), vs),
@@ -336,7 +340,8 @@ def main() -> None:
     )
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
-        methods = ["ours", "open3d"] + (["learned", "learned_sparse"] if args.learned else [])
+        learned = ["learned", "learned_sparse", "learned_observed"]
+        methods = ["ours", "open3d"] + (learned if args.learned else [])
         for method in methods:
             row = run_child(args, method, tmp)
             if "error" not in row:
@@ -359,12 +364,15 @@ def main() -> None:
             ),
             flush=True,
         )
-    dense, sp = rows.get("learned", {}), rows.get("learned_sparse", {})
-    if dense and sp and "error" not in dense and "error" not in sp:
+    dense = rows.get("learned", {})
+    for name in ("learned_sparse", "learned_observed"):
+        sp = rows.get(name, {})
+        if not dense or not sp or "error" in dense or "error" in sp:
+            continue
         print(
             json.dumps(
                 {
-                    "ratio": "learned sparse / learned dense",
+                    "ratio": f"{name} / learned (dense)",
                     "time": round(sp["ms_per_frame"] / dense["ms_per_frame"], 3),
                     "refine_and_mesh": round(
                         sp["refine_and_mesh_s"] / dense["refine_and_mesh_s"], 3

@@ -257,3 +257,31 @@ def test_clip_keeps_the_frames_inside_the_grid_along_its_axes(tiny_model, scene4
         assert d.max() < 1e-4
     with pytest.raises(InputError, match="clip"):
         SparseFeatureField(tiny_model, g, clip="xy")
+
+
+def test_allocate_observed_keeps_what_depth_observes(
+    tiny_model, scene40, grid, pair, tmp_path
+) -> None:
+    _, frustum = pair
+    field = SparseFeatureField(tiny_model, grid, chunk=32, allocate="observed")
+    for i in FRAMES:
+        field.integrate(scene40.get_frame(i))
+    assert field.num_blocks < frustum.num_blocks
+    # every voxel a depth measurement observed is kept, with the same TSDF and weight
+    st, ref = field.statistics, frustum.statistics
+    w_ref = ref.box("weight", (0, 0, 0), grid.dims)
+    w = st.box("weight", (0, 0, 0), grid.dims)
+    assert torch.equal(w, w_ref)
+    seen = w_ref > 0
+    tsdf, tsdf_ref = st.box("tsdf", (0, 0, 0), grid.dims), ref.box("tsdf", (0, 0, 0), grid.dims)
+    assert torch.equal(tsdf[seen], tsdf_ref[seen])
+    # the features behind surfaces are gone; the mesh stays close to the exact field's
+    mesh, exact = field.mesh(color=None), frustum.mesh(color=None)
+    d, _ = cKDTree(exact.vertices).query(mesh.vertices)
+    assert np.median(d) < 0.5 * grid.voxel_size
+    assert abs(len(mesh.faces) - len(exact.faces)) <= 0.2 * len(exact.faces)
+    field.config = TINY
+    back = FeatureField.load(field.save(tmp_path / "observed.uff"))
+    assert back.allocate == "observed" and back.num_blocks == field.num_blocks
+    with pytest.raises(InputError, match="allocate"):
+        SparseFeatureField(tiny_model, grid, allocate="surface")

@@ -472,6 +472,7 @@ def learned_field(cfg: DictConfig, module: Any, grid: VoxelGrid) -> Any:
         kind = SparseFeatureField
         extra["max_gb"] = float(cfg.backend.get("max_gb", 8.0))
         extra["clip"] = str(mcfg.get("clip", "z"))
+        extra["allocate"] = str(mcfg.get("allocate", "frustum"))
     field = kind(
         module.model,
         grid,

@@ -29,6 +29,9 @@ model:                # the learned field (null checkpoint: classical fusion wit
   dtype: float32      # storage of the running statistics: float32 | float16
   clip: z             # backend=sparse (the field on blocks): where frames fuse: none (anywhere),
                       # z (within the grid's height; the map grows sideways), grid (its box)
+  allocate: frustum   # backend=sparse: the blocks a frame allocates: frustum (the dense field's
+                      # voxels, the same outputs) | observed (where its depth observes: memory
+                      # follows the observed space; features behind surfaces are not kept)
   mesh_extend: 0      # mesh this many voxels past the observed ones, outside every view (learned completion)
   image_size: trained # the size the encoder sees frames at: trained (the checkpoint's training
                       # images, e.g. 160x120), native (as read) or [W, H]; depth fuses as read

@@ -11,6 +11,8 @@ into blocks anywhere, so the scene's bounds need not be known in advance.
   frustum (the features' and the depth's, as the dense field visits them) and fuses into them
   with the dense field's own code (:class:`~uniffield.field.statistics.InputStatistics`' fusion
   on another storage layout): inside the grid the statistics are bit for bit the dense ones.
+  ``allocate="observed"`` allocates only the blocks the frame's depth observes (memory follows
+  the observed space; features behind surfaces are then not all kept).
 - **Refinement, lazy and block-wise with halos** (:class:`SparseRefined`): the refiner runs on
   output chunks of ``chunk``:sup:`3` voxels (origins on the lattice of the refiner's
   ``multiple_of``), each over a window of the chunk plus the receptive halo, whose inputs are
@@ -50,7 +52,14 @@ from uniffield.field import fileformat
 from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, Decoder
 from uniffield.field.feature_field import FIELD_LOADERS, FeatureField, _check_mesh_color
 from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, empty_response
-from uniffield.field.statistics import TSDF_BLOCK, InputStatistics, feature_groups, frustum_blocks
+from uniffield.field.statistics import (
+    TSDF_BLOCK,
+    TSDF_DEPTH_MIN,
+    InputStatistics,
+    feature_groups,
+    frustum_blocks,
+    fuse_chunk,
+)
 from uniffield.fusion import tsdf as tsdf_fusion
 from uniffield.types import Camera, Mesh, VoxelGrid
 from uniffield.uncertainty.propagation import Propagation
@@ -66,6 +75,12 @@ MIN_GROWTH = 64
 #: height is known, its extent not), within the grid (``grid``: the dense field's voxels, stored
 #: where frames look).
 CLIPS = ("none", "z", "grid")
+#: Which blocks a frame allocates (``allocate``): its view frustum's (``frustum``: the dense
+#: field's voxels, features back-projected behind surfaces included; the outputs equal the
+#: dense field's), or those its depth observes (``observed``: in front of the surface and within
+#: the truncation behind it; memory follows the observed space, features that fall behind
+#: surfaces into no observed block are not kept, so the outputs near surfaces differ).
+ALLOCATE = ("frustum", "observed")
 #: Points per step of the trilinear sampling (bounds its ``(P, 8, C)`` gather).
 SAMPLE_CHUNK = 1 << 16
 #: The 8 corners of a trilinear cell, C order.
@@ -343,9 +358,20 @@ class SparseStatistics(InputStatistics):
         device: torch.device,
         budget: Callable[[int], None] | None = None,
         clip: str = "none",
+        allocate: str = "frustum",
     ) -> None:
         if clip not in CLIPS:
             raise InputError(f"SparseFeatureField: clip must be one of {list(CLIPS)}, got {clip!r}")
+        if allocate not in ALLOCATE:
+            raise InputError(
+                f"SparseFeatureField: allocate must be one of {list(ALLOCATE)}, got {allocate!r}"
+            )
+        if allocate == "observed" and not model.depth_guidance:
+            raise InputError(
+                "SparseFeatureField: allocate=observed needs a model with depth guidance (the "
+                "fused depth says what a frame observes); use allocate=frustum"
+            )
+        self.allocate = allocate
         self.model = model
         self.grid = grid
         self.device = device
@@ -423,6 +449,44 @@ class SparseStatistics(InputStatistics):
         if self.dirty.numel() < self.pools.capacity:
             more = self.pools.capacity - self.dirty.numel()
             self.dirty = torch.cat([self.dirty, self.dirty.new_zeros(more)])
+
+    def fuse(self, prep: Any) -> None:
+        if self.allocate == "frustum":
+            super().fuse(prep)
+            return
+        fb, db = self.feature_blocks(prep), self.depth_blocks(prep)
+        self.reserve(self.observed_blocks(prep, db), None)  # may refuse: nothing written yet
+        fb = fb[self.pools.find(fb) >= 0]  # only into blocks a depth measurement observed
+        db = db[self.pools.find(db) >= 0]
+        self.fuse_features(prep, fb)
+        self.fuse_depth(prep, db)
+
+    def observed_blocks(self, prep: Any, blocks: Tensor) -> Tensor:
+        """The ``blocks`` where the frame's depth observes a voxel (its TSDF weight would grow:
+        in view, in front of the surface or within the truncation behind it): the depth fusion
+        run on scratch storage."""
+        m, dev, bs = self.model, self.device, BLOCK
+        ff = tsdf_fusion.prepare_frame(prep.tsdf_frame, dev, TSDF_DEPTH_MIN, m.depth_max)
+        a, b = tsdf_fusion.index_to_camera(self.grid, ff.world_to_camera)
+        local = self.pools.local.float()[None]
+        per = max(1, fuse_chunk(dev) // bs**3)
+        keep = []
+        for start in range(0, blocks.shape[0], per):
+            chunk = blocks[start : start + per]
+            n = chunk.shape[0] * bs**3
+            tsdf = torch.ones(n, device=dev)
+            weight = torch.zeros(n, device=dev)
+            inside = None
+            if self.clip != "none":
+                coords = (chunk[:, None, :] * bs + self.pools.local[None]).reshape(-1, 3)
+                inside = ((coords >= self.clip_lo) & (coords < self.clip_hi)).all(dim=1)
+            pts = tsdf_fusion.voxel_camera_points((chunk * bs).float()[:, None, :], local, a, b)
+            index = torch.arange(n, device=dev)
+            tsdf_fusion.integrate_voxels(
+                tsdf, weight, None, index, pts.view(-1, 3), ff, self.truncation, math.inf, inside
+            )
+            keep.append(chunk[(weight.view(-1, bs**3) > 0).any(dim=1)])
+        return torch.cat(keep) if keep else blocks[:0]
 
     def block_voxels(self, blocks: Tensor, bs: int) -> tuple[Tensor, Tensor, Tensor | None]:
         assert bs == BLOCK, "the sparse statistics fuse in blocks of their own size"
@@ -806,6 +870,9 @@ class SparseFeatureField(FeatureField):
             window under it; a chunk's own window may exceed it).
         clip: where frames fuse (:data:`CLIPS`): ``"none"`` (default: anywhere, the map grows in
             every direction), ``"z"`` (within the grid's z range), ``"grid"`` (within the grid).
+        allocate: which blocks a frame allocates (:data:`ALLOCATE`): ``"frustum"`` (default:
+            the dense field's voxels, the same outputs) or ``"observed"`` (where its depth
+            observes: memory follows the observed space).
     """
 
     #: its volumes are blocks, not dense tensors (what needs dense ones refuses it)
@@ -827,6 +894,7 @@ class SparseFeatureField(FeatureField):
         query_chunk: int = DEFAULT_QUERY_CHUNK,
         max_window_voxels: int = DEFAULT_MAX_WINDOW_VOXELS,
         clip: str = "none",
+        allocate: str = "frustum",
         **unused: Any,
     ) -> None:
         from uniffield.model import UniFFieldModel
@@ -879,9 +947,16 @@ class SparseFeatureField(FeatureField):
         self.extend = 0
         self.uncertainty = Propagation()
         self._stats = SparseStatistics(
-            self.model, grid, dtype=dtype, device=self.device, budget=self._budget_stats, clip=clip
+            self.model,
+            grid,
+            dtype=dtype,
+            device=self.device,
+            budget=self._budget_stats,
+            clip=clip,
+            allocate=allocate,
         )
         self.clip = clip
+        self.allocate = allocate
         self._volume = SparseRefined(
             self.model,
             self._stats,
@@ -1199,7 +1274,11 @@ class SparseFeatureField(FeatureField):
             )
         meta = fileformat.field_metadata(self, include_refined)
         meta.update(
-            backend="sparse", max_gb=self.max_gb, clip=self.clip, sparse_chunk=self._volume.chunk
+            backend="sparse",
+            max_gb=self.max_gb,
+            clip=self.clip,
+            allocate=self.allocate,
+            sparse_chunk=self._volume.chunk,
         )
         tensors = {
             k: v.detach().cpu().contiguous() for k, v in self.state_tensors(include_refined).items()
@@ -1220,6 +1299,7 @@ class SparseFeatureField(FeatureField):
         model, grid, args = fileformat.field_arguments(path, tensors, meta)
         args["max_gb"] = float(meta.get("max_gb", 8.0))
         args["clip"] = str(meta.get("clip", "none"))
+        args["allocate"] = str(meta.get("allocate", "frustum"))
         args["chunk"] = int(meta.get("sparse_chunk", DEFAULT_CHUNK))
         field = cls(model, grid, **{**args, "device": device, **kw})
         field._stats.pools.load(tensors, "stats", str(path))
