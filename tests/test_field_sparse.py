@@ -122,6 +122,9 @@ def test_refined_and_queries_equal_the_dense_field(pair, tiny_model) -> None:
     assert qd.keys() == qs.keys()
     for k in qd:
         np.testing.assert_allclose(qs[k], qd[k], atol=1e-4, err_msg=k)
+    for layout in (np.asfortranarray(pts), np.repeat(pts, 2, axis=0)[::2]):  # not C-contiguous
+        got = sparse.query(torch.from_numpy(layout))["tsdf"].numpy()
+        np.testing.assert_allclose(got, qs["tsdf"], atol=1e-6)
 
 
 def test_mesh_equals_the_dense_mesh(pair) -> None:

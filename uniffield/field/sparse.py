@@ -803,7 +803,7 @@ class SparseRefined:
 
     def _sample(self, points: Tensor, lower: Tensor, voxel_size: float) -> Tensor:
         p, dev = self.pools, points.device
-        idx = (points.float() - lower) / voxel_size - 0.5
+        idx = (points.float().contiguous() - lower) / voxel_size - 0.5
         i0f = idx.floor()
         f = idx - i0f
         i0 = i0f.long()
@@ -816,10 +816,10 @@ class SparseRefined:
         corners = _CORNERS.to(dev)  # (8, 3)
         cross = (l0 == BLOCK - 1)[:, None, :] & corners.bool()[None]  # (P, 8, 3)
         slots = s0[:, None].expand(-1, 8).clone()
-        leave = cross.any(dim=2).view(-1).nonzero().squeeze(1)
+        leave = cross.any(dim=2).reshape(-1).nonzero().squeeze(1)
         if leave.numel():
             nb = b0.repeat_interleave(8, dim=0).index_select(0, leave)
-            nb = nb + cross.view(-1, 3).index_select(0, leave).long()
+            nb = nb + cross.reshape(-1, 3).index_select(0, leave).long()
             slots.view(-1)[leave] = hb.find(pack_keys(nb, check=False))
         lj = l0[:, None, :] + corners[None] - cross.long() * BLOCK  # (P, 8, 3)
         rows = slots.clamp(min=0) * p.per + (lj[..., 0] * BLOCK + lj[..., 1]) * BLOCK + lj[..., 2]
@@ -830,7 +830,7 @@ class SparseRefined:
         missing = torch.where(gone, w, torch.zeros((), device=dev)).sum(dim=1)
         w = torch.where(gone, torch.zeros((), device=dev), w)
         pool = p.pools["psi"]
-        vals = pool.index_select(0, rows.view(-1)).view(points.shape[0], 8, pool.shape[1]).float()
+        vals = pool.index_select(0, rows.reshape(-1)).view(points.shape[0], 8, pool.shape[1]).float()
         z = torch.bmm(w[:, None, :], vals)[:, 0]
         return z.addcmul_(missing[:, None], self.empty()[None])
 
