@@ -830,8 +830,8 @@ class SparseRefined:
         missing = torch.where(gone, w, torch.zeros((), device=dev)).sum(dim=1)
         w = torch.where(gone, torch.zeros((), device=dev), w)
         pool = p.pools["psi"]
-        vals = pool.index_select(0, rows.reshape(-1)).view(points.shape[0], 8, pool.shape[1]).float()
-        z = torch.bmm(w[:, None, :], vals)[:, 0]
+        vals = pool.index_select(0, rows.reshape(-1)).view(rows.shape[0], 8, pool.shape[1])
+        z = torch.bmm(w[:, None, :], vals.float())[:, 0]
         return z.addcmul_(missing[:, None], self.empty()[None])
 
     @torch.no_grad()
