@@ -7,6 +7,7 @@ is camera-to-world, 4x4, last row ``0 0 0 1``. Volumes are tensors ``(C, X, Y, Z
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -335,6 +336,12 @@ class VoxelGrid:
             self.origin[a] + (np.arange(self.dims[a]) + 0.5) * self.voxel_size for a in range(3)
         ]
         return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+    def sub_grid(self, lo: Sequence[int], dims: Sequence[int]) -> VoxelGrid:
+        """The grid of voxels ``[lo, lo + dims)`` of this one's lattice (``lo`` may lie
+        outside its dims): the same voxel size, voxel ``lo`` as voxel ``(0, 0, 0)``."""
+        origin = tuple(float(o + int(i) * self.voxel_size) for o, i in zip(self.origin, lo))
+        return VoxelGrid(origin, self.voxel_size, tuple(int(d) for d in dims))  # type: ignore[arg-type]
 
     def world_to_index(self, points: np.ndarray) -> np.ndarray:
         """Continuous voxel coordinates of world points; voxel centres map to integers."""

@@ -109,6 +109,17 @@ class BlockHash:
         keys[old_pos], slots[old_pos] = self.keys, self.slots
         self.keys, self.slots = keys, slots
 
+    @staticmethod
+    def consistent(keys: Tensor, slots: Tensor) -> bool:
+        """Whether stored ``keys`` and ``slots`` form a hash: the same shape, keys strictly
+        increasing, slots a permutation of ``0..n-1``."""
+        n = int(keys.numel())
+        if slots.shape != keys.shape:
+            return False
+        if n and not torch.equal(torch.sort(slots).values, torch.arange(n, device=slots.device)):
+            return False
+        return n < 2 or bool((keys[1:] > keys[:-1]).all())
+
     def blocks_by_slot(self) -> Tensor:
         """``(B, 3)`` block coordinates, row ``s`` the block of slot ``s``."""
         out = torch.empty_like(self.keys)
@@ -375,15 +386,11 @@ class SparseBackend(VolumeBackend):
         vhi = ((blocks.max(dim=0).values + 1) * bs).tolist()
         vs = self.grid.voxel_size
         parts = []
-        for x0 in range(vlo[0], vhi[0] - 1, slab):
-            x1 = min(x0 + slab + 1, vhi[0])
-            lo = (x0, vlo[1], vlo[2])
-            dims = (x1 - x0, vhi[1] - vlo[1], vhi[2] - vlo[2])
+        for lo, dims in slab_boxes(vlo, vhi, slab):
             weight = self.dense("weight", lo, dims)[0]
             if not bool((weight > min_weight).any()):
                 continue
-            origin = tuple(float(o + i * vs) for o, i in zip(self.grid.origin, lo))
-            sub = VoxelGrid(origin, vs, dims)
+            sub = self.grid.sub_grid(lo, dims)
             parts.append(
                 extract_mesh(
                     self.dense("tsdf", lo, dims)[0],
@@ -424,13 +431,7 @@ class SparseBackend(VolumeBackend):
                 f"backend's {self.grid} / {self.block_size}"
             )
         n = int(keys.numel())
-        if (
-            slots.shape != keys.shape
-            or (
-                n and not torch.equal(torch.sort(slots).values, torch.arange(n, device=self.device))
-            )
-            or (n > 1 and not bool((keys[1:] > keys[:-1]).all()))
-        ):
+        if not BlockHash.consistent(keys, slots):
             raise InputError("sparse backend state: the hash's keys and slots are inconsistent")
         pools = {k[len("pools.") :]: v for k, v in state.items() if k.startswith("pools.")}
         for name, v in pools.items():
@@ -454,6 +455,19 @@ class SparseBackend(VolumeBackend):
             self._segments[name] = segs
         self._hash.keys, self._hash.slots = keys.clone(), slots.clone()
         self._restore_header(state)
+
+
+def slab_boxes(
+    lo: list[int], hi: list[int], slab: int
+) -> list[tuple[tuple[int, int, int], tuple[int, int, int]]]:
+    """``(lo, dims)`` boxes of at most ``slab`` voxels along x covering the voxel box
+    ``[lo, hi)``, consecutive ones overlapping by one voxel (so that marching cubes over each,
+    :func:`weld`-ed, covers every cell once)."""
+    out = []
+    for x0 in range(lo[0], hi[0] - 1, slab):
+        x1 = min(x0 + slab + 1, hi[0])
+        out.append(((x0, lo[1], lo[2]), (x1 - x0, hi[1] - lo[1], hi[2] - lo[2])))
+    return out
 
 
 def weld(parts: list[Mesh], tol: float) -> Mesh:

@@ -64,6 +64,28 @@ HEAD_OF_LAYER = {
 FIELD_LOADERS: dict[str, Callable[..., Any]] = {}
 
 
+def check_model_and_grid(who: str, model: Any, grid: Any) -> None:
+    """Refuse a ``model`` that is not a ``UniFFieldModel`` or a ``grid`` that is not a
+    :class:`VoxelGrid` (``who`` names the field class in the message)."""
+    from uniffield.model import UniFFieldModel
+
+    if not isinstance(model, UniFFieldModel):
+        raise InputError(f"{who}: model must be a UniFFieldModel, got {type(model)}")
+    if not isinstance(grid, VoxelGrid):
+        raise InputError(f"{who}: grid must be a VoxelGrid, got {type(grid).__name__}")
+
+
+def check_settings(who: str, counts: dict[str, Any], dtype: Any, refined_dtype: Any | None) -> None:
+    """Refuse a count of ``counts`` below 1, or a storage dtype that is not a float torch
+    dtype (``refined_dtype`` ``None``: ``dtype``)."""
+    for name, v in counts.items():
+        if int(v) < 1:
+            raise InputError(f"{who}: {name} must be >= 1, got {v}")
+    for name, dt in (("dtype", dtype), ("refined_dtype", refined_dtype or dtype)):
+        if not (isinstance(dt, torch.dtype) and dt.is_floating_point):
+            raise InputError(f"{who}: {name} must be a float torch dtype, got {dt}")
+
+
 def _check_mesh_color(color: object) -> None:
     """Refuse an unknown colouring name (:meth:`FeatureField.mesh`, before marching cubes)."""
     if isinstance(color, str) and color not in MESH_COLORS:
@@ -128,25 +150,16 @@ class FeatureField:
         query_chunk: int = DEFAULT_QUERY_CHUNK,
         average_batch: int = 1,
     ) -> None:
-        from uniffield.model import UniFFieldModel
-
-        if not isinstance(model, UniFFieldModel):
-            raise InputError(f"FeatureField: model must be a UniFFieldModel, got {type(model)}")
-        if not isinstance(grid, VoxelGrid):
-            raise InputError(f"FeatureField: grid must be a VoxelGrid, got {type(grid).__name__}")
+        check_model_and_grid("FeatureField", model, grid)
         if mode not in MODES:
             raise InputError(f"FeatureField: mode must be one of {list(MODES)}, got {mode!r}")
-        for name, v in (
-            ("block_size", block_size),
-            ("max_window_voxels", max_window_voxels),
-            ("query_chunk", query_chunk),
-            ("average_batch", average_batch),
-        ):
-            if int(v) < 1:
-                raise InputError(f"FeatureField: {name} must be >= 1, got {v}")
-        for name, dt in (("dtype", dtype), ("refined_dtype", refined_dtype or dtype)):
-            if not (isinstance(dt, torch.dtype) and dt.is_floating_point):
-                raise InputError(f"FeatureField: {name} must be a float torch dtype, got {dt}")
+        counts = {
+            "block_size": block_size,
+            "max_window_voxels": max_window_voxels,
+            "query_chunk": query_chunk,
+            "average_batch": average_batch,
+        }
+        check_settings("FeatureField", counts, dtype, refined_dtype)
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.grid = grid

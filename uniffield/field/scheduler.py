@@ -518,10 +518,8 @@ class RefinedVolume:
         windows = self.plan.windows(cmask)
 
         def inputs(w: Window) -> tuple[Tensor, Tensor]:
-            lo = grid.lower + np.asarray(w.win_lo) * grid.voxel_size
             dims = tuple(b - a for a, b in zip(w.win_lo, w.win_hi))
-            sub = VoxelGrid(tuple(lo), grid.voxel_size, dims)  # type: ignore[arg-type]
-            return m.volumes_from_features(feats, rgb, depth, cams, sub)
+            return m.volumes_from_features(feats, rgb, depth, cams, grid.sub_grid(w.win_lo, dims))
 
         assert self.volume is not None and self.avg_weight is not None
         for w in windows:

@@ -46,19 +46,23 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from uniffield.backends.sparse import BlockHash, pack_keys, unpack_keys, weld
+from uniffield.backends.sparse import BlockHash, pack_keys, slab_boxes, unpack_keys, weld
 from uniffield.errors import InputError, MemoryBudgetError
 from uniffield.field import fileformat
 from uniffield.field.decoding import DEFAULT_QUERY_CHUNK, Decoder
-from uniffield.field.feature_field import FIELD_LOADERS, FeatureField, _check_mesh_color
+from uniffield.field.feature_field import (
+    FIELD_LOADERS,
+    FeatureField,
+    _check_mesh_color,
+    check_model_and_grid,
+    check_settings,
+)
 from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, empty_response
 from uniffield.field.statistics import (
     TSDF_BLOCK,
-    TSDF_DEPTH_MIN,
     InputStatistics,
     feature_groups,
     frustum_blocks,
-    fuse_chunk,
 )
 from uniffield.fusion import tsdf as tsdf_fusion
 from uniffield.types import Camera, Mesh, VoxelGrid
@@ -159,6 +163,11 @@ class BlockPools:
     def rows(self, slots: Tensor) -> Tensor:
         """``(B * bs^3,)`` pool rows of the voxels of ``slots``, block by block."""
         return (slots[:, None] * self.per + self._local_lin[None]).reshape(-1)
+
+    def flags(self, flags: Tensor) -> Tensor:
+        """``flags`` (one bool per slot) extended with ``False`` to the pools' capacity."""
+        more = self.capacity - flags.numel()
+        return torch.cat([flags, flags.new_zeros(more)]) if more > 0 else flags
 
     def grow_to(self, blocks: int) -> None:
         """Capacity for ``blocks`` blocks (asks :attr:`budget` first)."""
@@ -279,10 +288,7 @@ class BlockPools:
         except KeyError as e:
             raise InputError(f"{where}: a sparse field file without tensor {e}") from None
         n = int(keys.numel())
-        ok = slots.shape == keys.shape and (
-            n == 0 or torch.equal(torch.sort(slots).values, torch.arange(n, device=self.device))
-        )
-        if not ok or (n > 1 and not bool((keys[1:] > keys[:-1]).all())):
+        if not BlockHash.consistent(keys, slots):
             raise InputError(f"{where}: the {prefix} block hash is inconsistent")
         for k, (shape, _, _) in self.specs.items():
             if tuple(pools[k].shape) != (n * self.per, *shape):
@@ -326,9 +332,8 @@ def frustum_box_blocks(
     idx = (world - np.asarray(grid.origin)) / grid.voxel_size - 0.5
     b0 = np.floor(idx.min(axis=0) / bs).astype(np.int64) - 1
     b1 = np.floor(idx.max(axis=0) / bs).astype(np.int64) + 1
-    origin = tuple(float(o + b * bs * grid.voxel_size) for o, b in zip(grid.origin, b0))
     dims = tuple(int((hi - lo + 1) * bs) for lo, hi in zip(b0, b1))
-    box = VoxelGrid(origin, grid.voxel_size, dims)  # type: ignore[arg-type]
+    box = grid.sub_grid([int(b) * bs for b in b0], dims)
     blocks = frustum_blocks(box, camera, hw, depth_min, depth_max, bs, device)
     return blocks + torch.as_tensor(b0, device=device)
 
@@ -399,6 +404,8 @@ class SparseStatistics(InputStatistics):
                 specs["color"] = ((3,), dtype, 0.0)
         self.pools = BlockPools(device, BLOCK, specs, budget)
         self.dirty = torch.zeros(0, dtype=torch.bool, device=device)
+        #: the volume whose positive values mark an observed voxel
+        self._observed_by = "weight" if model.depth_guidance else "count"
 
     # the volumes as the dense statistics name them: the pools (``None`` where absent)
     @property
@@ -435,67 +442,68 @@ class SparseStatistics(InputStatistics):
     def frame_blocks(
         self, camera: Camera, hw: tuple[int, int], depth_min: float, depth_max: float, bs: int
     ) -> Tensor:
+        assert bs == BLOCK, "the sparse statistics fuse in blocks of their own size"
         b = frustum_box_blocks(self.grid, camera, hw, depth_min, depth_max, bs, self.device)
-        if self.clip == "none":
-            return b
-        keep = ((b * bs + bs > self.clip_lo) & (b * bs < self.clip_hi)).all(dim=1)
-        return b[keep]
+        return self.blocks_in_clip(b)
 
     def reserve(self, feature_blocks: Tensor, depth_blocks: Tensor | None) -> None:
         blocks = (
             feature_blocks if depth_blocks is None else torch.cat([feature_blocks, depth_blocks])
         )
         self.pools.ensure(blocks)
-        if self.dirty.numel() < self.pools.capacity:
-            more = self.pools.capacity - self.dirty.numel()
-            self.dirty = torch.cat([self.dirty, self.dirty.new_zeros(more)])
+        self.dirty = self.pools.flags(self.dirty)
 
     def fuse(self, prep: Any) -> None:
         if self.allocate == "frustum":
             super().fuse(prep)
             return
         fb, db = self.feature_blocks(prep), self.depth_blocks(prep)
-        self.reserve(self.observed_blocks(prep, db), None)  # may refuse: nothing written yet
+        ff = self.depth_frame(prep)
+        self.reserve(self.observed_blocks(ff, db), None)  # may refuse: nothing written yet
         fb = fb[self.pools.find(fb) >= 0]  # only into blocks a depth measurement observed
         db = db[self.pools.find(db) >= 0]
         self.fuse_features(prep, fb)
-        self.fuse_depth(prep, db)
+        self.fuse_depth(prep, db, ff)
 
-    def observed_blocks(self, prep: Any, blocks: Tensor) -> Tensor:
-        """The ``blocks`` where the frame's depth observes a voxel (its TSDF weight would grow:
-        in view, in front of the surface or within the truncation behind it): the depth fusion
-        run on scratch storage."""
-        m, dev, bs = self.model, self.device, BLOCK
-        ff = tsdf_fusion.prepare_frame(prep.tsdf_frame, dev, TSDF_DEPTH_MIN, m.depth_max)
-        a, b = tsdf_fusion.index_to_camera(self.grid, ff.world_to_camera)
-        local = self.pools.local.float()[None]
-        per = max(1, fuse_chunk(dev) // bs**3)
+    def observed_blocks(self, ff: tsdf_fusion.FusionFrame, blocks: Tensor) -> Tensor:
+        """The ``blocks`` where the frame's depth (``ff``, :meth:`depth_frame`) observes a voxel
+        (its TSDF weight would grow: in view, in front of the surface or within the truncation
+        behind it): the depth fusion run on scratch storage."""
+        dev, per = self.device, self.pools.per
         keep = []
-        for start in range(0, blocks.shape[0], per):
-            chunk = blocks[start : start + per]
-            n = chunk.shape[0] * bs**3
+        for chunk, pts in self.depth_chunks(ff, blocks):
+            n = chunk.shape[0] * per
             tsdf = torch.ones(n, device=dev)
             weight = torch.zeros(n, device=dev)
-            inside = None
-            if self.clip != "none":
-                coords = (chunk[:, None, :] * bs + self.pools.local[None]).reshape(-1, 3)
-                inside = ((coords >= self.clip_lo) & (coords < self.clip_hi)).all(dim=1)
-            pts = tsdf_fusion.voxel_camera_points((chunk * bs).float()[:, None, :], local, a, b)
+            inside = self.in_clip(self.block_coords(chunk))
             index = torch.arange(n, device=dev)
             tsdf_fusion.integrate_voxels(
-                tsdf, weight, None, index, pts.view(-1, 3), ff, self.truncation, math.inf, inside
+                tsdf, weight, None, index, pts, ff, self.truncation, math.inf, inside
             )
-            keep.append(chunk[(weight.view(-1, bs**3) > 0).any(dim=1)])
+            keep.append(chunk[(weight.view(-1, per) > 0).any(dim=1)])
         return torch.cat(keep) if keep else blocks[:0]
+
+    def block_coords(self, blocks: Tensor) -> Tensor:
+        """``(B * bs^3, 3)`` integer coordinates of the voxels of ``(B, 3)`` blocks."""
+        return (blocks[:, None, :] * BLOCK + self.pools.local[None]).reshape(-1, 3)
+
+    def in_clip(self, coords: Tensor) -> Tensor | None:
+        """``(N,)`` bool: which ``(N, 3)`` voxels lie in the clip box (``None``: no clip)."""
+        if self.clip == "none":
+            return None
+        return ((coords >= self.clip_lo) & (coords < self.clip_hi)).all(dim=1)
+
+    def blocks_in_clip(self, blocks: Tensor) -> Tensor:
+        """The ``(B, 3)`` blocks with a voxel in the clip box."""
+        if self.clip == "none":
+            return blocks
+        b = blocks * BLOCK
+        return blocks[((b + BLOCK > self.clip_lo) & (b < self.clip_hi)).all(dim=1)]
 
     def block_voxels(self, blocks: Tensor, bs: int) -> tuple[Tensor, Tensor, Tensor | None]:
         assert bs == BLOCK, "the sparse statistics fuse in blocks of their own size"
-        slots = self.pools.find(blocks)
-        coords = (blocks[:, None, :] * bs + self.pools.local[None]).reshape(-1, 3)
-        if self.clip == "none":
-            return self.pools.rows(slots), coords, None
-        inside = ((coords >= self.clip_lo) & (coords < self.clip_hi)).all(dim=1)
-        return self.pools.rows(slots), coords, inside
+        coords = self.block_coords(blocks)
+        return self.pools.rows(self.pools.find(blocks)), coords, self.in_clip(coords)
 
     def flat(self) -> dict[str, Tensor | None]:
         color = self.color
@@ -539,20 +547,22 @@ class SparseStatistics(InputStatistics):
             box("count"), box("mean"), box("m2"), box("tsdf"), box("weight"), box("color")
         )  # type: ignore[arg-type]
 
-    def box(self, name: str, lo: Sequence[int], dims: Sequence[int]) -> Tensor:
-        """A raw volume over a box (:meth:`BlockPools.box`)."""
-        return self.pools.box(name, lo, dims)
+    def box(
+        self, name: str, lo: Sequence[int], dims: Sequence[int], index: Any = "compute"
+    ) -> Tensor:
+        """A raw volume over a box (:meth:`BlockPools.box`; ``index`` its ``box_index``)."""
+        return self.pools.box(name, lo, dims, index=index)
 
-    def observed_box(self, lo: Sequence[int], dims: Sequence[int]) -> Tensor:
+    def observed_box(
+        self, lo: Sequence[int], dims: Sequence[int], index: Any = "compute"
+    ) -> Tensor:
         """``(*dims)`` bool: voxels with a TSDF observation (without depth guidance, a feature
         observation)."""
-        name = "weight" if "weight" in self.pools.specs else "count"
-        return self.pools.box(name, lo, dims) > 0
+        return self.box(self._observed_by, lo, dims, index) > 0
 
     def observed_at(self, voxels: Tensor) -> Tensor:
         """``(P,)`` bool: whether the ``(P, 3)`` integer voxels were observed."""
-        name = "weight" if "weight" in self.pools.specs else "count"
-        return self.pools.at_voxels(name, voxels)[0] > 0
+        return self.pools.at_voxels(self._observed_by, voxels)[0] > 0
 
     def observed(self) -> Tensor:
         """``(X, Y, Z)`` bool over the grid's dims (a dense copy)."""
@@ -647,12 +657,7 @@ class SparseRefined:
         if b.numel() == 0:
             return b
         near = (b[:, None, :] + _NEIGHBOURS.to(b.device)[None]).reshape(-1, 3)
-        near = unpack_keys(torch.unique(pack_keys(near)))
-        st = self.stats
-        if st.clip == "none":
-            return near
-        keep = ((near * BLOCK + BLOCK > st.clip_lo) & (near * BLOCK < st.clip_hi)).all(dim=1)
-        return near[keep]
+        return self.stats.blocks_in_clip(unpack_keys(torch.unique(pack_keys(near))))
 
     def _chunks_near(self, blocks: Tensor, radius: int) -> Tensor:
         """``(K, 3)`` distinct chunks within ``radius`` voxels of ``(B, 3)`` blocks."""
@@ -667,14 +672,16 @@ class SparseRefined:
         ok = (cand <= hi.repeat_interleave(offs.shape[0], dim=0)).all(dim=1)
         return unpack_keys(torch.unique(pack_keys(cand[ok])))
 
-    def stale_chunks(self) -> Tensor:
+    def stale_chunks(self, need: Tensor | None = None) -> Tensor:
         """``(K, 3)`` the chunks the next :meth:`refresh` runs: those within the receptive
-        radius of a changed input block, and those holding a needed block never refined."""
+        radius of a changed input block, and those holding a needed block (``need``, default
+        :meth:`needed_blocks`) never refined."""
         sp = self.stats.pools
         n = len(sp)
         dirty = sp.blocks()[self.stats.dirty[:n]] if n else sp.local[:0]
         chunks = self._chunks_near(dirty, self.receptive_radius)
-        need = self.needed_blocks()
+        if need is None:
+            need = self.needed_blocks()
         missing = need[self.pools.find(need) < 0] if need.numel() else need
         if missing.numel():
             chunk_of = floor_div(missing * BLOCK, self._edges_t)
@@ -685,8 +692,8 @@ class SparseRefined:
     @torch.no_grad()
     def refresh(self) -> int:
         """Bring ``V_psi`` up to date with the statistics; returns the chunks refined."""
-        chunks = self.stale_chunks()
         need = self.needed_blocks()
+        chunks = self.stale_chunks(need)
         self.last_refined_chunks = self.last_refined_windows = 0
         if chunks.numel() == 0 or need.numel() == 0:
             self.stats.dirty.zero_()
@@ -761,9 +768,7 @@ class SparseRefined:
         """Refine the output box ``[lo, hi)`` over its window and store ``blocks``' voxels."""
         wlo, whi = self._window(lo, hi)
         self.pools.ensure(blocks)  # may refuse (budget) before this window is written
-        if self.stale.numel() < self.pools.capacity:
-            more = self.pools.capacity - self.stale.numel()
-            self.stale = torch.cat([self.stale, self.stale.new_zeros(more)])
+        self.stale = self.pools.flags(self.stale)
         y = self.model.refine(self.stats.input_volumes(wlo, whi))[0]
         dims = tuple(y.shape[1:])
         coords = (blocks[:, None, :] * BLOCK + self.pools.local[None]).reshape(-1, 3)
@@ -897,14 +902,7 @@ class SparseFeatureField(FeatureField):
         allocate: str = "frustum",
         **unused: Any,
     ) -> None:
-        from uniffield.model import UniFFieldModel
-
-        if not isinstance(model, UniFFieldModel):
-            raise InputError(
-                f"SparseFeatureField: model must be a UniFFieldModel, got {type(model)}"
-            )
-        if not isinstance(grid, VoxelGrid):
-            raise InputError(f"SparseFeatureField: grid must be a VoxelGrid, got {type(grid)}")
+        check_model_and_grid("SparseFeatureField", model, grid)
         if mode != "lazy":
             raise InputError(
                 f"SparseFeatureField: mode={mode!r} is not available on sparse blocks; use "
@@ -914,8 +912,7 @@ class SparseFeatureField(FeatureField):
             raise InputError(f"SparseFeatureField: block_size must be {BLOCK}, got {block_size}")
         if not (float(max_gb) > 0):
             raise InputError(f"SparseFeatureField: max_gb must be > 0, got {max_gb}")
-        if int(query_chunk) < 1:
-            raise InputError(f"SparseFeatureField: query_chunk must be >= 1, got {query_chunk}")
+        check_settings("SparseFeatureField", {"query_chunk": query_chunk}, dtype, refined_dtype)
         if chunk is None or chunk == "auto":
             edge = DEFAULT_CHUNK
         elif isinstance(chunk, (int, np.integer)):
@@ -927,11 +924,6 @@ class SparseFeatureField(FeatureField):
             edge = c[0]
         if edge < 1:
             raise InputError(f"SparseFeatureField: chunk must be >= 1, got {chunk}")
-        for name, dt in (("dtype", dtype), ("refined_dtype", refined_dtype or dtype)):
-            if not (isinstance(dt, torch.dtype) and dt.is_floating_point):
-                raise InputError(
-                    f"SparseFeatureField: {name} must be a float torch dtype, got {dt}"
-                )
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.grid = grid
@@ -985,13 +977,11 @@ class SparseFeatureField(FeatureField):
 
     def _budget_stats(self, nbytes: int) -> None:
         # the refined blocks grow with the input blocks: count them at the current ratio
-        refined = self._volume.pools if hasattr(self, "_volume") else None
-        ratio = 1.0
-        if refined is not None and len(self._stats.pools):
-            ratio = max(1.0, len(refined) / len(self._stats.pools))
-        per_in = self._stats.pools.bytes_per_block()
-        blocks = nbytes / per_in
-        psi = 0 if refined is None else int(blocks * ratio * refined.bytes_per_block())
+        # (the pools only grow when frames arrive, after the constructor made both parts)
+        refined, stats = self._volume.pools, self._stats.pools
+        ratio = max(1.0, len(refined) / len(stats)) if len(stats) else 1.0
+        blocks = nbytes / stats.bytes_per_block()
+        psi = int(blocks * ratio * refined.bytes_per_block())
         self._refuse(nbytes + psi, "the new frame's blocks")
 
     def _budget_refined(self, nbytes: int) -> None:
@@ -1163,11 +1153,6 @@ class SparseFeatureField(FeatureField):
 
         return masked
 
-    def _box_grid(self, lo: Sequence[int], dims: Sequence[int]) -> VoxelGrid:
-        vs = self.grid.voxel_size
-        origin = tuple(float(o + i * vs) for o, i in zip(self.grid.origin, lo))
-        return VoxelGrid(origin, vs, tuple(int(d) for d in dims))  # type: ignore[arg-type]
-
     def split_field(self, outputs: Sequence[str] | None = None) -> Any:
         """The field as a :class:`uniffield.rendering.fast.SplitField` over the box of the
         refined blocks (its decoded TSDF +1 where nothing was observed)."""
@@ -1195,7 +1180,7 @@ class SparseFeatureField(FeatureField):
             decode=decode,
             decode_tsdf=decoder.decode_tsdf,
             tsdf_volume=tsdf,
-            grid=self._box_grid(lo, dims),
+            grid=self.grid.sub_grid(lo, dims),
             truncation=self.truncation,
         )
 
@@ -1231,16 +1216,13 @@ class SparseFeatureField(FeatureField):
         vhi = [v + e for v in bounds[1]]
         stats, pools = self._stats, self._volume.pools
         parts = []
-        for x0 in range(vlo[0], vhi[0] - 1, int(slab)):
-            x1 = min(x0 + int(slab) + 1, vhi[0])
-            lo = (x0, vlo[1], vlo[2])
-            dims = (x1 - x0, vhi[1] - vlo[1], vhi[2] - vlo[2])
+        for lo, dims in slab_boxes(vlo, vhi, int(slab)):
             if e:
                 lo_e = tuple(v - e for v in lo)
                 dims_e = tuple(d + 2 * e for d in dims)
-                big = completion_mask(
-                    stats.observed_box(lo_e, dims_e), e, stats.box("count", lo_e, dims_e) > 0
-                )
+                where = stats.pools.box_index(lo_e, dims_e)
+                seen = stats.observed_box(lo_e, dims_e, where)
+                big = completion_mask(seen, e, stats.box("count", lo_e, dims_e, where) > 0)
                 obs = torch.from_numpy(np.ascontiguousarray(big[e:-e, e:-e, e:-e]))
                 obs = obs.to(self.device)
             else:
@@ -1248,7 +1230,7 @@ class SparseFeatureField(FeatureField):
             if not bool(obs.any()):
                 continue
             tsdf = torch.where(obs, pools.box("tsdf", lo, dims), torch.ones((), device=obs.device))
-            parts.append(extract_mesh(tsdf, obs.float(), self._box_grid(lo, dims), level=level))
+            parts.append(extract_mesh(tsdf, obs.float(), self.grid.sub_grid(lo, dims), level=level))
         mesh = weld(parts, 1e-3 * self.grid.voxel_size)
         return mesh if color is None else self.colorize(mesh, color)
 

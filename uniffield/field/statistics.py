@@ -31,7 +31,7 @@ voxel centre projects to the same pixel in both paths.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -410,27 +410,46 @@ class InputStatistics:
         ``(B * bs^3,)`` entry."""
         self.mark_hit(blocks[changed.view(blocks.shape[0], -1).any(dim=1)])
 
-    def fuse_depth(self, prep: PreparedFrame, blocks: Tensor | None = None) -> None:
-        """The frame's depth (and colour) into ``V_d``, over ``blocks`` (default
-        :meth:`depth_blocks`)."""
-        assert self.tsdf is not None and self.weight is not None
-        m, grid, dev = self.model, self.grid, self.device
-        ff = tsdf_fusion.prepare_frame(prep.tsdf_frame, dev, TSDF_DEPTH_MIN, m.depth_max)
-        trunc_m = self.truncation
-        bs = TSDF_BLOCK
-        if blocks is None:
-            blocks = self.depth_blocks(prep)
-        a, b = tsdf_fusion.index_to_camera(grid, ff.world_to_camera)
-        flat = self.flat()
-        tsdf, weight, color = flat["tsdf"], flat["weight"], flat["color"]
-        assert tsdf is not None and weight is not None
+    def depth_frame(self, prep: PreparedFrame) -> tsdf_fusion.FusionFrame:
+        """The frame's depth prepared for the TSDF fusion."""
+        return tsdf_fusion.prepare_frame(
+            prep.tsdf_frame, self.device, TSDF_DEPTH_MIN, self.model.depth_max
+        )
+
+    def depth_chunks(
+        self, ff: tsdf_fusion.FusionFrame, blocks: Tensor
+    ) -> Iterator[tuple[Tensor, Tensor]]:
+        """``(chunk, points)``: the ``(B, 3)`` blocks (:data:`TSDF_BLOCK`) in fusion steps, and
+        their voxel centres ``(B * bs^3, 3)`` in the camera frame of ``ff``."""
+        bs, dev = TSDF_BLOCK, self.device
+        a, b = tsdf_fusion.index_to_camera(self.grid, ff.world_to_camera)
         per = max(1, fuse_chunk(dev) // bs**3)
         local = tsdf_fusion.block_offsets(bs, dev).float()[None]  # offsets inside a block
         for start in range(0, blocks.shape[0], per):
             chunk = blocks[start : start + per]
-            index, _, inside = self.block_voxels(chunk, bs)
             base = (chunk * bs).float()[:, None, :]
-            pts = tsdf_fusion.voxel_camera_points(base, local, a, b).view(-1, 3)
+            yield chunk, tsdf_fusion.voxel_camera_points(base, local, a, b).view(-1, 3)
+
+    def fuse_depth(
+        self,
+        prep: PreparedFrame,
+        blocks: Tensor | None = None,
+        ff: tsdf_fusion.FusionFrame | None = None,
+    ) -> None:
+        """The frame's depth (and colour) into ``V_d``, over ``blocks`` (default
+        :meth:`depth_blocks`); ``ff``: its :meth:`depth_frame` when the caller has it."""
+        assert self.tsdf is not None and self.weight is not None
+        trunc_m = self.truncation
+        bs = TSDF_BLOCK
+        if blocks is None:
+            blocks = self.depth_blocks(prep)
+        if ff is None:
+            ff = self.depth_frame(prep)
+        flat = self.flat()
+        tsdf, weight, color = flat["tsdf"], flat["weight"], flat["color"]
+        assert tsdf is not None and weight is not None
+        for chunk, pts in self.depth_chunks(ff, blocks):
+            index, _, inside = self.block_voxels(chunk, bs)
             before = weight.index_select(0, index)
             tsdf_fusion.integrate_voxels(
                 tsdf, weight, color, index, pts, ff, trunc_m, math.inf, inside
