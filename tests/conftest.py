@@ -61,6 +61,17 @@ def compose(tmp_path: Path) -> Iterator:
     GlobalHydra.instance().clear()
 
 
+@pytest.fixture(scope="module")
+def one_thread() -> Iterator[None]:
+    """One torch thread for a module (``pytestmark = pytest.mark.usefixtures("one_thread")``):
+    small 3D convolutions and many small tensor ops gain little from threads and lose a lot on
+    a busy machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def scene(tmp_path_factory: pytest.TempPathFactory):
     """A small synthetic test scene (8 frames of 160x120) with exact poses and geometry, rendered

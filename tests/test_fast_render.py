@@ -30,13 +30,7 @@ from .conftest import REPO
 CKPT = REPO / "checkpoints" / "synthetic_small" / "model.ckpt"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Many small tensor ops: one thread is faster than two contending ones on a busy CPU."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 TRUNC = 0.3  # metres

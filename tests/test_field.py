@@ -26,13 +26,7 @@ CKPT = REPO / "checkpoints" / "synthetic_small" / "model.ckpt"
 needs_ckpt = pytest.mark.skipif(not CKPT.exists(), reason=f"no shipped checkpoint at {CKPT}")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Small 3D convolutions gain little from threads and lose a lot on a busy machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
