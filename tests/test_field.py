@@ -327,20 +327,23 @@ def test_save_load_round_trip(tiny_field, tmp_path: Path) -> None:
         FeatureField.load(tmp_path / "missing.uff")
 
 
-def test_field_files_from_before_the_weight_channel_load(tiny_field, tmp_path: Path) -> None:
-    """A file whose stored V_psi lacks the fusion-weight channel (written before it rode along)
-    loads with the channel restored from the weight volume; another channel count is refused."""
+def test_field_files_from_before_the_gate_channels_load(tiny_field, tmp_path: Path) -> None:
+    """A file whose stored V_psi lacks the weighted prior (written before it rode along), or
+    also the fusion-weight channel, loads with the channels restored from what it holds;
+    another channel count is refused."""
     from uniffield.field import fileformat
 
-    assert tiny_field.model.weight_channels == 1
+    m = tiny_field.model
+    assert (m.weight_channels, m.weighted_prior_channels) == (1, 4)
     tensors = {k: v.clone() for k, v in tiny_field.state_tensors(include_refined=True).items()}
     meta = fileformat.field_metadata(tiny_field, True)
     full = tensors["field.refined"]
-    assert full.shape[0] == tiny_field.model.field_channels  # (C, X, Y, Z)
-    tensors["field.refined"] = full[:-1].contiguous()
-    fileformat.save_field_file(tmp_path / "old.uff", tensors, meta)
-    loaded = FeatureField.load(tmp_path / "old.uff")
-    assert torch.equal(loaded.refined()[0], full)
+    assert full.shape[0] == m.field_channels  # (C, X, Y, Z)
+    for n, name in ((4, "no_weighted"), (5, "no_weight")):
+        tensors["field.refined"] = full[:-n].contiguous()
+        fileformat.save_field_file(tmp_path / f"{name}.uff", tensors, meta)
+        loaded = FeatureField.load(tmp_path / f"{name}.uff")
+        assert torch.equal(loaded.refined()[0], full), name
     tensors["field.refined"] = full[:-2].contiguous()
     fileformat.save_field_file(tmp_path / "bad.uff", tensors, meta)
     with pytest.raises(InputError, match="stored V_psi has"):

@@ -179,9 +179,12 @@ def test_guidance_prior_starts_as_classical_fusion(compose, scene) -> None:
     t = frames_tensors(frames)
     with torch.no_grad():
         v_psi = model(t["rgb"], t["depth"], t["K"], t["pose"], grid)
-        # the refiner's channels, the prior [tsdf, r, g, b], the fusion weight (for the gate)
-        assert v_psi.shape[1] == model.field_channels == model.refiner.out_channels + 4 + 1
+        # the refiner's channels, the prior [tsdf, r, g, b], the fusion weight and the weight
+        # times the prior (for the gate)
+        assert v_psi.shape[1] == model.field_channels == model.refiner.out_channels + 4 + 1 + 4
         assert model.head_channels == model.refiner.out_channels + 4
+        h = model.head_channels
+        torch.testing.assert_close(v_psi[:, h + 1 :], v_psi[:, h : h + 1] * v_psi[:, h - 4 : h])
         centres = torch.from_numpy(grid.voxel_centers().reshape(-1, 3)).float()
         out = model.field(v_psi, grid)(centres)
     backend = DenseBackend(
@@ -205,8 +208,9 @@ def test_guidance_prior_starts_as_classical_fusion(compose, scene) -> None:
     torch.testing.assert_close(out["tsdf"][:, 0], fused, atol=1e-4, rtol=0)
     colour = backend.color().float().reshape(3, -1).T.clamp(1 - PRIOR_CLIP, PRIOR_CLIP)
     torch.testing.assert_close(out["rgb"][seen], colour[seen], atol=1e-4, rtol=0)
-    # the fusion weight rides along unchanged, as the last channel
-    torch.testing.assert_close(v_psi[0, -1].reshape(-1), backend.weight().float().reshape(-1))
+    # the fusion weight rides along unchanged, after the heads' channels
+    weight = v_psi[0, model.head_channels].reshape(-1)
+    torch.testing.assert_close(weight, backend.weight().float().reshape(-1))
 
     cfg["model"]["depth_guidance"] = False
     plain = build_model(cfg, 0)
@@ -263,6 +267,28 @@ def test_gate_blends_the_network_with_the_fused_prior_by_observation_count() -> 
     assert torch.equal(tsdf_only["rgb"], out["rgb"])
     assert torch.equal(tsdf_only["rgb_logvar"], out["rgb_logvar"])
     assert torch.equal(tsdf_only["tsdf"], res["tsdf"])
+
+
+def test_gate_reads_the_observed_corners_prior_between_voxel_centres() -> None:
+    """Half-way between an observed voxel (W = 3, fused TSDF 0.2) and an unobserved one (the
+    placeholder 0.5), the gate blends with 0.2, not with the interpolated 0.35; where the
+    interpolated weight is (almost) zero the prior is returned as interpolated."""
+    from uniffield.model import OBSERVED_PRIOR_MIN_WEIGHT, gate_outputs, observed_prior
+
+    corners = torch.tensor([[0.2, 0.1, 0.2, 0.3], [0.5, 0.5, 0.5, 0.5]])
+    w_corners = torch.tensor([[3.0], [0.0]])
+    prior = corners.mean(0, keepdim=True)  # trilinear half-way: what the heads read
+    weight = w_corners.mean(0, keepdim=True)
+    weighted = (w_corners * corners).mean(0, keepdim=True)
+    observed = observed_prior(prior, weighted, weight)
+    torch.testing.assert_close(observed, corners[:1])
+    out = {"tsdf": torch.tensor([[-0.4]]), "tsdf_logvar": torch.zeros(1, 1)}
+    g = 1.0 / (1.0 + 1.5)
+    res = gate_outputs(out, observed, weight, prior_weight=1.0)
+    assert res["tsdf"][0, 0] == pytest.approx(g * -0.4 + (1 - g) * 0.2)
+    tiny = torch.full((1, 1), OBSERVED_PRIOR_MIN_WEIGHT / 2)
+    assert torch.equal(observed_prior(prior, tiny * corners[:1], tiny), prior)
+    assert observed_prior(prior, None, weight) is prior
 
 
 def test_image_size_resizes_what_the_encoder_sees_only(compose, scene) -> None:

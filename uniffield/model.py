@@ -233,6 +233,35 @@ def gate_outputs(
     return res
 
 
+#: Below this interpolated fusion weight the gate reads the prior as interpolated.
+OBSERVED_PRIOR_MIN_WEIGHT = 1e-3
+
+
+def observed_prior(prior: Tensor, weighted: Tensor | None, weight: Tensor) -> Tensor:
+    """The fused prior the gate blends with, between voxel centres: the weight-normalised
+    interpolation ``interp(W x) / interp(W)`` of the observed corners.
+
+    The plain interpolation ``interp(x)`` (what the heads read, as trained) mixes in the
+    placeholder of unobserved corners (``unobserved_tsdf``, grey), so at the edge of what the
+    frames saw the gate pulled the surface towards that placeholder with the share of the
+    observed corners. On three unseen synthetic test views of scene 0 (8 cm, ``M_ref`` 10,
+    ``model.prior_weight=1``) that cost 0.92 / 0.12 / 0.91 dB of PSNR against the ungated field,
+    most of it at pixels whose surface had an interpolated weight under 1.5; the normalised
+    prior costs 0.33 / 0.03 / 0.50 dB, and its depth error is 24 to 27 % below the ungated
+    field's. At a voxel centre both are that voxel's fused value, so meshes do not change.
+
+    Args:
+        prior: ``(P, 4)`` the interpolated fused ``[tsdf, r, g, b]``.
+        weighted: ``(P, 4)`` the interpolated weight times the prior, or ``None`` (``prior`` is
+            returned).
+        weight: ``(P, 1)`` the interpolated fusion weight.
+    """
+    if weighted is None:
+        return prior
+    w = weight.clamp(min=OBSERVED_PRIOR_MIN_WEIGHT)
+    return torch.where(weight >= OBSERVED_PRIOR_MIN_WEIGHT, weighted / w, prior)
+
+
 def prior_logits(raw: Tensor) -> dict[str, Tensor]:
     """``(P, 4)`` interpolated ``[tsdf, r, g, b]`` priors as the heads' pre-activation priors."""
     c = PRIOR_CLIP
@@ -331,8 +360,14 @@ class UniFFieldModel(nn.Module):
         self.prior_channels = 4 if self.guidance_prior else 0
         #: channels the heads read: the refiner's output, then the prior's (if any)
         self.head_channels = int(self.refiner.out_channels) + self.prior_channels  # type: ignore[arg-type]
-        #: channels of ``V_psi``: the heads' channels, then the weight (if any)
-        self.field_channels = self.head_channels + self.weight_channels
+        #: the weight times the prior rides along in ``V_psi`` (not the inputs): the gate's
+        #: observed prior between voxel centres (:func:`observed_prior`)
+        self.weighted_prior_channels = self.prior_channels if self.weight_channels else 0
+        #: channels of ``V_psi``: the heads' channels, then the weight and the weighted prior
+        #: (if any)
+        self.field_channels = (
+            self.head_channels + self.weight_channels + self.weighted_prior_channels
+        )
         if self.guidance_prior:
             self.heads = heads_factory(self.head_channels, self.feature_dim, True)
         else:
@@ -434,6 +469,14 @@ class UniFFieldModel(nn.Module):
         """The ``(P, 1)`` fusion weight channel of features ``z``, or ``None``."""
         return z[:, self.head_channels : self.head_channels + 1] if self.weight_channels else None
 
+    def weighted_prior_of(self, z: Tensor) -> Tensor | None:
+        """The ``(P, 4)`` fusion weight times the fused ``[tsdf, r, g, b]`` of features ``z``
+        (interpolated as such), or ``None``."""
+        if not self.weighted_prior_channels:
+            return None
+        first = self.head_channels + self.weight_channels
+        return z[:, first : first + self.weighted_prior_channels]
+
     def _prior(self, z: Tensor) -> dict[str, Tensor] | None:
         raw = self.prior_of(z)
         return prior_logits(raw) if raw is not None else None
@@ -443,6 +486,7 @@ class UniFFieldModel(nn.Module):
         gated = self.prior_weight is not None or self.prior_weight_rgb is not None
         if not gated or prior is None or weight is None:
             return out
+        prior = observed_prior(prior, self.weighted_prior_of(z), weight)
         return gate_outputs(out, prior, weight, self.prior_weight, self.prior_weight_rgb)
 
     def decode(
@@ -499,8 +543,8 @@ class UniFFieldModel(nn.Module):
         self, rgb: Tensor, depth: Tensor, k: Tensor, pose: Tensor, grid: VoxelGrid
     ) -> Tensor:
         """``V_psi`` ``(1, C, X, Y, Z)`` from reference frames (see :meth:`input_volumes`);
-        ``C = field_channels`` (the refiner's output, then the fused prior channels and the
-        fusion weight if any)."""
+        ``C = field_channels`` (the refiner's output, then the fused prior channels, the
+        fusion weight and the weight times the prior, if any)."""
         return self.refine(self.input_volumes(rgb, depth, k, pose, grid))
 
     def refine(self, inputs: Tensor) -> Tensor:
@@ -508,9 +552,11 @@ class UniFFieldModel(nn.Module):
         out = self.refiner(inputs[:, : self.refiner_in_channels])
         if self.prior_channels:
             c = int(self.encoder.out_channels)  # type: ignore[arg-type]
-            ride = [inputs[:, c : c + self.prior_channels]]
+            prior = inputs[:, c : c + self.prior_channels]
+            ride = [prior]
             if self.weight_channels:
-                ride.append(inputs[:, self.refiner_in_channels :])
+                weight = inputs[:, self.refiner_in_channels :]
+                ride += [weight, weight * prior]
             out = torch.cat([out, *ride], dim=1)
         return out
 

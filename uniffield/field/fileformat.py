@@ -571,19 +571,27 @@ def field_volumes(
 def upgrade_refined(
     path: str | Path, refined: torch.Tensor, model: Any, own: Mapping[str, torch.Tensor]
 ) -> torch.Tensor:
-    """A stored ``V_psi`` ``(C, X, Y, Z)`` in the model's current layout: files written before
-    the fusion weight rode along in ``V_psi`` (one channel fewer) get it appended from the
-    field's ``weight`` volume, which is exactly that channel.
+    """A stored ``V_psi`` ``(C, X, Y, Z)`` in the model's current layout. Older files lack the
+    channels that ride along for the gate, which are exact functions of what they hold: files
+    written before the fusion weight rode along get it from the field's ``weight`` volume, and
+    files written before the weighted prior rode along get the weight times the stored prior.
 
     Raises:
         InputError: a ``V_psi`` of any other channel count.
     """
     want = int(getattr(model, "field_channels", refined.shape[0]))
-    extra = int(getattr(model, "weight_channels", 0))
+    n_weight = int(getattr(model, "weight_channels", 0))
+    n_weighted = int(getattr(model, "weighted_prior_channels", 0))
     have = int(refined.shape[0])
     if have == want:
         return refined
-    if extra and have == want - extra and "weight" in own:
+    head = int(getattr(model, "head_channels", 0))
+    if n_weight and have == head and "weight" in own:
         w = own["weight"].to(refined.device, refined.dtype)[None]
-        return torch.cat([refined, w], dim=0)
+        refined = torch.cat([refined, w], dim=0)
+        have = int(refined.shape[0])
+    if n_weighted and have == want - n_weighted and have == head + n_weight:
+        prior = refined[head - int(model.prior_channels) : head]
+        weight = refined[head : head + n_weight]
+        return torch.cat([refined, weight * prior], dim=0)
     raise InputError(f"{path}: the stored V_psi has {have} channels, the model needs {want}")

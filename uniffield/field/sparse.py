@@ -1289,7 +1289,11 @@ class SparseFeatureField(FeatureField):
         field._stats.dirty = torch.ones(
             field._stats.pools.capacity, dtype=torch.bool, device=device
         )
-        if meta.get("has_refined"):
+        psi = tensors.get("refined.psi")
+        # a V_psi stored in an older channel layout is refined again (it is a function of the
+        # statistics)
+        current = psi is not None and int(psi.shape[-1]) == int(model.field_channels)
+        if meta.get("has_refined") and current:
             field._volume.pools.load(tensors, "refined", str(path))
             cap = field._volume.pools.capacity
             field._volume.stale = torch.ones(cap, dtype=torch.bool, device=field.device)
