@@ -328,18 +328,18 @@ def test_save_load_round_trip(tiny_field, tmp_path: Path) -> None:
 
 
 def test_field_files_from_before_the_gate_channels_load(tiny_field, tmp_path: Path) -> None:
-    """A file whose stored V_psi lacks the weighted prior (written before it rode along), or
+    """A file whose stored V_psi lacks the observed prior (written before it rode along), or
     also the fusion-weight channel, loads with the channels restored from what it holds;
     another channel count is refused."""
     from uniffield.field import fileformat
 
     m = tiny_field.model
-    assert (m.weight_channels, m.weighted_prior_channels) == (1, 4)
+    assert (m.weight_channels, m.observed_channels) == (1, 5)
     tensors = {k: v.clone() for k, v in tiny_field.state_tensors(include_refined=True).items()}
     meta = fileformat.field_metadata(tiny_field, True)
     full = tensors["field.refined"]
     assert full.shape[0] == m.field_channels  # (C, X, Y, Z)
-    for n, name in ((4, "no_weighted"), (5, "no_weight")):
+    for n, name in ((5, "no_observed"), (6, "no_weight")):
         tensors["field.refined"] = full[:-n].contiguous()
         fileformat.save_field_file(tmp_path / f"{name}.uff", tensors, meta)
         loaded = FeatureField.load(tmp_path / f"{name}.uff")

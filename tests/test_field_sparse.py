@@ -173,7 +173,7 @@ def test_lazy_refresh_equals_a_fresh_field(tiny_model, scene40, grid) -> None:
 
 
 def test_memory_budget_refuses_a_frame_before_allocating(tiny_model, scene40, grid) -> None:
-    field = SparseFeatureField(tiny_model, grid, chunk=32, max_gb=0.003)
+    field = SparseFeatureField(tiny_model, grid, chunk=32, max_gb=0.0035)
     field.integrate(scene40.get_frame(0))
 
     def state() -> tuple[int, int, torch.Tensor]:

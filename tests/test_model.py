@@ -179,12 +179,15 @@ def test_guidance_prior_starts_as_classical_fusion(compose, scene) -> None:
     t = frames_tensors(frames)
     with torch.no_grad():
         v_psi = model(t["rgb"], t["depth"], t["K"], t["pose"], grid)
-        # the refiner's channels, the prior [tsdf, r, g, b], the fusion weight and the weight
-        # times the prior (for the gate)
-        assert v_psi.shape[1] == model.field_channels == model.refiner.out_channels + 4 + 1 + 4
+        # the refiner's channels, the prior [tsdf, r, g, b], the fusion weight and the observed
+        # prior and indicator (for the gate)
+        assert v_psi.shape[1] == model.field_channels == model.refiner.out_channels + 4 + 1 + 5
         assert model.head_channels == model.refiner.out_channels + 4
         h = model.head_channels
-        torch.testing.assert_close(v_psi[:, h + 1 :], v_psi[:, h : h + 1] * v_psi[:, h - 4 : h])
+        seen = (v_psi[:, h : h + 1] > 0).float()
+        assert 0 < float(seen.mean()) < 1
+        torch.testing.assert_close(v_psi[:, h + 1 : h + 5], seen * v_psi[:, h - 4 : h])
+        torch.testing.assert_close(v_psi[:, h + 5 :], seen)
         centres = torch.from_numpy(grid.voxel_centers().reshape(-1, 3)).float()
         out = model.field(v_psi, grid)(centres)
     backend = DenseBackend(
@@ -270,25 +273,31 @@ def test_gate_blends_the_network_with_the_fused_prior_by_observation_count() -> 
 
 
 def test_gate_reads_the_observed_corners_prior_between_voxel_centres() -> None:
-    """Half-way between an observed voxel (W = 3, fused TSDF 0.2) and an unobserved one (the
-    placeholder 0.5), the gate blends with 0.2, not with the interpolated 0.35; where the
-    interpolated weight is (almost) zero the prior is returned as interpolated."""
-    from uniffield.model import OBSERVED_PRIOR_MIN_WEIGHT, gate_outputs, observed_prior
+    """Half-way between an observed voxel (fused TSDF 0.2) and an unobserved one (the
+    placeholder 0.5), the gate blends with 0.2, not with the interpolated 0.35; between two
+    observed voxels it is the plain interpolation, whatever their weights; with (almost) no
+    observed corner the prior is returned as interpolated."""
+    from uniffield.model import OBSERVED_PRIOR_MIN_SHARE, gate_outputs, observed_prior
+
+    def at_midpoint(corners: torch.Tensor, w_corners: torch.Tensor):
+        seen = (w_corners > 0).float()
+        prior = corners.mean(0, keepdim=True)  # trilinear half-way: what the heads read
+        observed = torch.cat([seen * corners, seen], 1).mean(0, keepdim=True)
+        return prior, w_corners.mean(0, keepdim=True), observed
 
     corners = torch.tensor([[0.2, 0.1, 0.2, 0.3], [0.5, 0.5, 0.5, 0.5]])
-    w_corners = torch.tensor([[3.0], [0.0]])
-    prior = corners.mean(0, keepdim=True)  # trilinear half-way: what the heads read
-    weight = w_corners.mean(0, keepdim=True)
-    weighted = (w_corners * corners).mean(0, keepdim=True)
-    observed = observed_prior(prior, weighted, weight)
-    torch.testing.assert_close(observed, corners[:1])
+    prior, weight, observed = at_midpoint(corners, torch.tensor([[3.0], [0.0]]))
+    torch.testing.assert_close(observed_prior(prior, observed), corners[:1])
     out = {"tsdf": torch.tensor([[-0.4]]), "tsdf_logvar": torch.zeros(1, 1)}
-    g = 1.0 / (1.0 + 1.5)
-    res = gate_outputs(out, observed, weight, prior_weight=1.0)
+    g = 1.0 / (1.0 + 1.5)  # the network against the interpolated weight 1.5
+    res = gate_outputs(out, observed_prior(prior, observed), weight, prior_weight=1.0)
     assert res["tsdf"][0, 0] == pytest.approx(g * -0.4 + (1 - g) * 0.2)
-    tiny = torch.full((1, 1), OBSERVED_PRIOR_MIN_WEIGHT / 2)
-    assert torch.equal(observed_prior(prior, tiny * corners[:1], tiny), prior)
-    assert observed_prior(prior, None, weight) is prior
+    # both observed, 1 and 50 observations: the plain interpolation, not weighted by counts
+    prior, _, observed = at_midpoint(corners, torch.tensor([[1.0], [50.0]]))
+    torch.testing.assert_close(observed_prior(prior, observed), prior)
+    tiny = torch.cat([corners[:1], torch.ones(1, 1)], 1) * OBSERVED_PRIOR_MIN_SHARE / 2
+    assert torch.equal(observed_prior(prior, tiny), prior)
+    assert observed_prior(prior, None) is prior
 
 
 def test_image_size_resizes_what_the_encoder_sees_only(compose, scene) -> None:

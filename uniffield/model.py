@@ -233,33 +233,32 @@ def gate_outputs(
     return res
 
 
-#: Below this interpolated fusion weight the gate reads the prior as interpolated.
-OBSERVED_PRIOR_MIN_WEIGHT = 1e-3
+#: Below this interpolated share of observed corners the gate reads the prior as interpolated.
+OBSERVED_PRIOR_MIN_SHARE = 1e-3
 
 
-def observed_prior(prior: Tensor, weighted: Tensor | None, weight: Tensor) -> Tensor:
-    """The fused prior the gate blends with, between voxel centres: the weight-normalised
-    interpolation ``interp(W x) / interp(W)`` of the observed corners.
+def observed_prior(prior: Tensor, observed: Tensor | None) -> Tensor:
+    """The fused prior the gate blends with, between voxel centres: the trilinear
+    interpolation over the observed corners alone, ``interp(o x) / interp(o)`` with
+    ``o = [W > 0]``.
 
-    The plain interpolation ``interp(x)`` (what the heads read, as trained) mixes in the
-    placeholder of unobserved corners (``unobserved_tsdf``, grey), so at the edge of what the
-    frames saw the gate pulled the surface towards that placeholder with the share of the
-    observed corners. On three unseen synthetic test views of scene 0 (8 cm, ``M_ref`` 10,
-    ``model.prior_weight=1``) that cost 0.92 / 0.12 / 0.91 dB of PSNR against the ungated field,
-    most of it at pixels whose surface had an interpolated weight under 1.5; the normalised
-    prior costs 0.33 / 0.03 / 0.50 dB, and its depth error is 24 to 27 % below the ungated
-    field's. At a voxel centre both are that voxel's fused value, so meshes do not change.
+    The plain interpolation (what the heads read, as trained) mixes in the placeholder of
+    unobserved corners (``unobserved_tsdf``, grey), so at the edge of what the frames saw the
+    gate pulled the surface towards that placeholder by the share of the unobserved corners.
+    Where every corner was observed the two are the same, and at voxel centres too, so meshes do
+    not change (measured in ``docs/field.md``; normalising by the weight ``W`` instead of ``o``
+    also re-weighted observed corners by their counts, which cost real scans).
 
     Args:
         prior: ``(P, 4)`` the interpolated fused ``[tsdf, r, g, b]``.
-        weighted: ``(P, 4)`` the interpolated weight times the prior, or ``None`` (``prior`` is
-            returned).
-        weight: ``(P, 1)`` the interpolated fusion weight.
+        observed: ``(P, 5)`` the interpolated ``o x`` and ``o`` (:meth:`UniFFieldModel.
+            observed_of`), or ``None`` (``prior`` is returned).
     """
-    if weighted is None:
+    if observed is None:
         return prior
-    w = weight.clamp(min=OBSERVED_PRIOR_MIN_WEIGHT)
-    return torch.where(weight >= OBSERVED_PRIOR_MIN_WEIGHT, weighted / w, prior)
+    share = observed[:, 4:5]
+    known = share >= OBSERVED_PRIOR_MIN_SHARE
+    return torch.where(known, observed[:, :4] / share.clamp(min=OBSERVED_PRIOR_MIN_SHARE), prior)
 
 
 def prior_logits(raw: Tensor) -> dict[str, Tensor]:
@@ -360,14 +359,12 @@ class UniFFieldModel(nn.Module):
         self.prior_channels = 4 if self.guidance_prior else 0
         #: channels the heads read: the refiner's output, then the prior's (if any)
         self.head_channels = int(self.refiner.out_channels) + self.prior_channels  # type: ignore[arg-type]
-        #: the weight times the prior rides along in ``V_psi`` (not the inputs): the gate's
-        #: observed prior between voxel centres (:func:`observed_prior`)
-        self.weighted_prior_channels = self.prior_channels if self.weight_channels else 0
-        #: channels of ``V_psi``: the heads' channels, then the weight and the weighted prior
+        #: the prior of the observed voxels and their indicator ride along in ``V_psi`` (not
+        #: the inputs): the gate's prior between voxel centres (:func:`observed_prior`)
+        self.observed_channels = self.prior_channels + 1 if self.weight_channels else 0
+        #: channels of ``V_psi``: the heads' channels, then the weight and the observed prior
         #: (if any)
-        self.field_channels = (
-            self.head_channels + self.weight_channels + self.weighted_prior_channels
-        )
+        self.field_channels = self.head_channels + self.weight_channels + self.observed_channels
         if self.guidance_prior:
             self.heads = heads_factory(self.head_channels, self.feature_dim, True)
         else:
@@ -469,13 +466,14 @@ class UniFFieldModel(nn.Module):
         """The ``(P, 1)`` fusion weight channel of features ``z``, or ``None``."""
         return z[:, self.head_channels : self.head_channels + 1] if self.weight_channels else None
 
-    def weighted_prior_of(self, z: Tensor) -> Tensor | None:
-        """The ``(P, 4)`` fusion weight times the fused ``[tsdf, r, g, b]`` of features ``z``
-        (interpolated as such), or ``None``."""
-        if not self.weighted_prior_channels:
+    def observed_of(self, z: Tensor) -> Tensor | None:
+        """The ``(P, 5)`` observed prior of features ``z``: the fused ``[tsdf, r, g, b]`` times
+        the observed indicator ``W > 0``, then the indicator (each interpolated as such), or
+        ``None``."""
+        if not self.observed_channels:
             return None
         first = self.head_channels + self.weight_channels
-        return z[:, first : first + self.weighted_prior_channels]
+        return z[:, first : first + self.observed_channels]
 
     def _prior(self, z: Tensor) -> dict[str, Tensor] | None:
         raw = self.prior_of(z)
@@ -486,7 +484,7 @@ class UniFFieldModel(nn.Module):
         gated = self.prior_weight is not None or self.prior_weight_rgb is not None
         if not gated or prior is None or weight is None:
             return out
-        prior = observed_prior(prior, self.weighted_prior_of(z), weight)
+        prior = observed_prior(prior, self.observed_of(z))
         return gate_outputs(out, prior, weight, self.prior_weight, self.prior_weight_rgb)
 
     def decode(
@@ -556,7 +554,8 @@ class UniFFieldModel(nn.Module):
             ride = [prior]
             if self.weight_channels:
                 weight = inputs[:, self.refiner_in_channels :]
-                ride += [weight, weight * prior]
+                seen = (weight > 0).to(prior.dtype)
+                ride += [weight, seen * prior, seen]
             out = torch.cat([out, *ride], dim=1)
         return out
 

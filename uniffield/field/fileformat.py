@@ -574,14 +574,14 @@ def upgrade_refined(
     """A stored ``V_psi`` ``(C, X, Y, Z)`` in the model's current layout. Older files lack the
     channels that ride along for the gate, which are exact functions of what they hold: files
     written before the fusion weight rode along get it from the field's ``weight`` volume, and
-    files written before the weighted prior rode along get the weight times the stored prior.
+    files written before the observed prior rode along get it from the stored prior and weight.
 
     Raises:
         InputError: a ``V_psi`` of any other channel count.
     """
     want = int(getattr(model, "field_channels", refined.shape[0]))
     n_weight = int(getattr(model, "weight_channels", 0))
-    n_weighted = int(getattr(model, "weighted_prior_channels", 0))
+    n_observed = int(getattr(model, "observed_channels", 0))
     have = int(refined.shape[0])
     if have == want:
         return refined
@@ -590,8 +590,8 @@ def upgrade_refined(
         w = own["weight"].to(refined.device, refined.dtype)[None]
         refined = torch.cat([refined, w], dim=0)
         have = int(refined.shape[0])
-    if n_weighted and have == want - n_weighted and have == head + n_weight:
+    if n_observed and have == want - n_observed and have == head + n_weight:
         prior = refined[head - int(model.prior_channels) : head]
-        weight = refined[head : head + n_weight]
-        return torch.cat([refined, weight * prior], dim=0)
+        seen = (refined[head : head + n_weight] > 0).to(refined.dtype)
+        return torch.cat([refined, seen * prior, seen], dim=0)
     raise InputError(f"{path}: the stored V_psi has {have} channels, the model needs {want}")
