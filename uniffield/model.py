@@ -237,6 +237,14 @@ def gate_outputs(
 OBSERVED_PRIOR_MIN_SHARE = 1e-3
 
 
+def observed_volumes(prior: Tensor, weight: Tensor, dim: int) -> Tensor:
+    """The channels that ride along in ``V_psi`` for :func:`observed_prior`: the prior times
+    the observed indicator ``o = [W > 0]``, then ``o``, concatenated along the channel axis
+    ``dim`` of ``prior`` (4 channels) and ``weight`` (1 channel)."""
+    seen = (weight > 0).to(prior.dtype)
+    return torch.cat([seen * prior, seen], dim=dim)
+
+
 def observed_prior(prior: Tensor, observed: Tensor | None) -> Tensor:
     """The fused prior the gate blends with, between voxel centres: the trilinear
     interpolation over the observed corners alone, ``interp(o x) / interp(o)`` with
@@ -542,7 +550,7 @@ class UniFFieldModel(nn.Module):
     ) -> Tensor:
         """``V_psi`` ``(1, C, X, Y, Z)`` from reference frames (see :meth:`input_volumes`);
         ``C = field_channels`` (the refiner's output, then the fused prior channels, the
-        fusion weight and the weight times the prior, if any)."""
+        fusion weight and the observed prior with its indicator, if any)."""
         return self.refine(self.input_volumes(rgb, depth, k, pose, grid))
 
     def refine(self, inputs: Tensor) -> Tensor:
@@ -554,8 +562,7 @@ class UniFFieldModel(nn.Module):
             ride = [prior]
             if self.weight_channels:
                 weight = inputs[:, self.refiner_in_channels :]
-                seen = (weight > 0).to(prior.dtype)
-                ride += [weight, seen * prior, seen]
+                ride += [weight, observed_volumes(prior, weight, dim=1)]
             out = torch.cat([out, *ride], dim=1)
         return out
 

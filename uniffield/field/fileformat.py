@@ -590,8 +590,10 @@ def upgrade_refined(
         w = own["weight"].to(refined.device, refined.dtype)[None]
         refined = torch.cat([refined, w], dim=0)
         have = int(refined.shape[0])
-    if n_observed and have == want - n_observed and have == head + n_weight:
+    if n_observed and have == head + n_weight:
+        from uniffield.model import observed_volumes
+
         prior = refined[head - int(model.prior_channels) : head]
-        seen = (refined[head : head + n_weight] > 0).to(refined.dtype)
-        return torch.cat([refined, seen * prior, seen], dim=0)
+        weight = refined[head : head + n_weight]
+        return torch.cat([refined, observed_volumes(prior, weight, dim=0)], dim=0)
     raise InputError(f"{path}: the stored V_psi has {have} channels, the model needs {want}")
