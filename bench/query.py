@@ -73,12 +73,12 @@ def query_rows(
     """One row per query and weighting (default ``settings.weighting``): whether its top
     cluster on ``features`` at ``points`` finds its class, with ``common`` (scene, M_ref,
     method). The relevancy of a query is computed once for all weightings, and the weights
-    once for all queries (what :func:`uniffield.search.query.score` multiplies)."""
+    once for all queries (what :func:`uniffield.search.query.score` discounts it by)."""
     import numpy as np
 
     from uniffield.eval.queries import success
     from uniffield.search.query import clusters_of
-    from uniffield.search.relevancy import confidence, relevancy, unit
+    from uniffield.search.relevancy import confidence, relevancy, unit, weighted
 
     weightings = [settings.weighting] if weightings is None else list(weightings)
     per = {}
@@ -92,7 +92,7 @@ def query_rows(
         qv, _, nv = embeddings[q.text]
         rel = relevancy(f, qv, nv, settings.temperature)
         for w, (s_w, conf) in per.items():
-            sc = rel if conf is None else (rel * conf).astype(np.float32)
+            sc = weighted(rel, conf, s_w.discount)
             top = clusters_of(points, sc, rel, None, s_w, voxel)
             hit = success(top[0].centre if top else None, q.targets, objects)
             rows.append({**common, "weighting": w, "query": q.text, "kind": q.kind,

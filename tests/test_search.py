@@ -18,6 +18,7 @@ from uniffield.search.relevancy import (
     negatives_for,
     normalise,
     relevancy,
+    weighted,
 )
 
 from .test_cli import run
@@ -77,6 +78,26 @@ def test_normalise_and_confidence() -> None:
         normalise(ut, "quantile", (0.9, 0.1))
 
 
+def test_weighting_discounts_the_evidence_above_chance() -> None:
+    rel = np.array([0.9, 0.9, 0.7, 0.4, 0.2], np.float32)
+    conf = np.array([1.0, 0.5, 1.0, 0.5, 1.0], np.float32)
+    assert weighted(rel, None) is not None and np.array_equal(weighted(rel, None), rel)
+    # evidence: 0.5 + c (r - 0.5) above chance; at or below chance the relevancy is kept
+    np.testing.assert_allclose(weighted(rel, conf), [0.9, 0.7, 0.7, 0.4, 0.2], rtol=1e-6)
+    # an uncertain strong answer still outranks every point no closer to the query than to a
+    # negative, which the multiplicative discount does not keep (0.45 < a certain 0.5)
+    assert weighted(np.array([0.9]), np.array([0.5]))[0] > 0.5
+    np.testing.assert_allclose(weighted(rel, conf, "relevancy"), rel * conf, rtol=1e-6)
+    assert weighted(np.array([0.9]), np.array([0.5]), "relevancy")[0] < 0.5
+    # monotone in the relevancy at a fixed confidence, and never above it
+    r = np.linspace(0.01, 0.99, 99, dtype=np.float32)
+    for c in (0.0, 0.3, 1.0):
+        s = weighted(r, np.full_like(r, c))
+        assert (np.diff(s) >= 0).all() and (s <= r + 1e-7).all()
+    with pytest.raises(ConfigError, match="discount"):
+        weighted(rel, conf, "inverse")
+
+
 def test_localise_finds_the_best_blob() -> None:
     rng = np.random.default_rng(1)
     a = rng.normal([0, 0, 0], 0.03, size=(40, 3))  # the answer
@@ -105,7 +126,7 @@ def test_localise_finds_the_best_blob() -> None:
 def test_settings_are_checked() -> None:
     assert QuerySettings.from_config({"weighting": "spatial", "unknown": 1}).weighting == "spatial"
     for bad in ({"weighting": "x"}, {"normalisation": "z"}, {"surface": "points"},
-                {"temperature": -1}, {"quantiles": [0.5, 0.2]}):  # fmt: skip
+                {"temperature": -1}, {"quantiles": [0.5, 0.2]}, {"discount": "all"}):  # fmt: skip
         with pytest.raises(ConfigError):
             QuerySettings(**bad)
 
@@ -161,10 +182,17 @@ def test_query_text_on_a_field(field_file) -> None:
     lo, hi = field.grid.origin, np.asarray(field.grid.origin) + np.asarray(field.grid.dims) * 0.08
     assert ((res.best.centre >= lo) & (res.best.centre <= hi)).all()
     assert "sofa" not in res.negatives and "wall" in res.negatives
-    # weighting by the TSDF's confidence scales each point's relevancy by it
+    # weighting by the TSDF's confidence discounts each point's evidence above chance by it
+    # (the learned features of this field find the floor above chance, not the sofa)
     w = field.query_text("sofa", settings=QuerySettings(weighting="spatial"))
     assert w.confidence is not None and w.confidence.min() >= 0 and w.confidence.max() <= 1
-    np.testing.assert_allclose(w.score, w.relevancy * w.confidence, rtol=1e-6)
+    fl = field.query_text("floor", settings=QuerySettings(weighting="spatial"))
+    above = fl.relevancy > 0.5
+    assert 0.01 < above.mean() < 0.99 and fl.confidence.min() < 0.9
+    expect = np.where(above, 0.5 + fl.confidence * (fl.relevancy - 0.5), fl.relevancy)
+    np.testing.assert_allclose(fl.score, expect, rtol=1e-6)
+    m = field.query_text("floor", settings=QuerySettings(weighting="spatial", discount="relevancy"))
+    np.testing.assert_allclose(m.score, m.relevancy * m.confidence, rtol=1e-6)
     np.testing.assert_allclose(w.relevancy, res.relevancy, rtol=1e-5)  # the same features
     # any uncertainty method supplies the uncertainties: random ones change the weights
     from uniffield.uncertainty.baselines import RandomUncertainty

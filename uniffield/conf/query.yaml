@@ -16,7 +16,8 @@ example: null         # [x, y, z]: query by example instead (the field's feature
 field: null           # a field file written by `uniffield fuse model.checkpoint=...` (field.uff)
 negatives: [object, things, stuff, texture, wall, floor, ceiling]  # a negative equal to the query is left out
 temperature: 10.0     # softmax temperature tau
-weighting: none       # none | spatial (relevancy / (1 + normalised TSDF uncertainty)) | product (also / (1 + feature's))
+weighting: none       # none | spatial (confidence 1 / (1 + normalised TSDF uncertainty)) | product (also / (1 + feature's))
+discount: evidence    # what the confidence scales: evidence (the relevancy above chance, 0.5) | relevancy (all of it)
 normalisation: quantile  # quantile | minmax (of the uncertainties, to [0, 1])
 quantiles: [0.05, 0.95]  # clip points of the quantile normalisation
 surface: auto         # auto (fused if the field has fused teacher features, else mesh) | fused (the fusion's

@@ -22,6 +22,7 @@ from uniffield.errors import ConfigError, InputError
 from uniffield.search.clusters import Cluster, localise
 from uniffield.search.relevancy import (
     DEFAULT_NEGATIVES,
+    DISCOUNTS,
     NORMALISATIONS,
     WEIGHTINGS,
     confidence,
@@ -29,6 +30,7 @@ from uniffield.search.relevancy import (
     normalise,
     relevancy,
     unit,
+    weighted,
 )
 
 #: where a query is evaluated in 3D
@@ -42,8 +44,10 @@ class QuerySettings:
     Args:
         negatives: canonical negatives; a negative equal to the query is left out.
         temperature: the softmax temperature ``tau``.
-        weighting: ``none``, ``spatial`` (the relevancy over 1 + the normalised TSDF
+        weighting: ``none``, ``spatial`` (a confidence of 1 over 1 + the normalised TSDF
             uncertainty) or ``product`` (also over 1 + the normalised feature uncertainty).
+        discount: what the confidence scales (:func:`~uniffield.search.relevancy.weighted`):
+            ``evidence`` (default), the relevancy above chance, or ``relevancy``, all of it.
         normalisation: ``quantile`` (linear between ``quantiles``, clipped) or ``minmax``.
         quantiles: ``[low, high]`` of the quantile normalisation.
         top_k: clusters returned.
@@ -69,6 +73,7 @@ class QuerySettings:
     negatives: tuple[str, ...] = DEFAULT_NEGATIVES
     temperature: float = 10.0
     weighting: str = "none"
+    discount: str = "evidence"
     normalisation: str = "quantile"
     quantiles: tuple[float, float] = (0.05, 0.95)
     top_k: int = 3
@@ -86,6 +91,10 @@ class QuerySettings:
         if self.weighting not in WEIGHTINGS:
             raise ConfigError(
                 f"query.weighting must be one of {list(WEIGHTINGS)}, got {self.weighting!r}"
+            )
+        if self.discount not in DISCOUNTS:
+            raise ConfigError(
+                f"query.discount must be one of {list(DISCOUNTS)}, got {self.discount!r}"
             )
         if self.normalisation not in NORMALISATIONS:
             raise ConfigError(
@@ -117,7 +126,8 @@ class QueryResult:
         query: the text (or ``example@x,y,z``).
         points: ``(N, 3)`` surface points.
         relevancy: ``(N,)`` raw relevancy.
-        score: ``(N,)`` relevancy times the confidence (the relevancy without weighting).
+        score: ``(N,)`` the relevancy discounted by the confidence
+            (:func:`~uniffield.search.relevancy.weighted`; the relevancy without weighting).
         confidence: ``(N,)`` the weighting's confidence in ``[0, 1]`` (``None``: none).
         uncertainty: ``(N,)`` the normalised uncertainty reported per cluster (that of the
             weighting; the TSDF's without weighting), ``None`` without one.
@@ -252,7 +262,7 @@ def score(
     conf = confidence(
         settings.weighting, u_tsdf, u_feature, settings.normalisation, settings.quantiles
     )
-    s = rel if conf is None else rel * conf
+    s = weighted(rel, conf, settings.discount)
     unc = None
     if u_tsdf is not None:
         unc = normalise(u_tsdf, settings.normalisation, settings.quantiles)

@@ -5,10 +5,11 @@ negatives ``n_1..n_K`` (all unit vectors, cosine similarities ``c_q`` and ``c_i`
 
     rel(f) = min_i softmax(tau * [c_q, c_i])[0] = min_i 1 / (1 + exp(tau * (c_i - c_q)))
 
-so 0.5 means "no closer to the query than to some negative". Uncertainty weighting multiplies
-the relevancy by a confidence in ``[0, 1]``: one minus the normalised uncertainty (the TSDF's,
-or the product of the TSDF's and the feature's confidences), normalised min-max or between
-quantiles (clipped).
+so 0.5 means "no closer to the query than to some negative". Uncertainty weighting
+(:func:`weighted`) scales by a confidence in ``[0, 1]`` (:func:`confidence`: the inverse of the
+normalised TSDF uncertainty, or the product of the TSDF's and the feature's inverses, normalised
+min-max or between quantiles, clipped) the relevancy's evidence for the query, what it has above
+chance (0.5), or with ``discount=relevancy`` the relevancy itself.
 """
 
 from __future__ import annotations
@@ -25,6 +26,10 @@ DEFAULT_NEGATIVES: tuple[str, ...] = (
 )  # fmt: skip
 #: uncertainty weightings: none; the TSDF's confidence; the TSDF's times the feature's
 WEIGHTINGS: tuple[str, ...] = ("none", "spatial", "product")
+#: what a confidence scales: the evidence above chance, or the whole relevancy
+DISCOUNTS: tuple[str, ...] = ("evidence", "relevancy")
+#: the relevancy of a point no closer to the query than to some negative
+CHANCE = 0.5
 #: normalisations of an uncertainty to [0, 1]
 NORMALISATIONS: tuple[str, ...] = ("minmax", "quantile")
 
@@ -128,3 +133,30 @@ def confidence(
             raise InputError("query.weighting=product needs the feature uncertainty (u_feature)")
         w = w / (1.0 + normalise(u_feature, normalisation, quantiles))
     return w.astype(np.float32)
+
+
+def weighted(rel: np.ndarray, conf: np.ndarray | None, discount: str = "evidence") -> np.ndarray:
+    """The score of each point: its relevancy ``rel`` discounted by its confidence ``conf``.
+
+    ``evidence`` (default): ``0.5 + conf (rel - 0.5)`` where ``rel > 0.5``, else ``rel``: an
+    uncertain point's evidence for the query counts less, and a point no closer to the query
+    than to some negative keeps its relevancy, so uncertainty neither creates evidence nor
+    turns a confident answer into a non-answer. ``relevancy``: ``conf rel`` (LERF-style), which
+    reads the least certain points as irrelevant: on the synthetic test scenes those are the
+    objects themselves (their TSDF and the features fused at their boundaries vary most), and
+    it lowered top-1 success against no weighting (``docs/queries.md``).
+
+    Args:
+        rel: ``(N,)`` relevancy in ``(0, 1)``.
+        conf: ``(N,)`` confidence in ``[0, 1]`` (``None``: ``rel`` unchanged).
+        discount: ``evidence`` or ``relevancy``.
+    """
+    if discount not in DISCOUNTS:
+        raise ConfigError(f"query.discount must be one of {list(DISCOUNTS)}, got {discount!r}")
+    r = np.asarray(rel, np.float32)
+    if conf is None:
+        return r
+    c = np.asarray(conf, np.float32)
+    if discount == "relevancy":
+        return (r * c).astype(np.float32)
+    return np.where(r > CHANCE, CHANCE + c * (r - CHANCE), r).astype(np.float32)
