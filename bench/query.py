@@ -16,16 +16,22 @@ fuse`` builds it, with the teacher's features of the references fused onto the o
 and blended into the feature head's answers (:mod:`uniffield.field.semantic`); ``learned``, the
 feature head alone (the network's prediction from its own image encoder).
 
-``--teacher-patch N`` sets the synthetic label teacher's patch (the checkpoint's: 16 pixels,
-10x8 patches on the 160x120 frames; MaskCLIP ViT-B/16 on a 640x480 frame gives 40x30, which is
-patch 4 here). It changes the features fused and the baseline's, not the checkpoint.
+The teacher is the checkpoint's label teacher at the grid a real one would have: MaskCLIP
+ViT-B/16 gives 40x30 patches on a 640x480 frame, so ``--teacher-reference-width 640`` (the
+default) makes its 16-pixel patch 4 pixels on the 160x120 frames (``reference_width`` of
+:mod:`uniffield.teachers.label_embedding`; ``uniffield fuse
+'model.teacher_fusion.teacher={reference_width:640}'`` does the same).
+``--teacher-reference-width 0`` keeps the checkpoint's teacher as it trained (16 frame pixels:
+10x8 patches, four times coarser than any real teacher's); ``--teacher-patch N`` sets the
+patch. Both change the features fused and the baseline's, not the checkpoint.
 
 Usage::
 
     OMP_NUM_THREADS=1 python bench/query.py [--scenes 10] [--m-ref 10 50] \
         [--methods heteroscedastic mc_dropout ensemble indicator_only random] \
         [--weightings none spatial product] [--features fused learned] \
-        [--learned-methods heteroscedastic] [--teacher-patch 4] [--checkpoint shipped] \
+        [--learned-methods heteroscedastic] [--teacher-reference-width 640] \
+        [--teacher-patch 16] [--checkpoint shipped] \
         [--split test] [--set top_fraction=0.02 ...] \
         [--out runs/bench_query]
 """
@@ -100,6 +106,26 @@ def query_rows(
     return rows
 
 
+def teacher_override(args: argparse.Namespace, module: Any) -> dict[str, Any]:
+    """``--teacher-patch`` and ``--teacher-reference-width`` as keys over the checkpoint's
+    teacher (the reference width only for the label teacher, the one that has it)."""
+    over: dict[str, Any] = {}
+    if args.teacher_patch is not None:
+        over["patch"] = int(args.teacher_patch)
+    name = module.config["teacher"].get("name") if module.config.get("teacher") else None
+    if name == "label_embedding":
+        over["reference_width"] = int(args.teacher_reference_width) or None
+    return over
+
+
+def teacher_label(args: argparse.Namespace) -> str:
+    """How the table's header names the teacher's grid."""
+    patch = args.teacher_patch or "of the checkpoint"
+    if args.teacher_reference_width:
+        return f"patch {patch} at a reference width of {args.teacher_reference_width} pixels"
+    return f"patch {patch} in frame pixels"
+
+
 def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any) -> list[dict]:
     from uniffield import plugins
     from uniffield.commands.eval import split_frames
@@ -116,9 +142,7 @@ def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any)
         {"name": "synthetic", "split": args.split, "scene": index, "num_frames": 60,
          "width": 160, "height": 120, "noise": True},
     )  # fmt: skip
-    teacher = scene_teacher(module, scene)
-    if args.teacher_patch is not None:
-        teacher.patch = int(args.teacher_patch)
+    teacher = scene_teacher(module, scene, teacher_override(args, module))
     voxel = float(module.config["data"]["voxel_size"])
     grid = scene_grid(scene, voxel, int(getattr(module.model.refiner, "multiple_of", 1)))
     rows: list[dict] = []
@@ -226,6 +250,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="the label teacher's patch, pixels (default: the checkpoint's)",
     )
+    ap.add_argument(
+        "--teacher-reference-width",
+        type=int,
+        default=640,
+        help="the width the label teacher's patch is in pixels of (0: the frame's own)",
+    )
     ap.add_argument("--checkpoint", default="shipped")
     ap.add_argument(
         "--set",
@@ -262,8 +292,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {len(new)} rows, {time.perf_counter() - t0:.0f} s so far", flush=True)
     md = (
         f"Top-1 success (cluster centre within 0.5 m of an instance), {args.scenes} "
-        f"{args.split} scenes, checkpoint {args.checkpoint}, teacher patch "
-        f"{args.teacher_patch or 'of the checkpoint'}, settings {settings}\n\n" + table(rows)
+        f"{args.split} scenes, checkpoint {args.checkpoint}, teacher {teacher_label(args)}, "
+        f"settings {settings}\n\n" + table(rows)
     )
     (args.out / "table.md").write_text(md + "\n")
     print(md)

@@ -229,6 +229,38 @@ def test_fuse_config_switch(tiny_model, scene40) -> None:
         attach_fused_teacher(field(), cfg("yes"), ConstTeacher(E1), scene40)
 
 
+def test_fusion_teacher_override() -> None:
+    """``model.teacher_fusion.teacher``: keys over the checkpoint's teacher, another name
+    replaces it, anything but a mapping is refused."""
+    from types import SimpleNamespace
+
+    from uniffield.commands.fuse import scene_teacher, teacher_config
+
+    ckpt = {"name": "label_embedding", "text_encoder": "hashing", "patch": 16}
+    module = SimpleNamespace(config=OmegaConf.create({"teacher": ckpt}))
+    assert teacher_config(module) == ckpt
+    assert teacher_config(module, {}) == ckpt
+    assert teacher_config(module, OmegaConf.create({"reference_width": 640})) == {
+        **ckpt, "reference_width": 640,
+    }  # fmt: skip
+    other = {"name": "maskclip_onnx", "path": "m.onnx"}
+    assert teacher_config(module, other) == other
+    with pytest.raises(ConfigError, match="teacher_fusion.teacher"):
+        teacher_config(module, "maskclip_onnx")
+    module.model = SimpleNamespace(feature_dim=64)
+
+    class Scene:
+        def class_names(self):
+            return ["floor", "chair"]
+
+    t = scene_teacher(module, Scene(), {"reference_width": 640})
+    assert (t.patch, t.reference_width, t.class_names) == (16, 640, ["floor", "chair"])
+    assert t.grid_size(120, 160) == (30, 40)
+    assert scene_teacher(module, Scene()).grid_size(120, 160) == (8, 10)
+    with pytest.raises(ConfigError, match="reference_width"):
+        scene_teacher(module, Scene(), {"reference_width": "wide"})
+
+
 def test_queries_score_at_the_fused_voxels(tiny_model, scene40) -> None:
     """``surface=auto`` is the fusion's voxel centres on a field with fused features, the mesh
     otherwise; ``fused`` on a field without them is an error naming the fix."""

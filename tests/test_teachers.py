@@ -140,6 +140,29 @@ def test_label_teacher_patches(encoder) -> None:
     np.testing.assert_allclose(norms, 1.0, atol=1e-5)
 
 
+def test_label_teacher_reference_width_scales_the_patch_with_the_frame() -> None:
+    """``reference_width``: the patch is in pixels of a frame that wide, so the grid of a
+    configured-down frame is the grid a real teacher has on the full frame."""
+    enc = HashingTextEncoder(dim=16)
+    ref = LabelEmbeddingTeacher(enc, NAMES, patch=16, reference_width=640)
+    assert [ref.patch_for(w) for w in (640, 320, 160, 20, 1)] == [16, 8, 4, 1, 1]
+    frame = make_frame(boundary_labels())  # 160 x 120
+    f = ref.features(frame)
+    assert f.shape == (16, 30, 40) == (16, *ref.grid_size(H, W))  # MaskCLIP's 640x480 grid
+    p4 = LabelEmbeddingTeacher(enc, NAMES, patch=4).features(frame)
+    np.testing.assert_array_equal(f, p4)
+    np.testing.assert_array_equal(
+        ref.upsample(f, (H, W)), LabelEmbeddingTeacher(enc, NAMES, patch=4).upsample(p4, (H, W))
+    )
+    # without it, the patch is in the frame's pixels (what the shipped checkpoint trained on)
+    assert LabelEmbeddingTeacher(enc, NAMES, patch=16).features(frame).shape == (16, 8, 10)
+    assert ref.cache_key() != LabelEmbeddingTeacher(enc, NAMES, patch=16).cache_key()
+    assert "reference_width=640" in repr(ref)
+    for bad in (0, -640, 1.5, "640", True):
+        with pytest.raises(ConfigError, match="reference_width"):
+            LabelEmbeddingTeacher(enc, NAMES, reference_width=bad)
+
+
 def test_label_teacher_rounding_and_upsample() -> None:
     enc = HashingTextEncoder(dim=16)
     teacher = LabelEmbeddingTeacher(enc, NAMES, patch=16, smoothing="nearest")

@@ -191,6 +191,7 @@ def _label_embedding(registry: Registries) -> Any:
         smoothing: str = "bilinear",
         unlabeled: str = "zero",
         normalize: bool = True,
+        reference_width: int | None = None,
     ) -> Any:
         """Synthetic teacher: class-name text embeddings pooled to patches, like MaskCLIP's."""
         from uniffield.teachers.label_embedding import (
@@ -205,6 +206,7 @@ def _label_embedding(registry: Registries) -> Any:
             smoothing=smoothing,
             unlabeled=unlabeled,
             normalize=normalize,
+            reference_width=reference_width,
         )
 
     return label_embedding

@@ -203,7 +203,7 @@ def evaluate_scene(
     voxel = learned_voxel_size(cfg, module)
     grid = scene_grid(scene, voxel, int(getattr(model.refiner, "multiple_of", 1)))
     field = learned_field(cfg, module, grid)
-    teacher = scene_teacher(module, scene)
+    teacher = scene_teacher(module, scene, (cfg.model.get("teacher_fusion") or {}).get("teacher"))
     attach_fused_teacher(field, cfg.model, teacher, scene)
     refs = [scene.get_frame(i) for i in ref_idx]
     t0 = time.perf_counter()

@@ -498,6 +498,7 @@ def attach_fused_teacher(field: Any, mcfg: Any, teacher: Any, scene: Scene) -> b
         ConfigError: ``enabled: true`` without a teacher that can run, or a bad ``enabled``.
     """
     node = dict(mcfg.get("teacher_fusion") or {})
+    node.pop("teacher", None)  # chose ``teacher`` (:func:`scene_teacher`)
     enabled = node.pop("enabled", "auto")
     if enabled not in ("auto", True, False):
         raise ConfigError(
@@ -519,14 +520,41 @@ def attach_fused_teacher(field: Any, mcfg: Any, teacher: Any, scene: Scene) -> b
     return True
 
 
-def scene_teacher(module: Any, scene: Scene) -> Any:
-    """The checkpoint's teacher with the scene's class names (``None`` without a feature
-    head)."""
+def teacher_config(module: Any, override: Any = None) -> dict[str, Any]:
+    """The checkpoint's teacher config with ``override``'s keys over it
+    (``model.teacher_fusion.teacher``): ``None`` or ``{}`` keep it; a mapping with another
+    ``name`` replaces it (another teacher's keys do not apply).
+
+    Raises:
+        ConfigError: an override that is not a mapping.
+    """
+    from omegaconf import DictConfig, OmegaConf
+
+    base = module.config["teacher"]
+    base = OmegaConf.to_container(base, resolve=True) if isinstance(base, DictConfig) else base
+    base = {"name": base} if isinstance(base, str) else dict(base or {})
+    if override is None:
+        return base
+    if isinstance(override, DictConfig):
+        override = OmegaConf.to_container(override, resolve=True)
+    if not isinstance(override, dict):
+        raise ConfigError(
+            "model.teacher_fusion.teacher must be a mapping of teacher keys (e.g. "
+            f"{{reference_width: 640}}) or null, got {override!r}"
+        )
+    if override.get("name", base.get("name")) != base.get("name"):
+        return dict(override)
+    return {**base, **override}
+
+
+def scene_teacher(module: Any, scene: Scene, override: Any = None) -> Any:
+    """The checkpoint's teacher (with ``override``'s keys, :func:`teacher_config`) with the
+    scene's class names; ``None`` without a feature head."""
     from uniffield import plugins
 
     if not module.model.feature_dim:
         return None
-    teacher = plugins.registries().build("teacher", module.config["teacher"])
+    teacher = plugins.registries().build("teacher", teacher_config(module, override))
     names = scene.class_names()
     if teacher is not None and names and hasattr(teacher, "set_class_names"):
         teacher.set_class_names(names)
@@ -551,7 +579,7 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
     frames, held = split_holdout(frames, *_holdout(ev))
     grid = learned_grid(cfg, module, scene, frames)
     field = learned_field(cfg, module, grid)
-    teacher = scene_teacher(module, scene)
+    teacher = scene_teacher(module, scene, (mcfg.get("teacher_fusion") or {}).get("teacher"))
     fused_teacher = attach_fused_teacher(field, mcfg, teacher, scene)
     cams: list[dict[str, Any]] = []
     baseline = _baseline_backend(cfg, model, grid, device) if ev["baseline"] else None

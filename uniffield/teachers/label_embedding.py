@@ -10,6 +10,13 @@ Rounding: the output grid is ``(ceil(H / patch), ceil(W / patch))``; patch ``(i,
 pixels ``[i * patch, (i + 1) * patch)`` and the last row/column of patches pool only the pixels
 inside the image. :func:`upsample_features` with ``patch`` undoes exactly this layout.
 
+Resolution: a ViT teacher's grid is fixed by the image it sees, not by the frames a CPU run
+configures down to. With ``reference_width`` set, ``patch`` is in pixels of a frame that wide and
+scales with the frame (:meth:`LabelEmbeddingTeacher.patch_for`): ``patch=16, reference_width=640``
+is MaskCLIP ViT-B/16's 40 x 30 grid on a 640 x 480 Kinect frame, so patch 4 on a 160 x 120 one.
+Without it (``None``, what older checkpoints were trained with) ``patch`` is in the frame's own
+pixels, and a 160 x 120 frame gets 10 x 8 patches, four times coarser than any real teacher's.
+
 The maths is in small functions over arrays (:func:`pool_labels`, :func:`label_features`,
 :func:`upsample_features`); :class:`LabelEmbeddingTeacher` holds the settings and the per-class
 embedding table.
@@ -216,7 +223,11 @@ class LabelEmbeddingTeacher:
         class_names: the name of every class id used in frame labels; ``None``: set at run time
             with :meth:`set_class_names` / :meth:`with_classes` / :meth:`for_scene` (the teacher
             is built from config before the scene is known).
-        patch: patch edge in pixels (16: MaskCLIP ViT-B/16).
+        patch: patch edge in pixels (16: MaskCLIP ViT-B/16), of the frame itself or, with
+            ``reference_width``, of a frame that wide.
+        reference_width: ``None`` (the patch is in the frame's pixels) or the width, pixels,
+            of the image the teacher's grid is defined on: frames of another width get
+            :meth:`patch_for` their width (module docstring).
         smoothing: interpolation of :meth:`upsample`, ``"bilinear"`` or ``"nearest"``.
         unlabeled: ``"zero"`` or ``"exclude"`` (see :func:`pool_labels`). After normalisation both
             give the same directions; they differ when ``normalize`` is off.
@@ -240,9 +251,19 @@ class LabelEmbeddingTeacher:
         smoothing: str = "bilinear",
         unlabeled: str = "zero",
         normalize: bool = True,
+        reference_width: int | None = None,
     ) -> None:
         if int(patch) < 1:
             raise ConfigError(f"teacher.patch must be a positive number of pixels, got {patch}")
+        if reference_width is not None and not (
+            isinstance(reference_width, int | np.integer)
+            and not isinstance(reference_width, bool)
+            and int(reference_width) > 0
+        ):
+            raise ConfigError(
+                "teacher.reference_width must be a positive number of pixels or null, got "
+                f"{reference_width!r}"
+            )
         if smoothing not in SMOOTHING:
             raise ConfigError(
                 f"teacher.smoothing must be one of {list(SMOOTHING)}, got {smoothing!r}"
@@ -254,6 +275,7 @@ class LabelEmbeddingTeacher:
         self.text_encoder = check_text_encoder(text_encoder)
         self.dim = int(self.text_encoder.dim)
         self.patch = int(patch)
+        self.reference_width = None if reference_width is None else int(reference_width)
         self.smoothing = smoothing
         self.unlabeled = unlabeled
         self.normalize = bool(normalize)
@@ -317,9 +339,17 @@ class LabelEmbeddingTeacher:
         return self._table
 
     # -- features ----------------------------------------------------------------------------
+    def patch_for(self, width: int) -> int:
+        """The patch edge, pixels, on a frame ``width`` pixels wide: :attr:`patch`, or with
+        :attr:`reference_width` ``patch * width / reference_width`` rounded (at least 1)."""
+        if self.reference_width is None:
+            return self.patch
+        return max(1, round(self.patch * int(width) / self.reference_width))
+
     def grid_size(self, height: int, width: int) -> tuple[int, int]:
-        """The feature grid ``(ceil(height / patch), ceil(width / patch))``."""
-        return patch_grid(height, width, self.patch)
+        """The feature grid ``(ceil(height / p), ceil(width / p))``, ``p`` =
+        :meth:`patch_for` ``width``."""
+        return patch_grid(height, width, self.patch_for(width))
 
     @property
     def space(self) -> str:
@@ -329,7 +359,8 @@ class LabelEmbeddingTeacher:
 
     def features_from_labels(self, labels: np.ndarray) -> np.ndarray:
         """``(dim, h, w)`` float32 features of an ``(H, W)`` label image (-1 = none)."""
-        return label_features(labels, self.table(), self.patch, self.unlabeled, self.normalize)
+        patch = self.patch_for(np.shape(labels)[-1])
+        return label_features(labels, self.table(), patch, self.unlabeled, self.normalize)
 
     def features(self, frame: RGBDFrame) -> np.ndarray:
         """Patch features of ``frame``'s labels.
@@ -338,8 +369,8 @@ class LabelEmbeddingTeacher:
             frame: a frame with ``labels`` ``(H, W)`` (the depth image's grid).
 
         Returns:
-            ``(dim, ceil(H / patch), ceil(W / patch))`` float32, unit vectors (zero where a patch
-            has no labelled pixel).
+            ``(dim, ceil(H / p), ceil(W / p))`` float32 (``p`` = :meth:`patch_for` ``W``), unit
+            vectors (zero where a patch has no labelled pixel).
 
         Raises:
             InputError: when the frame has no labels, or ids beyond the class names.
@@ -357,8 +388,10 @@ class LabelEmbeddingTeacher:
             raise InputError(f"frame {frame.frame_id!r}: {e}") from None
 
     def upsample(self, features: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-        """``(dim, h, w)`` patch features to ``(dim, H, W)`` with :attr:`smoothing`."""
-        return upsample_features(features, size, self.smoothing, patch=self.patch)
+        """``(dim, h, w)`` patch features of a ``size = (H, W)`` frame back to ``(dim, H, W)``
+        with :attr:`smoothing`."""
+        patch = self.patch_for(size[1])
+        return upsample_features(features, size, self.smoothing, patch=patch)
 
     def cache_key(self) -> str:
         """A digest of every setting that changes the features (for :class:`TeacherCache`)."""
@@ -369,6 +402,7 @@ class LabelEmbeddingTeacher:
                 "teacher": "label_embedding",
                 "version": 1,
                 "patch": self.patch,
+                **({"reference_width": self.reference_width} if self.reference_width else {}),
                 "unlabeled": self.unlabeled,
                 "normalize": self.normalize,
                 "class_names": self.class_names,
@@ -380,5 +414,6 @@ class LabelEmbeddingTeacher:
         k = len(self._class_names) if self._class_names is not None else None
         return (
             f"LabelEmbeddingTeacher(text_encoder={type(self.text_encoder).__name__}, "
-            f"dim={self.dim}, patch={self.patch}, classes={k}, unlabeled={self.unlabeled!r})"
+            f"dim={self.dim}, patch={self.patch}, reference_width={self.reference_width}, "
+            f"classes={k}, unlabeled={self.unlabeled!r})"
         )
