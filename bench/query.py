@@ -32,7 +32,7 @@ Usage::
         [--weightings none spatial product] [--features fused learned] \
         [--learned-methods heteroscedastic] [--teacher-reference-width 640] \
         [--teacher-patch 16] [--checkpoint shipped] \
-        [--split test] [--set top_fraction=0.02 ...] \
+        [--split test] [--set top_fraction=0.02 ...] [--teacher-fusion subdivide=4] \
         [--out runs/bench_query]
 """
 
@@ -151,7 +151,7 @@ def scene_rows(args: argparse.Namespace, index: int, module: Any, settings: Any)
     def new_field() -> FeatureField:
         field = FeatureField(module.model, grid, config=module.config)
         if fused:
-            field.attach_teacher(teacher)
+            field.attach_teacher(teacher, **args.fusion)
         return field
 
     for m_ref in args.m_ref:
@@ -256,6 +256,13 @@ def main(argv: list[str] | None = None) -> int:
         default=640,
         help="the width the label teacher's patch is in pixels of (0: the frame's own)",
     )
+    ap.add_argument(
+        "--teacher-fusion",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="teacher fusion settings (model.teacher_fusion), e.g. subdivide=4",
+    )
     ap.add_argument("--checkpoint", default="shipped")
     ap.add_argument(
         "--set",
@@ -274,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     from uniffield.search.query import QuerySettings
 
     over = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.set)}
+    args.fusion = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.teacher_fusion)}
     settings = QuerySettings.from_config(over)
     _, module = load_learned(OmegaConf.create({"checkpoint": args.checkpoint}))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -293,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     md = (
         f"Top-1 success (cluster centre within 0.5 m of an instance), {args.scenes} "
         f"{args.split} scenes, checkpoint {args.checkpoint}, teacher {teacher_label(args)}, "
-        f"settings {settings}\n\n" + table(rows)
+        f"teacher fusion {args.fusion or 'as configured'}, settings {settings}\n\n" + table(rows)
     )
     (args.out / "table.md").write_text(md + "\n")
     print(md)
