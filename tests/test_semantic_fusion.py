@@ -259,6 +259,9 @@ def test_fusion_teacher_override() -> None:
     assert scene_teacher(module, Scene()).grid_size(120, 160) == (8, 10)
     with pytest.raises(ConfigError, match="reference_width"):
         scene_teacher(module, Scene(), {"reference_width": "wide"})
+    other_space = {"text_encoder": {"name": "hashing", "dim": 64, "ngram": 2}}
+    with pytest.raises(ConfigError, match="space"):
+        scene_teacher(module, Scene(), other_space)
 
 
 def test_queries_score_at_the_fused_voxels(tiny_model, scene40) -> None:

@@ -549,12 +549,29 @@ def teacher_config(module: Any, override: Any = None) -> dict[str, Any]:
 
 def scene_teacher(module: Any, scene: Scene, override: Any = None) -> Any:
     """The checkpoint's teacher (with ``override``'s keys, :func:`teacher_config`) with the
-    scene's class names; ``None`` without a feature head."""
+    scene's class names; ``None`` without a feature head.
+
+    Raises:
+        ConfigError: an override whose embedding space is not the checkpoint teacher's (its
+            features would blend with the feature head's and answer the field's text queries).
+    """
     from uniffield import plugins
 
     if not module.model.feature_dim:
         return None
-    teacher = plugins.registries().build("teacher", teacher_config(module, override))
+    regs = plugins.registries()
+    teacher = regs.build("teacher", teacher_config(module, override))
+    if override and teacher is not None:
+        from uniffield.search.space import space_of
+
+        own = regs.build("teacher", teacher_config(module))
+        if own is not None and space_of(own) != space_of(teacher):
+            raise ConfigError(
+                f"model.teacher_fusion.teacher: its features are in space {space_of(teacher)!r}, "
+                f"the checkpoint's teacher's in {space_of(own)!r}; the fused features blend "
+                "with the feature head's and answer the checkpoint teacher's text queries, so "
+                "they must share its space"
+            )
     names = scene.class_names()
     if teacher is not None and names and hasattr(teacher, "set_class_names"):
         teacher.set_class_names(names)
