@@ -49,7 +49,8 @@ model:                # the learned field (null checkpoint: classical fusion wit
     stride: null      # depth pixel step per frame; null: about 20000 points per frame
     teacher: null     # keys over the checkpoint's teacher for the fused features; null: as it is;
                       # 'model.teacher_fusion.teacher={reference_width:640}': the label teacher at
-                      # MaskCLIP's grid of a 640-wide frame (docs/queries.md); another name: that one (same space)
+                      # MaskCLIP's grid of a 640-wide frame (docs/queries.md); another name:
+                      # that teacher (of the checkpoint teacher's space)
   uncertainty:        # rendered u_depth, u_rgb_total: the surface's position error propagated (docs/uncertainty.md)
     depth_noise: [0.0012, 0.0019, 0.4]  # sensor depth noise sigma(z) = a + b max(z - z0, 0)^2 m (Kinect v1); [0, 0, 0]: none
     tsdf_scale: 0.0   # weight of the network's TSDF variance (0: left out; bench/uncertainty_calibration.py measures it)
