@@ -91,3 +91,38 @@ def test_trainable_freezes_the_rest() -> None:
     assert freeze_except(model, None) is None
     with pytest.raises(ConfigError, match="names no parameter"):
         freeze_except(model, ["3"])
+
+
+def test_bench_teacher_grid_options() -> None:
+    """``bench/query.py``'s teacher options: the label teacher at a 640-pixel reference by
+    default, its own pixels with 0, a patch on top; other teachers get no reference width."""
+    import importlib.util
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from omegaconf import OmegaConf
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "query.py"
+    spec = importlib.util.spec_from_file_location("bench_query", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    label = SimpleNamespace(config=OmegaConf.create({"teacher": {"name": "label_embedding"}}))
+    onnx = SimpleNamespace(config=OmegaConf.create({"teacher": {"name": "maskclip_onnx"}}))
+
+    def args(*argv: str) -> SimpleNamespace:
+        a = {"teacher_patch": None, "teacher_reference_width": 640}
+        for item in argv:
+            k, v = item.split("=")
+            a[k] = int(v)
+        return SimpleNamespace(**a)
+
+    assert bench.teacher_override(args(), label) == {"reference_width": 640}
+    assert bench.teacher_override(args("teacher_reference_width=0"), label) == {
+        "reference_width": None
+    }
+    assert bench.teacher_override(args("teacher_patch=8"), label) == {
+        "patch": 8, "reference_width": 640,
+    }  # fmt: skip
+    assert bench.teacher_override(args(), onnx) == {}
+    assert "640" in bench.teacher_label(args())
+    assert "frame pixels" in bench.teacher_label(args("teacher_reference_width=0"))
