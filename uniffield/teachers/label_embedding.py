@@ -389,7 +389,10 @@ class LabelEmbeddingTeacher:
 
     def upsample(self, features: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """``(dim, h, w)`` patch features of a ``size = (H, W)`` frame back to ``(dim, H, W)``
-        with :attr:`smoothing`."""
+        with :attr:`smoothing`. With :attr:`reference_width` a smaller ``size`` of the same
+        aspect (teacher fusion's ``1 / stride`` maps) is the same grid on a frame that wide, so
+        the features come back at the centres of ``stride x stride`` tiles; without it the
+        grid must be :func:`patch_grid` of ``size`` (an :class:`InputError` otherwise)."""
         patch = self.patch_for(size[1])
         return upsample_features(features, size, self.smoothing, patch=patch)
 
