@@ -192,6 +192,15 @@ def test_bad_teachers_leave_the_field_unchanged(tiny_model, scene40) -> None:
         TeacherFusion(grid, 4, prior_count=-1)
     with pytest.raises(InputError, match="subdivide"):
         TeacherFusion(grid, 4, subdivide=0)
+    # a metric fusion voxel: the subdivision that gives it, whatever the field's voxel
+    v = float(grid.voxel_size)
+    for n in (1, 2, 4):
+        fus = TeacherFusion(grid, 4, voxel_size=v / n, subdivide=7)  # voxel_size wins
+        assert fus.subdivide == n and fus.voxel_size == pytest.approx(v / n)
+    assert TeacherFusion(grid, 4, voxel_size=v / 4 * 1.005).subdivide == 4  # within 1 %
+    for bad in (0.0, -v, 2 * v, v / 2.5, "fine", float("nan")):
+        with pytest.raises(InputError, match="voxel_size"):
+            TeacherFusion(grid, 4, voxel_size=bad)
 
 
 def test_fuse_config_switch(tiny_model, scene40) -> None:
@@ -219,6 +228,12 @@ def test_fuse_config_switch(tiny_model, scene40) -> None:
     f = field()
     assert attach_fused_teacher(f, cfg("auto"), LabelTeacher(E1), scene40)
     assert f.semantics is not None and f.semantics.subdivide == 3
+    metric = OmegaConf.create(
+        {"teacher_fusion": {"enabled": True, "subdivide": 3, "voxel_size": grid.voxel_size / 2}}
+    )
+    f = field()
+    assert attach_fused_teacher(f, metric, ConstTeacher(E1), scene40)
+    assert f.semantics.subdivide == 2
     assert not attach_fused_teacher(field(), cfg("auto"), LabelTeacher(E1), Unlabelled())
     assert attach_fused_teacher(field(), cfg("auto"), ConstTeacher(E1), Unlabelled())
     assert not attach_fused_teacher(field(), cfg(False), ConstTeacher(E1), scene40)

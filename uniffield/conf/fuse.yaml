@@ -44,6 +44,7 @@ model:                # the learned field (null checkpoint: classical fusion wit
     enabled: auto     # auto: where the teacher runs on the frames (an ONNX teacher; the label
                       # teacher on labelled synthetic scenes); true (an error if it cannot); false
     subdivide: 2      # fusion voxels per field voxel edge (4 cm under an 8 cm field)
+    voxel_size: null  # the fusion voxel in metres instead (it must divide the field's), e.g. 0.02
     prior_count: 0.0  # fused points that weigh as much as the network's feature in the blend
                       # (0: the fused feature wherever one is near, the network's elsewhere)
     stride: null      # depth pixel step per frame; null: about 20000 points per frame

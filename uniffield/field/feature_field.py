@@ -505,9 +505,9 @@ class FeatureField:
         """Fuse ``teacher``'s dense features of every frame integrated from now on onto the
         observed surface, and blend them into the feature head's answers (queries, renders,
         language queries): :class:`~uniffield.field.semantic.TeacherFusion`, whose keywords
-        ``settings`` takes (``subdivide``, ``prior_count``, ``stride``). On a field whose fused
-        features came from a file, the teacher is attached to them (``settings`` ignored) so
-        that more frames can be fused.
+        ``settings`` takes (``subdivide`` or ``voxel_size``, ``prior_count``, ``stride``). On a
+        field whose fused features came from a file, the teacher is attached to them
+        (``settings`` ignored) so that more frames can be fused.
 
         Raises:
             InputError: a field without a feature head, or a teacher of another dimension.

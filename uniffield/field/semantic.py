@@ -49,6 +49,28 @@ DEFAULT_MAX_POINTS = 20000
 STATE = ("keys", "sums", "counts", "sumsq")
 
 
+def subdivision(field_voxel: float, voxel_size: Any) -> int:
+    """How many fusion voxels of edge ``voxel_size`` (metres) fit along a field voxel of
+    ``field_voxel``.
+
+    Raises:
+        InputError: a size that is not positive, is larger than the field's voxel, or does not
+            divide it (within 1 %).
+    """
+    try:
+        size = float(voxel_size)
+    except (TypeError, ValueError):
+        size = float("nan")
+    n = round(field_voxel / size) if size > 0 else 0
+    if not size > 0 or n < 1 or abs(field_voxel / n - size) > 0.01 * size:
+        raise InputError(
+            f"teacher fusion: voxel_size must be a positive size in metres that divides the "
+            f"field's {field_voxel:g} m voxel (e.g. {field_voxel / 2:g}, {field_voxel / 4:g}), "
+            f"got {voxel_size!r}"
+        )
+    return n
+
+
 def auto_stride(height: int, width: int, max_points: int = DEFAULT_MAX_POINTS) -> int:
     """The pixel step that leaves at most about ``max_points`` of a ``height x width`` image."""
     return max(1, math.ceil(math.sqrt(height * width / max(1, int(max_points)))))
@@ -136,6 +158,9 @@ class TeacherFusion:
         dim: feature channels (the teacher's ``dim``).
         teacher: the teacher; ``None`` for a loaded state (queries only).
         subdivide: fusion voxels per field voxel edge (2: 4 cm under an 8 cm field).
+        voxel_size: the fusion voxel's edge, metres, instead of ``subdivide`` (``None``: by
+            ``subdivide``): the same metric size under fields of any voxel size; it must divide
+            the field's voxel (0.02 under 0.08 m: ``subdivide=4``; under 0.04 m: 2).
         prior_count: fused points that weigh as much as the network's prediction in the blend;
             0 (default): the fused feature wherever a fusion voxel next to the point holds one,
             the network's only where none does. Measured (issue 14, ``bench/query.py``, one
@@ -156,7 +181,10 @@ class TeacherFusion:
         prior_count: float = 0.0,
         stride: int | None = None,
         device: str | torch.device = "cpu",
+        voxel_size: float | None = None,
     ) -> None:
+        if voxel_size is not None:
+            subdivide = subdivision(float(grid.voxel_size), voxel_size)
         if int(subdivide) < 1:
             raise InputError(f"teacher fusion: subdivide must be >= 1, got {subdivide}")
         if not float(prior_count) >= 0:
