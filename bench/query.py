@@ -226,6 +226,13 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def key_values(items: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` arguments as a mapping, each value read as YAML (``4``, ``0.02``, ``null``)."""
+    import yaml
+
+    return {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in items)}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -274,14 +281,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "runs/bench_query")
     args = ap.parse_args(argv)
 
-    import yaml
     from omegaconf import OmegaConf
 
     from uniffield.commands.common import load_learned
     from uniffield.search.query import QuerySettings
 
-    over = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.set)}
-    args.fusion = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.teacher_fusion)}
+    over = key_values(args.set)
+    args.fusion = key_values(args.teacher_fusion)
     settings = QuerySettings.from_config(over)
     _, module = load_learned(OmegaConf.create({"checkpoint": args.checkpoint}))
     args.out.mkdir(parents=True, exist_ok=True)
