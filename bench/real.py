@@ -145,6 +145,8 @@ def run_one(
         "classical_fscore": g("mesh/classical_fscore"),
         "psnr": g("heldout/psnr"),
         "classical_psnr": g("heldout/classical_psnr"),
+        "field_colour_psnr": g("heldout/field_colour_psnr"),
+        "classical_views_psnr": g("heldout/classical_views_psnr"),
         "depth_l1": g("heldout/depth_l1"),
         "surface_depth_l1": g("heldout/surface_depth_l1"),
         "classical_depth_l1": g("heldout/classical_depth_l1"),
@@ -154,6 +156,7 @@ def run_one(
         "spearman_u_tsdf": g("heldout/spearman_u_tsdf"),
         "spearman_u_rgb_total": g("heldout/spearman_u_rgb_total"),
         "spearman_u_depth": g("heldout/spearman_u_depth"),
+        "spearman_u_rgb_views": g("heldout/spearman_u_rgb_views"),
         "spearman_u_rgb_frame_median": g("heldout/spearman_u_rgb_frame_median"),
         "spearman_u_tsdf_frame_median": g("heldout/spearman_u_tsdf_frame_median"),
         "coverage": g("heldout/coverage"),
@@ -177,7 +180,8 @@ def _f(v: Any, digits: int = 3) -> str:
 def table(rows: list[dict[str, Any]]) -> str:
     head = (
         "| sequence | split | checkpoint | voxel | frames int / held | F learned | F classical "
-        "| PSNR learned | PSNR classical | ΔPSNR | depth L1 learned | depth L1 classical "
+        "| PSNR learned | PSNR classical | ΔPSNR | PSNR field colour | PSNR classical + views "
+        "| depth L1 learned | depth L1 classical "
         "| SSIM learned | SSIM classical | ρ u_rgb | ρ u_tsdf | ρ u_rgb_total | ρ u_depth "
         "| coverage learned / classical "
         "| wall s |"
@@ -198,6 +202,8 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _f(r["psnr"], 2),
                     _f(r["classical_psnr"], 2),
                     _f(r["psnr_gain"], 2),
+                    _f(r.get("field_colour_psnr"), 2),
+                    _f(r.get("classical_views_psnr"), 2),
                     _f(r["depth_l1"]),
                     _f(r["classical_depth_l1"]),
                     _f(r["ssim"]),

@@ -39,7 +39,7 @@ Usage::
 
     python bench/train_quality.py --checkpoint checkpoints/synthetic_small/model.ckpt \
         [--scenes 10] [--m-ref 10 50] [--targets 3] [--extend 1] \
-        [--prior-weight auto|none|w0] [--prior-weight-rgb auto|none|w0]
+        [--prior-weight auto|none|w0] [--prior-weight-rgb auto|none|w0] [--view-colour 8]
     python bench/train_quality.py --summarize part1.jsonl part2.jsonl
 """
 
@@ -91,8 +91,29 @@ def in_view_mask(frames, grid, depth_min: float, depth_max: float) -> np.ndarray
     return seen
 
 
+def view_coloured(views, rgb: np.ndarray, depth: np.ndarray, hit: np.ndarray, camera):
+    """``rgb`` with the stored frames' colour at the surface ``depth`` where one sees it."""
+    from uniffield.uncertainty.propagation import surface_points
+
+    if not hit.any():
+        return rgb
+    colour, weight, _ = views.colour(camera, surface_points(depth, hit, camera)[0])
+    out = np.array(rgb, np.float32, copy=True).reshape(-1, 3)
+    sel = np.flatnonzero(hit.reshape(-1))
+    seen = (weight > 0).numpy()
+    out[sel[seen]] = colour.numpy()[seen]
+    return out.reshape(rgb.shape)
+
+
 def evaluate_scene(
-    module, scene, m_ref: int, n_tgt: int, teacher, render: bool = True, extend: int = 1
+    module,
+    scene,
+    m_ref: int,
+    n_tgt: int,
+    teacher,
+    render: bool = True,
+    extend: int = 1,
+    view_colour: int = 0,
 ) -> dict[str, float]:
     from uniffield.backends.dense import DenseBackend
     from uniffield.eval.images import psnr
@@ -155,12 +176,32 @@ def evaluate_scene(
     base_source = FieldSource(classical_field(backend, grid), trunc_m)
     caster = MeshRaycaster(base_mesh) if not base_mesh.is_empty else None
     ps_ours, ps_base, ps_vr, cos = [], [], [], []
+    ps_views: dict[str, list[float]] = {"ours": [], "base": []}
+    views = None
+    if view_colour:
+        from uniffield.rendering.views import ViewColour
+
+        views = ViewColour(views=view_colour)
+        for f in refs:
+            views.add(f)
     for f in tgts:
         target = f.rgb.astype(np.float32) / 255.0
         maps = model.renderer.render(source, f.camera)
         ps_ours.append(psnr(np.clip(maps["rgb"], 0, 1), target))
-        base_rgb = caster.render(f.camera)["rgb"] if caster else np.zeros_like(target)
+        base_r = caster.render(f.camera) if caster else None
+        base_rgb = base_r["rgb"] if base_r else np.zeros_like(target)
         ps_base.append(psnr(base_rgb, target))
+        if views is not None:
+            from uniffield.field import FeatureField
+
+            shape = target.shape[:2]
+            surface, hit = FeatureField.surface_of(maps, False, shape)
+            ours_v = view_coloured(views, np.clip(maps["rgb"], 0, 1), surface, hit, f.camera)
+            ps_views["ours"].append(psnr(ours_v, target))
+            if base_r is not None:
+                d = base_r["depth"]
+                base_v = view_coloured(views, base_rgb, d, d > 0, f.camera)
+                ps_views["base"].append(psnr(base_v, target))
         with torch.no_grad():
             vr = model.renderer.render(base_source, f.camera)["rgb"]
         ps_vr.append(psnr(np.clip(vr, 0, 1), target))
@@ -173,6 +214,9 @@ def evaluate_scene(
             cos.append(float((1 - c).mean()))
     out["ours_psnr"], out["base_psnr"] = float(np.mean(ps_ours)), float(np.mean(ps_base))
     out["base_vr_psnr"] = float(np.mean(ps_vr))
+    for key, values in ps_views.items():
+        if values:
+            out[f"{key}_views_psnr"] = float(np.mean(values))
     if cos:
         out["ours_feature_cos_dist"] = float(np.mean(cos))
     return out
@@ -213,6 +257,14 @@ def main() -> None:
         help="synthetic split (choose checkpoints and settings on val, report test)",
     )
     ap.add_argument("--mesh-only", action="store_true", help="F-scores only (no rendering)")
+    ap.add_argument(
+        "--view-colour",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also score the colour from the K nearest reference frames at each render's "
+        "surface (ours_views_psnr, base_views_psnr; uniffield.rendering.views); 0: off",
+    )
     for key in ("prior_weight", "prior_weight_rgb"):
         ap.add_argument(
             "--" + key.replace("_", "-"),
@@ -284,7 +336,14 @@ def main() -> None:
             row = {
                 "scene": scene.name,
                 **evaluate_scene(
-                    module, scene, m, args.targets, teacher, not args.mesh_only, args.extend
+                    module,
+                    scene,
+                    m,
+                    args.targets,
+                    teacher,
+                    not args.mesh_only,
+                    args.extend,
+                    args.view_colour,
                 ),
             }
             rows.append(row)

@@ -33,6 +33,14 @@ from uniffield.errors import ConfigError
 ROWS = (
     ("mesh F-score", "mesh/fscore", "mesh/classical_fscore", "{:.3f}"),
     ("held-out PSNR (dB)", "heldout/psnr", "heldout/classical_psnr", "{:.2f}"),
+    # with view colour (model.view_colour, on by default): the colour head's own colour, and
+    # the classical mesh coloured by the same frames (what of the gain is the views')
+    (
+        "held-out PSNR (dB), head colour | mesh + views",
+        "heldout/field_colour_psnr",
+        "heldout/classical_views_psnr",
+        "{:.2f}",
+    ),
     ("held-out SSIM", "heldout/ssim", "heldout/classical_ssim", "{:.3f}"),
     ("held-out depth L1 (m)", "heldout/depth_l1", "heldout/classical_depth_l1", "{:.3f}"),
     ("coverage", "heldout/coverage", "heldout/classical_coverage", "{:.2f}"),

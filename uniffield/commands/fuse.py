@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from uniffield.commands.common import (
     FrameStream,
@@ -484,8 +484,22 @@ def learned_field(cfg: DictConfig, module: Any, grid: VoxelGrid) -> Any:
     )
     field.extend = mesh_extend(mcfg.get("mesh_extend"), "model.mesh_extend")
     field.uncertainty = Propagation.from_config(mcfg.get("uncertainty"))
+    views = view_colour(mcfg.get("view_colour"), check_device(cfg.device))
+    if views is not None:
+        field.attach_views(views)
     use_uncertainty(field, cfg)
     return field
+
+
+def view_colour(node: Any, device: Any = "cpu") -> Any:
+    """The :class:`~uniffield.rendering.views.ViewColour` of ``model.view_colour`` (``views:
+    0`` or a null node: ``None``, the colour head's colour alone)."""
+    from uniffield.rendering.views import ViewColour, check_settings
+
+    if node is None:
+        return None
+    s = check_settings(OmegaConf.to_container(node) if OmegaConf.is_config(node) else node)
+    return ViewColour(**s, device=device) if s["views"] else None
 
 
 def attach_fused_teacher(field: Any, mcfg: Any, teacher: Any, scene: Scene) -> bool:
@@ -528,7 +542,7 @@ def teacher_config(module: Any, override: Any = None) -> dict[str, Any]:
     Raises:
         ConfigError: an override that is not a mapping.
     """
-    from omegaconf import DictConfig, OmegaConf
+    from omegaconf import DictConfig
 
     base = module.config["teacher"]
     base = OmegaConf.to_container(base, resolve=True) if isinstance(base, DictConfig) else base

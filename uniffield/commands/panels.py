@@ -357,6 +357,9 @@ def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options
     from uniffield.eval.heldout import Render
 
     layers = list(HELDOUT_LAYERS)
+    viewed = getattr(field, "views", None) is not None
+    if viewed:
+        layers += ["rgb_field", "u_rgb_views"]
     if fast:
         layers.append("surface_depth")
         options = {"surface_depth": True, **options}
@@ -372,7 +375,27 @@ def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options
         surface_depth=surface,
         u_rgb_total=maps["u_rgb_total"][..., 0],
         u_depth=maps["u_depth"][..., 0],
+        rgb_field=np.clip(maps["rgb_field"], 0.0, 1.0) if viewed else None,
+        u_rgb_views=maps["u_rgb_views"][..., 0] if viewed else None,
     )
+
+
+def view_coloured(render: Any, views: Any, camera: Camera) -> Any:
+    """``render`` (its surface: ``depth`` where ``hit``) with the colour of the stored frames
+    ``views`` (:class:`~uniffield.rendering.views.ViewColour`) where one sees the surface; the
+    classical mesh under the learned field's view colour, to tell the two apart."""
+    from dataclasses import replace
+
+    from uniffield.uncertainty.propagation import surface_points
+
+    if not render.hit.any():
+        return render
+    colour, weight, _ = views.colour(camera, surface_points(render.depth, render.hit, camera)[0])
+    rgb = np.array(render.rgb, np.float32, copy=True).reshape(-1, 3)
+    sel = np.flatnonzero(render.hit.reshape(-1))
+    seen = (weight > 0).cpu().numpy()
+    rgb[sel[seen]] = colour.cpu().numpy()[seen]
+    return replace(render, rgb=rgb.reshape(render.rgb.shape))
 
 
 def render_mesh_view(caster: Any, camera: Camera) -> Any:
@@ -460,7 +483,7 @@ def render_heldout(
     ``heldout/*`` metrics (the learned field's plain, the mesh's as ``heldout/classical_*`` when
     both are given) and the per-frame rows (with ``camera``, the frame's own full-size camera).
     """
-    from uniffield.eval.heldout import HeldoutScores, target_view
+    from uniffield.eval.heldout import HeldoutScores, Render, target_view
     from uniffield.eval.images import save_png
 
     methods = (["learned"] if field is not None else []) + (
@@ -475,6 +498,11 @@ def render_heldout(
         caster = MeshRaycaster(mesh)
     if field is not None and mesh is not None and caster is None:
         methods = ["learned"]  # an empty classical mesh covers nothing: score the field alone
+    views = getattr(field, "views", None) if field is not None else None
+    if views is not None:
+        # the view colour's share: the learned field with its own colour, the classical mesh
+        # with the same view colour
+        methods += ["field_colour"] + (["classical_views"] if "classical" in methods else [])
     scores = HeldoutScores(methods)
     n = len(getattr(frames, "indices", [])) or None
     panels = set()
@@ -490,14 +518,20 @@ def render_heldout(
             t0 = time.perf_counter()
             if m == "learned":
                 renders[m] = render_learned_view(field, view.camera, fast, **(options or {}))
-            else:
+            elif m == "classical":
                 renders[m] = render_mesh_view(caster, view.camera)
+            elif m == "field_colour":
+                r = renders["learned"]
+                renders[m] = Render(r.rgb_field, r.depth, r.hit, surface_depth=r.surface_depth)
+            else:
+                renders[m] = view_coloured(renders["classical"], views, view.camera)
             times[m].append(time.perf_counter() - t0)
         row = scores.add(view, renders)
         row["index"] = k
         row["camera"] = frame.camera
         if k in panels or (n is None and k < max_panels):
-            save_png(out / f"heldout_{k:02d}.png", heldout_panel(view, renders, row, scores.key))
+            shown = {m: renders[m] for m in methods[:2]}  # the learned field and the mesh
+            save_png(out / f"heldout_{k:02d}.png", heldout_panel(view, shown, row, scores.key))
     metrics = scores.metrics()
     for m in methods:
         if times[m]:

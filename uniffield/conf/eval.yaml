@@ -27,6 +27,9 @@ model:
   teacher_fusion:
     enabled: false    # the evaluation scores the network's own features (the paper's metric);
                       # true: the fused teacher's (what queries use)
+  view_colour:
+    views: 0          # the network's own colour (the paper's metric); 8: colour from the
+                      # integrated frames, as uniffield fuse renders it (docs/field.md)
 
 eval:
   scenes: 10          # synthetic test scenes first_scene .. first_scene + scenes - 1

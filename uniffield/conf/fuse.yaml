@@ -52,6 +52,12 @@ model:                # the learned field (null checkpoint: classical fusion wit
                       # 'model.teacher_fusion.teacher={reference_width:640}': the label teacher at
                       # MaskCLIP's grid of a 640-wide frame (docs/queries.md); another name:
                       # that teacher (of the checkpoint teacher's space)
+  view_colour:        # rendered colour from the integrated frames that see the rendered surface
+                      # (uniffield.rendering.views, docs/field.md "Colour from the views")
+    views: 8          # frames blended per view (the nearest cameras); 0: the colour head's alone
+    width: 320        # frames are kept resized to this width (colour and depth; ~0.5 MB a frame)
+    depth_tolerance: 0.1  # a frame sees a point where its depth there is within this fraction
+    max_frames: 1000  # at most this many kept; when full, every second one goes (spread stays even)
   uncertainty:        # rendered u_depth, u_rgb_total: the surface's position error propagated (docs/uncertainty.md)
     depth_noise: [0.0012, 0.0019, 0.4]  # sensor depth noise sigma(z) = a + b max(z - z0, 0)^2 m (Kinect v1); [0, 0, 0]: none
     tsdf_scale: 0.0   # weight of the network's TSDF variance (0: left out; bench/uncertainty_calibration.py measures it)

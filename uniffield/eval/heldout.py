@@ -227,7 +227,8 @@ class Render:
     ``(h, w)`` z-depth metres, ``hit`` ``(h, w)`` bool (the render has a surface there), and
     optionally its uncertainties ``u_rgb``, ``u_tsdf`` ``(h, w)`` (rendered log-variances),
     ``surface_depth`` ``(h, w)`` (the surface the renderer found, 0 where none) and the propagated
-    ``u_rgb_total``, ``u_depth`` ``(h, w)`` (:mod:`uniffield.uncertainty.propagation`)."""
+    ``u_rgb_total``, ``u_depth`` ``(h, w)`` (:mod:`uniffield.uncertainty.propagation`) and, where
+    ``rgb`` is the stored frames' colour (:mod:`uniffield.rendering.views`), ``rgb_field``."""
 
     rgb: np.ndarray
     depth: np.ndarray
@@ -237,6 +238,10 @@ class Render:
     surface_depth: np.ndarray | None = None
     u_rgb_total: np.ndarray | None = None
     u_depth: np.ndarray | None = None
+    #: the colour head's own colour where ``rgb`` came from the stored frames (view colour)
+    rgb_field: np.ndarray | None = None
+    #: the log spread of the stored frames' colours (``FeatureField.render``'s ``u_rgb_views``)
+    u_rgb_views: np.ndarray | None = None
 
 
 def _nanmean(values: Sequence[float]) -> float:
@@ -303,6 +308,7 @@ class HeldoutScores:
             ("u_tsdf", first.u_tsdf, d_err),
             ("u_rgb_total", first.u_rgb_total, rgb_err),
             ("u_depth", first.u_depth, d_err),
+            ("u_rgb_views", first.u_rgb_views, rgb_err),
         )
         for name, u, err in ranked:
             if u is None:

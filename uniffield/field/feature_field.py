@@ -29,6 +29,7 @@ from uniffield.field.scheduler import DEFAULT_MAX_WINDOW_VOXELS, MODES, ChunkPla
 from uniffield.field.semantic import TeacherFusion
 from uniffield.field.statistics import InputStatistics, feature_groups
 from uniffield.networks.sampling import voxel_of
+from uniffield.rendering.views import ViewColour
 from uniffield.types import Camera, Mesh, RGBDFrame, VoxelGrid
 from uniffield.uncertainty.estimate import Request
 from uniffield.uncertainty.propagation import (
@@ -39,6 +40,12 @@ from uniffield.uncertainty.propagation import (
     view_terms,
 )
 
+#: ``u_rgb_views`` is ``log(spread + VIEW_SPREAD_FLOOR)``: the spread of the stored frames'
+#: colours about their blend (:meth:`ViewColour.colour`), floored at a 1 % colour deviation;
+#: where no stored frame sees the surface, ``log(VIEW_UNSEEN_SPREAD)``, the largest variance
+#: of a colour in [0, 1] (the colour is the head's there, a guess as far as the frames go).
+VIEW_SPREAD_FLOOR = 1e-4
+VIEW_UNSEEN_SPREAD = 0.25
 #: The layers :meth:`FeatureField.render` returns by default.
 RENDER_LAYERS = ("rgb", "depth", "feature", "u_rgb", "u_feature", "u_tsdf")
 #: Mesh colourings by a field output: name -> query output.
@@ -51,6 +58,8 @@ MESH_COLORS = {
 #: The head a render layer needs (the fast renderer decodes only those; the TSDF always runs).
 HEAD_OF_LAYER = {
     "rgb": "rgb",
+    "rgb_field": "rgb",
+    "u_rgb_views": "rgb",
     "u_rgb": "rgb",
     "u_rgb_total": "rgb",
     "feature": "feature",
@@ -207,6 +216,9 @@ class FeatureField:
         #: the teacher's features fused onto the observed surface (:meth:`attach_teacher`),
         #: blended into the feature head's answers; ``None``: the network's features alone
         self.semantics: TeacherFusion | None = None
+        #: the integrated frames kept to colour rendered surfaces (:meth:`attach_views`);
+        #: ``None``: the colour head's colour alone
+        self.views: ViewColour | None = None
 
     def __copy__(self) -> FeatureField:
         """A shallow copy: the volumes are shared, the settings and counters are its own (as
@@ -496,6 +508,8 @@ class FeatureField:
             self.semantics.integrate(frame)
         self._stats.fuse(prep)
         self.frames_integrated += 1
+        if self.views is not None:
+            self.views.add(frame)
         if self.mode == "average":
             self._refreshed(self._volume.add(prep))
         if self._method is not None:
@@ -520,6 +534,19 @@ class FeatureField:
         else:
             self.semantics = TeacherFusion(self.grid, dim, teacher, device=self.device, **settings)
         return self.semantics
+
+    def attach_views(self, views: ViewColour | None) -> ViewColour | None:
+        """Keep the frames integrated from now on in ``views`` (a
+        :class:`~uniffield.rendering.views.ViewColour`; ``None`` detaches) and render colour
+        from them: a rendered ``rgb`` takes, at the view's surface, the blend of the stored
+        frames that see it, where any does (elsewhere, and in ``rgb_field`` always, the colour
+        head's). The frames are not part of the field file."""
+        if views is not None and not isinstance(views, ViewColour):
+            raise InputError(
+                f"FeatureField.attach_views: expected a ViewColour, got {type(views).__name__}"
+            )
+        self.views = views
+        return views
 
     def input_volumes(
         self, lo: Sequence[int] | None = None, hi: Sequence[int] | None = None
@@ -766,11 +793,16 @@ class FeatureField:
         heads = sorted({HEAD_OF_LAYER[k] for k in layers if k in HEAD_OF_LAYER})
         propagated = [k for k in layers if k in PROPAGATED_LAYERS]
         fused = self.semantics is not None and "feature" in heads
-        if fast and (propagated or fused or "surface_depth" in layers):
+        viewed = self.views is not None and bool({"rgb", "u_rgb_views"} & set(layers))
+        if fast and (propagated or fused or viewed or "surface_depth" in layers):
             options = {**options, "surface_depth": True}
         maps = self._render_maps(camera, fast, options, heads)
+        if "rgb" in maps:
+            maps["rgb_field"] = maps["rgb"]
         if fused:
             maps.update(self._fused_feature_maps(camera, maps, fast))
+        if viewed:
+            maps.update(self._view_colour_maps(camera, maps, fast))
         if propagated:
             colour = "u_rgb_total" in propagated
             maps.update(self._propagated_maps(camera, maps, fast, colour))
@@ -809,6 +841,23 @@ class FeatureField:
             u[sel] = blended["feature_logvar"].cpu().numpy()[:, 0]
             res["u_feature"] = u.reshape(shape)
         return res
+
+    def _view_colour_maps(self, camera: Camera, maps: dict, fast: bool) -> dict[str, Any]:
+        """The rendered ``rgb`` with the stored frames' colour (:attr:`views`) at the view's
+        surface (:meth:`surface_of`) where a frame sees it; elsewhere the rendered one."""
+        assert self.views is not None
+        shape = (camera.height, camera.width)
+        surface, hit = self.surface_of(maps, fast, shape)
+        u = np.full(shape[0] * shape[1], np.log(VIEW_UNSEEN_SPREAD), np.float32)
+        if not hit.any() or not len(self.views):
+            return {"u_rgb_views": u.reshape(shape)}
+        rgb = np.array(maps["rgb"], np.float32, copy=True).reshape(-1, 3)
+        colour, weight, spread = self.views.colour(camera, surface_points(surface, hit, camera)[0])
+        sel = np.flatnonzero(hit.reshape(-1))  # row-major, as surface_points' order
+        seen = (weight > 0).cpu().numpy()
+        rgb[sel[seen]] = colour.cpu().numpy()[seen]
+        u[sel[seen]] = np.log(spread.cpu().numpy()[seen] + VIEW_SPREAD_FLOOR)
+        return {"rgb": rgb.reshape(*shape, 3), "u_rgb_views": u.reshape(shape)}
 
     @staticmethod
     def surface_of(maps: dict, fast: bool, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

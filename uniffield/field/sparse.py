@@ -964,6 +964,7 @@ class SparseFeatureField(FeatureField):
         self.frames_integrated = 0
         self._method = None
         self.semantics = None
+        self.views = None
 
     # ------------------------------------------------------------------ the budget
     def _refuse(self, need: int, what: str) -> None:
