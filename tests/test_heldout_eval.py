@@ -192,6 +192,11 @@ def test_learned_fuse_holds_out_frames_and_scores_them_beside_the_classical_mesh
     m = fuse.run(cfg)
     out = tmp_path / "run"
     assert m["field/frames"] == 6  # the 3 held-out frames are not integrated
+    # colour from the views (on by default) keeps only the integrated frames: no held-out one
+    # colours its own render
+    assert m["field/view_frames"] == 6 and m["field/view_memory_mb"] > 0
+    for k in ("field_colour_psnr", "classical_views_psnr", "spearman_u_rgb_views"):
+        assert np.isfinite(m[f"heldout/{k}"]), k
     assert m["heldout/frames"] == 3 and m["mesh/reference_frames"] == 9
     for k in (*KEYS, *LEARNED_KEYS):
         assert k in m and np.isfinite(m[k]), k

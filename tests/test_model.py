@@ -346,3 +346,26 @@ def test_image_size_resizes_what_the_encoder_sees_only(compose, scene) -> None:
     cfg["model"]["prior_weight"] = 0.0
     with pytest.raises(ValueError, match="prior_weight must be > 0"):
         build_model(cfg, 0)
+
+
+def test_fine_tuning_one_head_leaves_the_rest_exactly_as_it_was(tmp_path: Path) -> None:
+    """``optim.trainable=[heads.tsdf]``: after steps of fitting, every other weight and every
+    batch-norm statistic of the frozen encoder and refiner is bit for bit the start's (they
+    stay in eval mode through the fit), and the TSDF head has moved."""
+    from uniffield.training.checkpoint import read_checkpoint
+
+    _, first = _train(tmp_path / "a", "teacher=none")
+    src = first / "checkpoints" / "last.ckpt"
+    _, out = _train(
+        tmp_path / "b",
+        "teacher=none",
+        f"init_from={src}",
+        "optim.trainable=[heads.tsdf]",
+        "optim.lr=0.01",
+        "trainer.max_steps=3",
+    )
+    start = read_checkpoint(src)["state_dict"]
+    end = read_checkpoint(out / "checkpoints" / "last.ckpt")["state_dict"]
+    moved = sorted(k for k in start if not torch.equal(start[k], end[k]))
+    assert moved and all(k.startswith("model.heads.tsdf.") for k in moved), moved
+    assert any("running_var" in k for k in start)  # there are batch-norm statistics to keep

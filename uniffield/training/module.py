@@ -149,6 +149,13 @@ class UniFFieldModule(L.LightningModule):
         self.n_voxel_samples = int(self.weights.pop("tsdf_voxel_samples", 0))
         self.real_samples = 0  # real-scan training samples seen (this rank), logged
         self.trainable = freeze_except(self.model, config.get("optim", {}).get("trainable"))
+        self.train()  # the frozen parts in eval mode from the start
+
+    def on_train_start(self) -> None:
+        """Lightning (2.2 on) keeps the modes the modules have when fitting starts instead of
+        calling ``train()``: put the frozen parts back in eval mode here, or their batch-norm
+        statistics would follow the fine-tuning data (and change what they compute)."""
+        self.train()
 
     def configure_optimizers(self) -> Any:
         o = self.config["optim"]
