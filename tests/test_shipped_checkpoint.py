@@ -58,7 +58,7 @@ def test_ensemble_members_are_small_documented_and_of_the_same_architecture(name
 def test_shipped_4cm_is_selected_by_name_with_its_settings() -> None:
     """``model.checkpoint=shipped_4cm``: the 4 cm checkpoint, trained on synthetic and real scans
     at 160x120 with the gate; ``auto`` / ``trained`` give it its own settings, and the 8 cm one
-    (from before the gate) gets the TSDF gate alone."""
+    both gates too (its TSDF head was fine-tuned under them, stage 4 of its README)."""
     from omegaconf import OmegaConf
 
     from uniffield.commands.common import checkpoint_path, load_learned
@@ -70,7 +70,7 @@ def test_shipped_4cm_is_selected_by_name_with_its_settings() -> None:
     assert module.config["data"]["real"], "trained on real scans"
     assert m.image_size == (160, 120) and (m.prior_weight, m.prior_weight_rgb) == (1.0, 1.0)
     _, old = load_learned(OmegaConf.create({"checkpoint": "shipped"}))
-    assert (old.model.prior_weight, old.model.prior_weight_rgb) == (1.0, None)
+    assert (old.model.prior_weight, old.model.prior_weight_rgb) == (1.0, 1.0)
     assert old.model.image_size == (160, 120)
     off = OmegaConf.create({"checkpoint": "shipped", "prior_weight": None, "image_size": "native"})
     _, plain = load_learned(off)

@@ -1,5 +1,5 @@
-# The composed training config of the shipped checkpoint: its last stage (a fine-tune, see
-# README.md; the config is stored in model.ckpt too).
+# The composed training config of the shipped checkpoint: its last stage (stage 4, the TSDF head
+# fine-tuned under the do-no-harm gate, see README.md; the config is stored in model.ckpt too).
 dataset:
   name: synthetic
   split: test
@@ -12,6 +12,8 @@ dataset:
   fy: null
   noise: false
   noise_scale: 1.0
+  sensor: null
+  appearance: basic
   depth_max: 10.0
   cache: true
 encoder:
@@ -44,6 +46,7 @@ teacher:
   text_encoder: minilm
   class_names: null
   patch: 16
+  reference_width: null
   smoothing: bilinear
   unlabeled: zero
   normalize: true
@@ -69,17 +72,17 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 500
+  max_steps: 400
   log_every_n_steps: 10
-  val_check_interval: 500
+  val_check_interval: 400
   check_val_every_n_epoch: null
   limit_val_batches: 2
-out: runs/ft_ema
+out: runs/s16/g8b
 seed: 0
 resume: null
-init_from: runs/ft_u05/keep/step-000800.ckpt
+init_from: runs/s16/old_synthetic_small.ckpt
 ema_decay: 0.99
-checkpoint_every: 50
+checkpoint_every: 100
 progress: false
 debug_weight_digest: false
 max_frames: null
@@ -92,6 +95,9 @@ model:
   indicator_groups: 1
   unobserved_tsdf: 0.5
   occluded_tsdf: null
+  image_size: null
+  prior_weight: 1
+  prior_weight_rgb: same
 data:
   train_scenes: 24
   val_scenes: 2
@@ -110,6 +116,12 @@ data:
     width: 160
     height: 120
     noise: true
+  real: []
+  real_fraction: 0.0
+  val_real: []
+  image_size: null
+  real_ref_spacing: 0
+  real_gt_depth_max: 3.0
 loss:
   rgb: 1.0
   feature: 0.5
@@ -119,6 +131,8 @@ loss:
 optim:
   lr: 0.0005
   weight_decay: 0.0
+  trainable:
+  - heads.tsdf
 grid:
   voxel_size: 0.08
 render:
