@@ -220,6 +220,12 @@ def test_demo_writes_everything(tmp_path: Path) -> None:
     assert "━" in r.stdout or "integrating" in r.stdout  # the progress bar
     assert str(out.resolve()) in r.stdout  # where the outputs are
     assert "sparse learned" in r.stdout  # the side-by-side table
+    table = [line for line in r.stdout.splitlines() if line.startswith("|")]
+    assert len(table) > 3 and len({line.count("|") for line in table}) == 1  # no label adds a cell
+    # colour from the views (fuse's default) against the colour head's own colour (measured
+    # +3.9 dB sparse, +5.0 dB dense)
+    for run_metrics in (sparse, dense):
+        assert run_metrics["heldout/psnr"] > run_metrics["heldout/field_colour_psnr"] + 1.0
     assert "sentence_transformers" not in r.stdout + r.stderr  # no library chatter
     assert "integrated into the learned field" in (out / "demo.log").read_text()
     # the language query of the dense field: the class of the scene's largest object

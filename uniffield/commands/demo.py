@@ -36,7 +36,7 @@ ROWS = (
     # with view colour (model.view_colour, on by default): the colour head's own colour, and
     # the classical mesh coloured by the same frames (what of the gain is the views')
     (
-        "held-out PSNR (dB), head colour | mesh + views",
+        "held-out PSNR (dB): learned with the head's colour, classical with the views'",
         "heldout/field_colour_psnr",
         "heldout/classical_views_psnr",
         "{:.2f}",
