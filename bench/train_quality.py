@@ -91,20 +91,6 @@ def in_view_mask(frames, grid, depth_min: float, depth_max: float) -> np.ndarray
     return seen
 
 
-def view_coloured(views, rgb: np.ndarray, depth: np.ndarray, hit: np.ndarray, camera):
-    """``rgb`` with the stored frames' colour at the surface ``depth`` where one sees it."""
-    from uniffield.uncertainty.propagation import surface_points
-
-    if not hit.any():
-        return rgb
-    colour, weight, _ = views.colour(camera, surface_points(depth, hit, camera)[0])
-    out = np.array(rgb, np.float32, copy=True).reshape(-1, 3)
-    sel = np.flatnonzero(hit.reshape(-1))
-    seen = (weight > 0).numpy()
-    out[sel[seen]] = colour.numpy()[seen]
-    return out.reshape(rgb.shape)
-
-
 def evaluate_scene(
     module,
     scene,
@@ -196,11 +182,11 @@ def evaluate_scene(
 
             shape = target.shape[:2]
             surface, hit = FeatureField.surface_of(maps, False, shape)
-            ours_v = view_coloured(views, np.clip(maps["rgb"], 0, 1), surface, hit, f.camera)
+            ours_v = views.paint(f.camera, np.clip(maps["rgb"], 0, 1), surface, hit)[0]
             ps_views["ours"].append(psnr(ours_v, target))
             if base_r is not None:
                 d = base_r["depth"]
-                base_v = view_coloured(views, base_rgb, d, d > 0, f.camera)
+                base_v = views.paint(f.camera, base_rgb, d, d > 0)[0]
                 ps_views["base"].append(psnr(base_v, target))
         with torch.no_grad():
             vr = model.renderer.render(base_source, f.camera)["rgb"]

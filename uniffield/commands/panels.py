@@ -386,16 +386,7 @@ def view_coloured(render: Any, views: Any, camera: Camera) -> Any:
     classical mesh under the learned field's view colour, to tell the two apart."""
     from dataclasses import replace
 
-    from uniffield.uncertainty.propagation import surface_points
-
-    if not render.hit.any():
-        return render
-    colour, weight, _ = views.colour(camera, surface_points(render.depth, render.hit, camera)[0])
-    rgb = np.array(render.rgb, np.float32, copy=True).reshape(-1, 3)
-    sel = np.flatnonzero(render.hit.reshape(-1))
-    seen = (weight > 0).cpu().numpy()
-    rgb[sel[seen]] = colour.cpu().numpy()[seen]
-    return replace(render, rgb=rgb.reshape(render.rgb.shape))
+    return replace(render, rgb=views.paint(camera, render.rgb, render.depth, render.hit)[0])
 
 
 def render_mesh_view(caster: Any, camera: Camera) -> Any:

@@ -848,16 +848,10 @@ class FeatureField:
         assert self.views is not None
         shape = (camera.height, camera.width)
         surface, hit = self.surface_of(maps, fast, shape)
-        u = np.full(shape[0] * shape[1], np.log(VIEW_UNSEEN_SPREAD), np.float32)
-        if not hit.any() or not len(self.views):
-            return {"u_rgb_views": u.reshape(shape)}
-        rgb = np.array(maps["rgb"], np.float32, copy=True).reshape(-1, 3)
-        colour, weight, spread = self.views.colour(camera, surface_points(surface, hit, camera)[0])
-        sel = np.flatnonzero(hit.reshape(-1))  # row-major, as surface_points' order
-        seen = (weight > 0).cpu().numpy()
-        rgb[sel[seen]] = colour.cpu().numpy()[seen]
-        u[sel[seen]] = np.log(spread.cpu().numpy()[seen] + VIEW_SPREAD_FLOOR)
-        return {"rgb": rgb.reshape(*shape, 3), "u_rgb_views": u.reshape(shape)}
+        rgb = np.asarray(maps["rgb"], np.float32).reshape(*shape, 3)
+        rgb, seen, spread = self.views.paint(camera, rgb, surface, hit)
+        u = np.where(seen, np.log(spread + VIEW_SPREAD_FLOOR), np.log(VIEW_UNSEEN_SPREAD))
+        return {"rgb": rgb, "u_rgb_views": u.astype(np.float32)}
 
     @staticmethod
     def surface_of(maps: dict, fast: bool, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

@@ -29,6 +29,7 @@ from torch import Tensor
 
 from uniffield.errors import ConfigError, InputError
 from uniffield.types import Camera, RGBDFrame
+from uniffield.uncertainty.propagation import surface_points
 
 #: Default settings (``uniffield fuse``'s ``model.view_colour``).
 DEFAULTS: dict[str, Any] = {
@@ -192,6 +193,30 @@ class ViewColour:
         angle = np.arccos(np.clip(forwards @ f, -1.0, 1.0))
         score = np.linalg.norm(centres - c, axis=1) + 0.5 * angle
         return [int(i) for i in np.argsort(score, kind="stable")[: k or self.views]]
+
+    def paint(
+        self, camera: Camera, rgb: np.ndarray, depth: np.ndarray, hit: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A render ``rgb`` ``(H, W, 3)`` with the stored frames' colour at its surface
+        (z-``depth`` ``(H, W)`` where ``hit``) wherever a frame sees it.
+
+        Returns:
+            the new ``(H, W, 3)`` float32 colour (the render's own where no frame sees the
+            surface), ``seen`` ``(H, W)`` bool and the frames' ``spread`` ``(H, W)`` (0 where
+            not seen; :meth:`colour`).
+        """
+        shape = tuple(np.shape(depth))
+        out = np.array(rgb, np.float32, copy=True).reshape(-1, 3)
+        seen = np.zeros(out.shape[0], bool)
+        spread = np.zeros(out.shape[0], np.float32)
+        if hit.any() and self._frames:
+            colour, weight, var = self.colour(camera, surface_points(depth, hit, camera)[0])
+            sel = np.flatnonzero(np.asarray(hit).reshape(-1))  # row-major: surface_points' order
+            got = (weight > 0).cpu().numpy()
+            out[sel[got]] = colour.cpu().numpy()[got]
+            seen[sel[got]] = True
+            spread[sel[got]] = var.cpu().numpy()[got]
+        return out.reshape(*shape, 3), seen.reshape(shape), spread.reshape(shape)
 
     @torch.no_grad()
     def colour(self, camera: Camera, points: np.ndarray | Tensor) -> tuple[Tensor, Tensor, Tensor]:
