@@ -11,9 +11,12 @@ held-out ones included, at weight threshold 0.5 (``docs/metrics.md``).
 
 Per sequence and checkpoint: the mesh F-score of the learned field and of the classical mesh
 (5 cm), the held-out PSNR of both and its difference (learned minus classical, on the same
-pixels), depth L1 and SSIM of both, the Spearman correlations of ``u_rgb`` and ``u_rgb_total``
-with the colour error and of ``u_tsdf`` and ``u_depth`` with the depth error (the propagated
-uncertainties, ``docs/uncertainty.md``), the frame counts, the coverages and the wall time.
+pixels), depth L1 and SSIM of both, the Spearman correlations of ``u_rgb`` (the uncertainty
+of the colour shown: the stored frames' spread where they see the surface, the colour head's
+elsewhere) and ``u_rgb_total`` with the colour error, of the colour head's own ``u_rgb`` with
+its colour's error (``ρ u_rgb head``) and of ``u_tsdf`` and ``u_depth`` with the depth error
+(the propagated uncertainties, ``docs/uncertainty.md``), the frame counts, the coverages and
+the wall time.
 Prints a markdown table and writes one JSON line per run to ``<out>/results.jsonl`` (each run's
 own outputs, panels included, under ``<out>/<checkpoint>/<sequence>/``). Sequences in
 ``--train-sequences`` (default: the kitchen and the teddy) are marked ``train``, the others
@@ -157,6 +160,7 @@ def run_one(
         "spearman_u_rgb_total": g("heldout/spearman_u_rgb_total"),
         "spearman_u_depth": g("heldout/spearman_u_depth"),
         "spearman_u_rgb_views": g("heldout/spearman_u_rgb_views"),
+        "spearman_u_rgb_field": g("heldout/spearman_u_rgb_field"),
         "spearman_u_rgb_frame_median": g("heldout/spearman_u_rgb_frame_median"),
         "spearman_u_tsdf_frame_median": g("heldout/spearman_u_tsdf_frame_median"),
         "coverage": g("heldout/coverage"),
@@ -182,7 +186,8 @@ def table(rows: list[dict[str, Any]]) -> str:
         "| sequence | split | checkpoint | voxel | frames int / held | F learned | F classical "
         "| PSNR learned | PSNR classical | ΔPSNR | PSNR field colour | PSNR classical + views "
         "| depth L1 learned | depth L1 classical "
-        "| SSIM learned | SSIM classical | ρ u_rgb | ρ u_tsdf | ρ u_rgb_total | ρ u_depth "
+        "| SSIM learned | SSIM classical | ρ u_rgb | ρ u_rgb head | ρ u_tsdf | ρ u_rgb_total "
+        "| ρ u_depth "
         "| coverage learned / classical "
         "| wall s |"
     )
@@ -209,6 +214,7 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _f(r["ssim"]),
                     _f(r["classical_ssim"]),
                     _f(r["spearman_u_rgb"]),
+                    _f(r.get("spearman_u_rgb_field")),
                     _f(r["spearman_u_tsdf"]),
                     _f(r["spearman_u_rgb_total"]),
                     _f(r["spearman_u_depth"]),

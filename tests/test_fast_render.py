@@ -516,3 +516,114 @@ def test_shipped_checkpoint_fast_render_meets_the_goals(scene) -> None:
     assert exact.mean() < 0.5
     _assert_same_mesh(narrow_band_mesh(fn, grid, exact, chunk=20000), want)
     _assert_same_mesh(narrow_band_mesh(fn, grid, coarse_tsdf_band(fn, grid, stride=2)), want)
+
+
+# ------------------------------------------------------------------ surfaces seen from the front
+
+
+class SlabField(AnalyticField):
+    """A slab ``1.4 < z < 1.6`` (negative inside) across the whole grid."""
+
+    def sdf(self, z: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(1.4 - z[:, 2:3], z[:, 2:3] - 1.6)
+
+
+def _slab_observed() -> torch.Tensor:
+    """The voxels observed: everything where ``x > 0``; where ``x < 0`` only the slab and what
+    lies behind it (the free space in front of that half was never measured: its band is the
+    back of a surface seen from elsewhere)."""
+    c = torch.as_tensor(GRID.voxel_centers()).reshape(*GRID.dims, 3)
+    return (c[..., 0] > 0) | (c[..., 2] > 1.4)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_only_surfaces_reached_through_observed_space_are_drawn(fast: bool) -> None:
+    """The renders follow the mesh's rule (no face spans an unobserved voxel, Open3D's ray
+    casting): where the slab's negative band is entered from unobserved space no surface is
+    drawn; where observed free space lies in front of it the surface is where it is. Without
+    the observed mask the +1 fill in front of the band draws it as a wall everywhere."""
+    from types import SimpleNamespace
+
+    from uniffield.field.feature_field import trilinear_mask
+
+    field = SlabField()
+    observed = _slab_observed()
+    vol = tsdf_volume(field.features, field.decode_tsdf, GRID)
+    vol = torch.where(observed, vol, torch.ones_like(vol))
+    cam = Camera(Camera.from_fov(32, 24, 30.0), 32, 24, np.eye(4))
+    x_at_slab = (np.arange(32) + 0.5 - 16.0) / 30.0 * 1.4  # metres, the rays' x at z = 1.4
+    left, right = x_at_slab < -0.25, x_at_slab > 0.25
+    mesh = extract_mesh(vol, observed.float(), GRID)
+    # the mesh: the front face on the right half only (the back face at z = 1.6 everywhere)
+    front = mesh.vertices[:, 2] < 1.5
+    assert front.any() and mesh.vertices[front, 0].min() > -0.1
+
+    def render(mask: torch.Tensor | None) -> dict:
+        if fast:
+            split = SplitField(
+                field.features, field.decode, field.decode_tsdf, vol, GRID, TRUNC, observed=mask
+            )
+            return render_surface_guided(split, cam, beta=0.02, far=4.0, surface_depth=True)
+        lower = torch.as_tensor(GRID.lower, dtype=torch.float32)
+        dims = torch.tensor(GRID.dims)
+
+        def lookup(ijk: torch.Tensor) -> torch.Tensor:
+            inside = ((ijk >= 0) & (ijk < dims)).all(dim=-1)
+            c = torch.minimum(ijk.clamp(min=0), dims - 1)
+            return observed[c[:, 0], c[:, 1], c[:, 2]] & inside
+
+        def field_fn(p: torch.Tensor) -> dict:
+            coords = (p - lower) / GRID.voxel_size - 0.5
+            m = trilinear_mask(lookup, coords)
+            tsdf = field.decode_tsdf(*field.features(p))
+            out = {"tsdf": torch.where(m[:, None] > 0.5, tsdf, 1.0)}
+            if mask is not None:
+                out["observed"] = m[:, None]
+            return out
+
+        ref = VolSDFRenderer(
+            beta_init=0.02, learn_beta=False, n_stratified=512, n_surface=0, near=0.05, far=4.0
+        )
+        return ref.render(SimpleNamespace(field_fn=field_fn, truncation=TRUNC), cam)
+
+    seen = render(observed)
+    opacity, depth = seen["opacity"], seen["depth"]
+    assert (opacity[:, right] > 0.95).all()
+    assert np.abs(depth[:, right] - 1.4).max() < 0.05  # z-depth of the front face
+    assert (opacity[:, left] < 0.05).all()
+    if fast:
+        assert (seen["surface_depth"][:, left] == 0).all()
+    # without the mask the band's unobserved front draws a wall in front of the slab
+    blind = render(None)
+    assert (blind["opacity"][:, left] > 0.95).all()
+    assert np.abs(blind["depth"][:, left] - 1.4).max() < 0.15
+
+
+def test_seen_front_tsdf_rule() -> None:
+    from uniffield.rendering.volsdf import seen_front_tsdf
+
+    tsdf = torch.tensor(
+        [
+            [1.0, 0.5, -0.5, 0.5, 0.2, -0.2],  # an unobserved entry, its ramp out, a crossing
+            [1.0, 0.5, -0.5, -1.0, -1.0, -1.0],  # a valid first crossing
+            [-0.5, -0.5, 0.5, 0.6, 0.3, 0.4],  # starts inside, its ramp out, no crossing
+        ]
+    )
+    obs = torch.tensor(
+        [
+            [0.0, 0.5, 1.0, 1.0, 1.0, 1.0],
+            [1.0, 1.0, 1.0, 1.0, 0.0, 0.0],
+            [1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+        ]
+    )
+    got = seen_front_tsdf(tsdf, obs)
+    want = torch.tensor(
+        [
+            [1.0, 1.0, 1.0, 1.0, 0.2, -0.2],
+            [1.0, 0.5, -0.5, -1.0, -1.0, -1.0],
+            [1.0, 1.0, 1.0, 1.0, 0.3, 0.4],
+        ]
+    )
+    torch.testing.assert_close(got, want)
+    with pytest.raises(Exception, match="seen_front_tsdf"):
+        seen_front_tsdf(tsdf, obs[:, :3])

@@ -140,9 +140,10 @@ def test_renders_equal_the_dense_renders_where_opaque(pair, scene40, fast) -> No
     cam = scene40.get_frame(3).camera
     layers = ["rgb", "depth", "opacity"]
     rd, rs = dense.render(cam, layers, fast=fast), sparse.render(cam, layers, fast=fast)
-    # where a ray is not opaque, what lies beyond the dense grid's faces shows through
+    # where a ray is not opaque, what lies beyond the dense grid's faces shows through (and
+    # the random TSDF head's crossings reached only through unobserved space are not drawn)
     opaque = (rd["opacity"][..., 0] > 0.99) & (rs["opacity"][..., 0] > 0.99)
-    assert opaque.mean() > 0.3
+    assert opaque.mean() > 0.2
     close = np.abs(rd["rgb"] - rs["rgb"]).max(-1)[opaque] < 1e-3
     assert close.mean() > 0.98
     depth = np.abs(rd["depth"] - rs["depth"])[..., 0][opaque]

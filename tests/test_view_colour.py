@@ -150,8 +150,9 @@ def test_the_field_renders_colour_from_its_frames_and_keeps_its_own_in_rgb_field
         viewed.integrate(bad)
     assert len(views) == 3  # the refused frame was not kept
     cam = frames[1].camera
-    a = plain.render(cam, ["rgb", "surface_depth"], fast=True)
-    b = viewed.render(cam, ["rgb", "rgb_field", "u_rgb_views"], fast=True)
+    a = plain.render(cam, ["rgb", "u_rgb", "u_rgb_field", "surface_depth"], fast=True)
+    b = viewed.render(cam, ["rgb", "rgb_field", "u_rgb_views", "u_rgb", "u_rgb_field"], fast=True)
+    np.testing.assert_array_equal(a["u_rgb_field"], a["u_rgb"])  # no frames: the head's
     np.testing.assert_allclose(b["rgb_field"], a["rgb"], atol=1e-6)  # the head's own colour
     hit = a["surface_depth"][..., 0] > 0
     pts = surface_points(a["surface_depth"][..., 0], hit, cam)[0]
@@ -165,6 +166,13 @@ def test_the_field_renders_colour_from_its_frames_and_keeps_its_own_in_rgb_field
     u = b["u_rgb_views"][..., 0]
     np.testing.assert_allclose(u[hit][seen], np.log(spread.numpy()[seen] + 1e-4), rtol=1e-5)
     assert (u[~hit] == np.float32(np.log(0.25))).all() and (u[hit][~seen] == u[~hit][0]).all()
+    # u_rgb is the uncertainty of the colour shown: the frames' where they see the surface
+    np.testing.assert_allclose(b["u_rgb_field"], a["u_rgb"], atol=1e-6)
+    u_shown, u_head = b["u_rgb"][..., 0], a["u_rgb"][..., 0]
+    np.testing.assert_array_equal(u_shown[hit][seen], u[hit][seen])
+    np.testing.assert_allclose(u_shown[hit][~seen], u_head[hit][~seen], atol=1e-6)
+    np.testing.assert_allclose(u_shown[~hit], u_head[~hit], atol=1e-6)
+    assert np.abs(u_shown[hit][seen] - u_head[hit][seen]).max() > 0.1
     # the field's render at a frame's camera is near that frame, the head's is blurred
     truth = frames[1].rgb[hit].astype(np.float32) / 255.0
     err_views = np.abs(got[seen] - truth[seen]).mean()

@@ -242,6 +242,8 @@ class Render:
     rgb_field: np.ndarray | None = None
     #: the log spread of the stored frames' colours (``FeatureField.render``'s ``u_rgb_views``)
     u_rgb_views: np.ndarray | None = None
+    #: the colour head's own ``u_rgb`` where ``u_rgb`` is that of the stored frames' colour
+    u_rgb_field: np.ndarray | None = None
 
 
 def _nanmean(values: Sequence[float]) -> float:
@@ -258,9 +260,10 @@ class HeldoutScores:
     ``heldout/*`` keys are of (the learned field in a learned run, the classical mesh in a
     classical one); every other method ``m`` gets ``heldout/{m}_*`` keys. Image metrics of all
     methods are computed on the same pixels: a valid real depth and a surface in every method's
-    render. Uncertainties (the first method's ``u_rgb`` and ``u_rgb_total`` against its colour
-    error, ``u_tsdf`` and ``u_depth`` against its depth error) are ranked against that
-    method's errors over the pixels with a valid real depth and a surface in its own render.
+    render. Uncertainties (the first method's ``u_rgb``, ``u_rgb_total`` and ``u_rgb_views``
+    against its colour error, ``u_rgb_field`` against its colour head's error, ``u_tsdf`` and
+    ``u_depth`` against its depth error) are ranked against that method's errors over the
+    pixels with a valid real depth and a surface in its own render.
     """
 
     methods: Sequence[str]
@@ -302,6 +305,8 @@ class HeldoutScores:
         first = renders[self.methods[0]]
         own = valid & first.hit
         rgb_err = np.abs(np.clip(first.rgb, 0.0, 1.0) - view.rgb).mean(-1)
+        head = first.rgb if first.rgb_field is None else first.rgb_field
+        head_err = np.abs(np.clip(head, 0.0, 1.0) - view.rgb).mean(-1)
         d_err = np.abs(first.depth - view.depth)
         ranked = (
             ("u_rgb", first.u_rgb, rgb_err),
@@ -309,6 +314,7 @@ class HeldoutScores:
             ("u_rgb_total", first.u_rgb_total, rgb_err),
             ("u_depth", first.u_depth, d_err),
             ("u_rgb_views", first.u_rgb_views, rgb_err),
+            ("u_rgb_field", first.u_rgb_field, head_err),
         )
         for name, u, err in ranked:
             if u is None:

@@ -178,10 +178,12 @@ class Decoder:
         tsdf_volume: Tensor,
         truncation: float,
         outputs: Sequence[str] | None = None,
+        observed: Tensor | None = None,
     ) -> Any:
         """``v_psi`` ``(1, C, X, Y, Z)`` as a :class:`uniffield.rendering.fast.SplitField`
-        (trilinear features, decoders, ``tsdf_volume`` its decoded TSDF); ``outputs``: decode
-        only these heads (``"rgb"``, ``"feature"``; the TSDF always)."""
+        (trilinear features, decoders, ``tsdf_volume`` its decoded TSDF, ``observed`` where its
+        values were observed); ``outputs``: decode only these heads (``"rgb"``, ``"feature"``;
+        the TSDF always)."""
         from uniffield.rendering.fast import SplitField
 
         def decode(z: Tensor, inside: Tensor | None = None) -> dict[str, Tensor]:
@@ -194,6 +196,7 @@ class Decoder:
             tsdf_volume=tsdf_volume,
             grid=self.grid,
             truncation=truncation,
+            observed=observed,
         )
 
     # ------------------------------------------------------------------ the decoded TSDF

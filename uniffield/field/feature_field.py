@@ -61,6 +61,7 @@ HEAD_OF_LAYER = {
     "rgb_field": "rgb",
     "u_rgb_views": "rgb",
     "u_rgb": "rgb",
+    "u_rgb_field": "rgb",
     "u_rgb_total": "rgb",
     "feature": "feature",
     "u_feature": "feature",
@@ -102,6 +103,22 @@ def _check_mesh_color(color: object) -> None:
             f"FeatureField.mesh: color must be one of {sorted(MESH_COLORS)}, an array or a "
             f"callable; got {color!r}"
         )
+
+
+def trilinear_mask(lookup: Callable[[Tensor], Tensor], coords: Tensor) -> Tensor:
+    """A bool voxel mask interpolated trilinearly at continuous voxel coordinates ``coords``
+    ``(P, 3)`` (centres at integers): ``(P,)`` float32 in ``[0, 1]``, 1 where every voxel the
+    value comes from is in the mask; ``lookup(ijk (P, 3) long) -> (P,) bool`` reads the mask."""
+    base = coords.floor()
+    frac = coords - base
+    base = base.long()
+    out = torch.zeros(coords.shape[0], dtype=torch.float32, device=coords.device)
+    for corner in range(8):
+        bits = [(corner >> 2) & 1, (corner >> 1) & 1, corner & 1]
+        step = torch.tensor(bits, device=coords.device)
+        w = torch.where(step.bool(), frac, 1.0 - frac).prod(dim=-1)
+        out += w * lookup(base + step).float()
+    return out
 
 
 class FeatureField:
@@ -630,11 +647,14 @@ class FeatureField:
         """The field as a :class:`uniffield.rendering.fast.SplitField` (trilinear features,
         decoders, the decoded-TSDF cache: +1, free, outside :meth:`surface_mask`) on the
         up-to-date ``V_psi``; ``outputs``: decode only these heads (``"rgb"``, ``"feature"``;
-        the TSDF always)."""
+        the TSDF always). Its ``observed`` is the surface mask: renders draw only the surfaces
+        a ray reaches through it (:func:`~uniffield.rendering.volsdf.seen_front_tsdf`), as the
+        mesh has faces only between voxels in it."""
         v = self.refined()
         tsdf = self.decoded_tsdf()
-        tsdf = torch.where(self.surface_mask().to(tsdf.device), tsdf, torch.ones_like(tsdf))
-        return self._decoder.split_field(v, tsdf, self.truncation, outputs)
+        mask = self.surface_mask().to(tsdf.device)
+        tsdf = torch.where(mask, tsdf, torch.ones_like(tsdf))
+        return self._decoder.split_field(v, tsdf, self.truncation, outputs, observed=mask)
 
     @property
     def field_fn(self) -> Callable[[Tensor], dict[str, Tensor]]:
@@ -644,8 +664,34 @@ class FeatureField:
 
     def masked_field_fn(self) -> Callable[[Tensor], dict[str, Tensor]]:
         """:attr:`field_fn` with the TSDF +1 (free) at points whose voxel lies outside
-        :meth:`surface_mask`: what the reference renderer draws, as the fast one does."""
-        return self._masked(self.field_fn)
+        :meth:`surface_mask`, and ``observed`` (P, 1), the mask interpolated trilinearly at the
+        points: what the reference renderer draws, as the fast one does (only the surfaces a
+        ray reaches through observed space, :func:`~uniffield.rendering.volsdf.seen_front_tsdf`).
+        """
+        masked = self._masked(self.field_fn)
+        lookup = self._observed_lookup()
+        lower = torch.as_tensor(self.grid.lower, dtype=torch.float32, device=self.device)
+        vs = self.grid.voxel_size
+
+        def fn(points: Tensor) -> dict[str, Tensor]:
+            out = masked(points)
+            out["observed"] = trilinear_mask(lookup, (points.float() - lower) / vs - 0.5)[:, None]
+            return out
+
+        return fn
+
+    def _observed_lookup(self) -> Callable[[Tensor], Tensor]:
+        """``ijk (P, 3) long -> (P,) bool``: whether those voxels lie in :meth:`surface_mask`
+        (``False`` outside the grid)."""
+        mask = self.surface_mask().to(self.device)
+        dims = torch.tensor(mask.shape, device=self.device)
+
+        def lookup(ijk: Tensor) -> Tensor:
+            inside = ((ijk >= 0) & (ijk < dims)).all(dim=-1)
+            c = torch.minimum(ijk.clamp(min=0), dims - 1)
+            return mask[c[:, 0], c[:, 1], c[:, 2]] & inside
+
+        return lookup
 
     def _masked(self, fn: Callable[[Tensor], dict[str, Tensor]]) -> Callable:
         """``fn`` with its TSDF +1 (free) outside :meth:`surface_mask`."""
@@ -765,7 +811,11 @@ class FeatureField:
                 log-variances), ``opacity``, ``depth_variance``; ``u_depth`` and
                 ``u_rgb_total`` (1, log-variances of the rendered z-depth, m^2, and colour with
                 the surface's position error propagated, :mod:`uniffield.uncertainty.propagation`,
-                settings :attr:`uncertainty`).
+                settings :attr:`uncertainty`). With stored frames (:meth:`attach_views`),
+                ``rgb`` is their colour where one sees the surface and ``u_rgb`` its uncertainty
+                there (``u_rgb_views``, the log of their colour spread); ``rgb_field`` and
+                ``u_rgb_field`` are the colour head's own (the same as ``rgb`` and ``u_rgb``
+                without stored frames).
             fast: render surface-guided (:func:`uniffield.rendering.fast.render_surface_guided`,
                 a few samples around the surface of the decoded-TSDF cache) instead of with the
                 model's reference renderer (``n_stratified + n_surface`` samples per ray).
@@ -793,12 +843,14 @@ class FeatureField:
         heads = sorted({HEAD_OF_LAYER[k] for k in layers if k in HEAD_OF_LAYER})
         propagated = [k for k in layers if k in PROPAGATED_LAYERS]
         fused = self.semantics is not None and "feature" in heads
-        viewed = self.views is not None and bool({"rgb", "u_rgb_views"} & set(layers))
+        viewed = self.views is not None and bool({"rgb", "u_rgb", "u_rgb_views"} & set(layers))
         if fast and (propagated or fused or viewed or "surface_depth" in layers):
             options = {**options, "surface_depth": True}
         maps = self._render_maps(camera, fast, options, heads)
         if "rgb" in maps:
             maps["rgb_field"] = maps["rgb"]
+        if "u_rgb" in maps:
+            maps["u_rgb_field"] = maps["u_rgb"]
         if fused:
             maps.update(self._fused_feature_maps(camera, maps, fast))
         if viewed:
@@ -844,14 +896,20 @@ class FeatureField:
 
     def _view_colour_maps(self, camera: Camera, maps: dict, fast: bool) -> dict[str, Any]:
         """The rendered ``rgb`` with the stored frames' colour (:attr:`views`) at the view's
-        surface (:meth:`surface_of`) where a frame sees it; elsewhere the rendered one."""
+        surface (:meth:`surface_of`) where a frame sees it, elsewhere the rendered one; the
+        rendered ``u_rgb`` (where rendered) likewise with ``u_rgb_views`` where a frame sees
+        the surface: the uncertainty of the colour each pixel shows."""
         assert self.views is not None
         shape = (camera.height, camera.width)
         surface, hit = self.surface_of(maps, fast, shape)
         rgb = np.asarray(maps["rgb"], np.float32).reshape(*shape, 3)
         rgb, seen, spread = self.views.paint(camera, rgb, surface, hit)
         u = np.where(seen, np.log(spread + VIEW_SPREAD_FLOOR), np.log(VIEW_UNSEEN_SPREAD))
-        return {"rgb": rgb, "u_rgb_views": u.astype(np.float32)}
+        out = {"rgb": rgb, "u_rgb_views": u.astype(np.float32)}
+        if "u_rgb" in maps:
+            head = np.asarray(maps["u_rgb"], np.float32).reshape(shape)
+            out["u_rgb"] = np.where(seen, u, head).astype(np.float32)
+        return out
 
     @staticmethod
     def surface_of(maps: dict, fast: bool, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

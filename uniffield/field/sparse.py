@@ -1139,6 +1139,9 @@ class SparseFeatureField(FeatureField):
         features, decoder = self._features(), self._decoder
         return lambda points: decoder.decode(*features(points))
 
+    def _observed_lookup(self) -> Callable[[Tensor], Tensor]:
+        return self._stats.observed_at
+
     def _masked(self, fn: Callable[[Tensor], dict[str, Tensor]]) -> Callable:
         """``fn`` with its TSDF +1 (free) at points whose voxel was not observed."""
         self.split_field_extend_check()
@@ -1170,7 +1173,8 @@ class SparseFeatureField(FeatureField):
             dims = tuple(((b.max(dim=0).values + 1) * BLOCK).tolist())
             dims = tuple(d - a for a, d in zip(lo, dims))
         tsdf = self._volume.pools.box("tsdf", lo, dims)
-        tsdf = torch.where(self._stats.observed_box(lo, dims), tsdf, torch.ones_like(tsdf))
+        observed = self._stats.observed_box(lo, dims)
+        tsdf = torch.where(observed, tsdf, torch.ones_like(tsdf))
         decoder = self._decoder
 
         def decode(z: Tensor, inside: Tensor | None = None) -> dict[str, Tensor]:
@@ -1183,6 +1187,7 @@ class SparseFeatureField(FeatureField):
             tsdf_volume=tsdf,
             grid=self.grid.sub_grid(lo, dims),
             truncation=self.truncation,
+            observed=observed,
         )
 
     def propagation_features(self) -> Callable[[Tensor], tuple[Tensor, Tensor]]:

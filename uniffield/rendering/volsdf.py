@@ -52,6 +52,7 @@ __all__ = [
     "laplace_cdf",
     "laplace_cdf_density",
     "sample_deltas",
+    "seen_front_tsdf",
     "surface_from_sdf",
     "tsdf_density",
 ]
@@ -330,6 +331,59 @@ def surface_from_sdf(t: Tensor, sdf: Tensor) -> Tensor:
     return torch.where(cross.any(dim=-1, keepdim=True), hit, torch.nan)[:, 0]
 
 
+#: A sample lies in fully observed space where the trilinear weight of its unobserved voxels is
+#: below ``1 - OBSERVED_LEVEL`` (every voxel its value is interpolated from was observed).
+OBSERVED_LEVEL = 1.0 - 1e-4
+
+
+def seen_front_tsdf(tsdf: Tensor, observed: Tensor) -> Tensor:
+    """The TSDF along rays with only the surfaces a ray reaches through observed free space.
+
+    A surface is drawn where a ray's TSDF crosses from positive to negative between two samples
+    whose values both come from observed voxels only (``observed >= OBSERVED_LEVEL``): the rule
+    of :func:`uniffield.geometry.mesh.extract_mesh` (no face spans an unobserved voxel) and of
+    Open3D's TSDF ray casting. Before each ray's first such crossing, samples that are negative
+    or touch an unobserved voxel become +1 (free), and so does the rising TSDF right after
+    them (the ramp out of the band's back face): a ray that meets the negative band behind a
+    surface seen from elsewhere (entering it through unobserved space, at a silhouette or from
+    inside the grid) passes on to the surface behind, instead of drawing the band's edge as a
+    wall. Samples from the crossing on are kept as they are.
+
+    Args:
+        tsdf: ``(R, S)`` TSDF (or SDF) at sorted samples along each ray.
+        observed: ``(R, S)`` the trilinearly interpolated observed mask at the samples (1 where
+            every voxel the value comes from was observed).
+
+    Returns:
+        ``(R, S)``, the same dtype as ``tsdf``.
+    """
+    if tsdf.shape != observed.shape or tsdf.ndim != 2:
+        raise InputError(
+            f"seen_front_tsdf: tsdf and observed must both be (R, S), got {tuple(tsdf.shape)} "
+            f"and {tuple(observed.shape)}"
+        )
+    r, s = tsdf.shape
+    full = observed >= OBSERVED_LEVEL
+    if s < 2:
+        return torch.where(full & (tsdf > 0), tsdf, torch.ones_like(tsdf))
+    valid = (tsdf[:, :-1] > 0) & (tsdf[:, 1:] <= 0) & full[:, :-1] & full[:, 1:]
+    has = valid.any(dim=1)
+    first = torch.where(has, valid.to(torch.uint8).argmax(dim=1), s - 1)
+    cols = torch.arange(s, device=tsdf.device)
+    before = cols[None, :] <= first[:, None]
+    drop = before & ((tsdf <= 0) | ~full)
+    # the ramp out of a dropped band (the TSDF rising behind its back face) goes with it: a
+    # surface the ray leaves, not one it meets
+    rising = torch.zeros_like(drop)
+    rising[:, 1:] = tsdf[:, 1:] >= tsdf[:, :-1]
+    breaks = ~(drop | rising)
+    none = torch.full_like(cols, -1)[None, :]
+    last_drop = torch.where(drop, cols[None, :], none).cummax(dim=1).values
+    last_break = torch.where(breaks, cols[None, :], none).cummax(dim=1).values
+    drop |= before & (last_drop > last_break)
+    return torch.where(drop, torch.ones_like(tsdf), tsdf)
+
+
 # --------------------------------------------------------------------------------------------
 # Renderer
 # --------------------------------------------------------------------------------------------
@@ -380,6 +434,14 @@ def _evaluate(
         out[name] = v.reshape(r, s, -1)
     out["points"] = points
     return out
+
+
+def _admitted(out: Mapping[str, Tensor]) -> Tensor:
+    """``out["tsdf"]`` ``(R, S, 1)`` under :func:`seen_front_tsdf` where the field function also
+    returned ``observed``; as it is otherwise."""
+    if "observed" not in out:
+        return out["tsdf"]
+    return seen_front_tsdf(out["tsdf"][..., 0], out["observed"][..., 0].to(out["tsdf"]))[..., None]
 
 
 class VolSDFRenderer(nn.Module):
@@ -472,7 +534,9 @@ class VolSDFRenderer(nn.Module):
                 ``rgb`` (M, 3), ``rgb_logvar`` (M, 1), ``feature`` (M, C), ``feature_logvar``
                 (M, 1) or any other outputs. Every ``X_logvar`` is rendered as ``u_X`` with
                 :func:`composite_log_variance`; every other output but ``tsdf`` is composited
-                as a value under its own name.
+                as a value under its own name, but ``observed`` (M, 1): where the function
+                returns it (the observed mask at the points, trilinear), the TSDF is drawn
+                under :func:`seen_front_tsdf` (only surfaces reached through observed space).
             origins: ``(R, 3)`` ray origins, metres.
             directions: ``(R, 3)`` unit directions.
             near: ``(R,)`` or scalar start of the rays; ``None`` uses ``self.near``.
@@ -508,7 +572,7 @@ class VolSDFRenderer(nn.Module):
             out = _evaluate(field_fn, origins, directions, t)
         elif self.n_surface > 0:
             coarse = _evaluate(field_fn, origins, directions, t)
-            surf = surface_from_sdf(t, coarse["tsdf"][..., 0].detach())
+            surf = surface_from_sdf(t, _admitted(coarse)[..., 0].detach())
             ts = surface_samples(surf, self.n_surface, self.surface_sigma, lo, hi, generator)
             fine = _evaluate(field_fn, origins, directions, ts)
             t, order = torch.sort(torch.cat([t, ts], dim=-1), dim=-1)
@@ -518,6 +582,9 @@ class VolSDFRenderer(nn.Module):
                 out[name] = both.gather(1, order[..., None].expand(-1, -1, both.shape[-1]))
         else:
             out = _evaluate(field_fn, origins, directions, t)
+        if "observed" in out:
+            out["tsdf"] = _admitted(out)
+            del out["observed"]
 
         beta = self.beta.to(t)
         density = tsdf_density(out["tsdf"][..., 0].to(t.dtype), beta, truncation)

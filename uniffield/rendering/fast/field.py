@@ -41,6 +41,10 @@ class SplitField:
         tsdf_volume: ``(X, Y, Z)`` the decoded TSDF at the voxel centres (the cache).
         grid: the voxel grid of ``tsdf_volume`` (and of the features).
         truncation: the TSDF's truncation distance, metres.
+        observed: optional ``(X, Y, Z)`` bool, the voxels whose cached values were observed
+            (``tsdf_volume`` is +1, free, elsewhere). With it, the renderers draw only the
+            surfaces a ray reaches through observed space
+            (:func:`~uniffield.rendering.volsdf.seen_front_tsdf`).
 
     ``field_fn`` and ``truncation`` also make it a source for the reference
     :meth:`~uniffield.rendering.volsdf.VolSDFRenderer.render`.
@@ -52,12 +56,18 @@ class SplitField:
     tsdf_volume: Tensor
     grid: VoxelGrid
     truncation: float
+    observed: Tensor | None = None
 
     def __post_init__(self) -> None:
         if tuple(self.tsdf_volume.shape) != tuple(self.grid.dims):
             raise InputError(
                 f"SplitField: tsdf_volume must be {tuple(self.grid.dims)}, got "
                 f"{tuple(self.tsdf_volume.shape)}"
+            )
+        if self.observed is not None and tuple(self.observed.shape) != tuple(self.grid.dims):
+            raise InputError(
+                f"SplitField: observed must be {tuple(self.grid.dims)}, got "
+                f"{tuple(self.observed.shape)}"
             )
         if not self.truncation > 0:
             raise InputError(f"SplitField: truncation must be > 0 metres, got {self.truncation}")

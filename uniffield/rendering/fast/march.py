@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from uniffield.networks.sampling import grid_sample_points
+from uniffield.rendering.volsdf import OBSERVED_LEVEL, seen_front_tsdf
 from uniffield.types import VoxelGrid
 
 
@@ -46,16 +47,20 @@ def _march(
     t_out: Tensor,
     step: float,
     block: int,
+    observed: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, int]:
     """Sample the cached TSDF at ``t_in + i * step`` (the last sample at ``t_out``).
 
     Marches in blocks of ``block`` steps and stops a ray at its first zero crossing (rays without
     one march to their end, for the dips and their tails); samples past a ray's end or after its
-    stop are +1. The cache is sampled trilinearly at voxel coordinates ``(p - lower) / voxel -
-    0.5`` (centres at integers), clamped to the border: :func:`~uniffield.networks.sampling.
-    sample_volume`'s convention without its inside test (the march stays inside); the points are
-    built in ``grid_sample``'s axis order ``(z, y, x)`` from the start (the same values as
-    reversing them after).
+    stop are +1. With ``observed`` (the ``(X, Y, Z)`` bool mask of the voxels the cache's values
+    were observed at), the mask is sampled with the cache, a crossing counts only between two
+    fully observed samples and the TSDF is returned under
+    :func:`~uniffield.rendering.volsdf.seen_front_tsdf`. The cache is sampled trilinearly at
+    voxel coordinates ``(p - lower) / voxel - 0.5`` (centres at integers), clamped to the
+    border: :func:`~uniffield.networks.sampling.sample_volume`'s convention without its inside
+    test (the march stays inside); the points are built in ``grid_sample``'s axis order
+    ``(z, y, x)`` from the start (the same values as reversing them after).
 
     Returns:
         ``t`` ``(R, N)`` sorted (clamped to ``t_out``), ``tsdf`` ``(R, N)`` and the number of
@@ -71,6 +76,10 @@ def _march(
     t.scatter_(1, (n_i - 1)[:, None], t_out[:, None])
     c = torch.ones(r, n_max, device=dev, dtype=dt)
     vol = cache.to(device=dev, dtype=dt)[None, None]
+    o = None
+    if observed is not None:
+        o = torch.ones(r, n_max, device=dev, dtype=dt)
+        vol = torch.cat([vol, observed.to(device=dev, dtype=dt)[None, None]], dim=1)
     # grid_sample's normalised coordinates (align_corners: -1 and 1 the end centres), (z, y, x)
     lower = torch.as_tensor(grid.lower, dtype=dt, device=dev).flip(0)
     dims = torch.tensor(vol.shape[2:], dtype=dt, device=dev).flip(0)
@@ -88,15 +97,26 @@ def _march(
         g = tb[..., None] * d_zyx.index_select(0, rows)[:, None, :]
         g.add_(o_zyx.index_select(0, rows)[:, None, :]).sub_(lower).div_(grid.voxel_size)
         g.sub_(0.5).mul_(scale).sub_(shift)
-        vals = grid_sample_points(vol, g.view(-1, 3), "bilinear", "border", align_corners=True)
-        vals = vals.view(len(rows), -1)
+        both = grid_sample_points(vol, g.view(-1, 3), "bilinear", "border", align_corners=True)
+        vals = both[:, 0].reshape(len(rows), -1)
         n_rows = n_i.index_select(0, rows)
         cols = torch.arange(start, stop, device=dev)
-        vals.masked_fill_(cols[None, :] >= n_rows[:, None], 1.0)
+        past = cols[None, :] >= n_rows[:, None]
+        vals.masked_fill_(past, 1.0)
         c[:, start:stop].index_copy_(0, rows, vals)
         # stop the rays whose first crossing is now known
         if start > 0:
             vals = torch.cat([c[:, start - 1].index_select(0, rows)[:, None], vals], dim=1)
-        found = ((vals[:, :-1] > 0) & (vals[:, 1:] <= 0)).any(dim=1)
+        cross = (vals[:, :-1] > 0) & (vals[:, 1:] <= 0)
+        if o is not None:
+            obs = both[:, 1].reshape(len(rows), -1).masked_fill_(past, 1.0)
+            o[:, start:stop].index_copy_(0, rows, obs)
+            if start > 0:
+                obs = torch.cat([o[:, start - 1].index_select(0, rows)[:, None], obs], dim=1)
+            full = obs >= OBSERVED_LEVEL
+            cross &= full[:, :-1] & full[:, 1:]
+        found = cross.any(dim=1)
         rows = rows[~found & (stop < n_rows)]
+    if o is not None:
+        c = seen_front_tsdf(c, o)
     return t, c, written

@@ -144,7 +144,9 @@ def render_rays_surface_guided(
     vs = field.grid.voxel_size
     step_m = step * vs
     vol = field.tsdf_volume
-    t, c, written = _march(vol, field.grid, origins, directions, t_in, t_out, step_m, block)
+    t, c, written = _march(
+        vol, field.grid, origins, directions, t_in, t_out, step_m, block, field.observed
+    )
     # past the columns the march wrote every cached TSDF is +1: the window reads the rest only
     w = _window_width(t.shape[1], written)
     win = _window(t[:, :w], c[:, :w], lo, hi, t_in, b, trunc, effective_window(window, b, vs), dip)
