@@ -600,7 +600,7 @@ def test_only_surfaces_reached_through_observed_space_are_drawn(fast: bool) -> N
 
 
 def test_seen_front_tsdf_rule() -> None:
-    from uniffield.rendering.volsdf import seen_front_tsdf
+    from uniffield.rendering.volsdf import observed_interpolation, seen_front_tsdf
 
     tsdf = torch.tensor(
         [
@@ -611,7 +611,7 @@ def test_seen_front_tsdf_rule() -> None:
     )
     obs = torch.tensor(
         [
-            [0.0, 0.5, 1.0, 1.0, 1.0, 1.0],
+            [0.0, 0.3, 1.0, 1.0, 1.0, 1.0],
             [1.0, 1.0, 1.0, 1.0, 0.0, 0.0],
             [1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
         ]
@@ -620,10 +620,15 @@ def test_seen_front_tsdf_rule() -> None:
     want = torch.tensor(
         [
             [1.0, 1.0, 1.0, 1.0, 0.2, -0.2],
-            [1.0, 0.5, -0.5, -1.0, -1.0, -1.0],
+            [1.0, 0.5, -0.5, -1.0, 1.0, 1.0],  # not observed: +1
             [1.0, 1.0, 1.0, 1.0, 0.3, 0.4],
         ]
     )
     torch.testing.assert_close(got, want)
+    # the observed voxels' own interpolation: the +1 fill's share taken out
+    filled = torch.tensor([[0.8 * -0.4 + 0.2 * 1.0, 1.0, 0.5 * 0.2 + 0.5]])
+    obs = torch.tensor([[0.8, 0.0, 0.5]])
+    want = torch.tensor([[-0.4, 1.0, 1.0]])
+    torch.testing.assert_close(observed_interpolation(filled, obs), want)
     with pytest.raises(Exception, match="seen_front_tsdf"):
         seen_front_tsdf(tsdf, obs[:, :3])

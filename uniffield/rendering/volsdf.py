@@ -52,6 +52,7 @@ __all__ = [
     "laplace_cdf",
     "laplace_cdf_density",
     "sample_deltas",
+    "observed_interpolation",
     "seen_front_tsdf",
     "surface_from_sdf",
     "tsdf_density",
@@ -331,28 +332,44 @@ def surface_from_sdf(t: Tensor, sdf: Tensor) -> Tensor:
     return torch.where(cross.any(dim=-1, keepdim=True), hit, torch.nan)[:, 0]
 
 
-#: A sample lies in fully observed space where the trilinear weight of its unobserved voxels is
-#: below ``1 - OBSERVED_LEVEL`` (every voxel its value is interpolated from was observed).
-OBSERVED_LEVEL = 1.0 - 1e-4
+#: A sample counts as observed where at least this share of the trilinear weight of its value
+#: lies on observed voxels (:func:`seen_front_tsdf`). Measured on held-out views of the real
+#: scans (``bench/real.py``): at 1 (every voxel observed) real surfaces at the edges of what was
+#: observed are dropped, at 0.5 half of the walls the rule is there to remove stay.
+SUPPORT_LEVEL = 0.75
+
+
+def observed_interpolation(filled: Tensor, observed: Tensor) -> Tensor:
+    """The trilinear interpolation of the observed voxels' values alone, from that of a volume
+    filled with +1 where unobserved (``filled``) and that of the observed mask (``observed``):
+    the fill contributes ``1 - observed``, so the observed voxels' normalised share is
+    ``(filled - 1 + observed) / observed``; +1 where ``observed < SUPPORT_LEVEL``. (The fill's
+    own interpolation crosses zero between an unobserved voxel and a negative observed one: the
+    edge of the band behind a surface.)"""
+    support = observed >= SUPPORT_LEVEL
+    share = (filled - 1.0 + observed) / observed.clamp(min=SUPPORT_LEVEL)
+    return torch.where(support, share, torch.ones_like(filled))
 
 
 def seen_front_tsdf(tsdf: Tensor, observed: Tensor) -> Tensor:
     """The TSDF along rays with only the surfaces a ray reaches through observed free space.
 
-    A surface is drawn where a ray's TSDF crosses from positive to negative between two samples
-    whose values both come from observed voxels only (``observed >= OBSERVED_LEVEL``): the rule
-    of :func:`uniffield.geometry.mesh.extract_mesh` (no face spans an unobserved voxel) and of
-    Open3D's TSDF ray casting. Before each ray's first such crossing, samples that are negative
-    or touch an unobserved voxel become +1 (free), and so does the rising TSDF right after
-    them (the ramp out of the band's back face): a ray that meets the negative band behind a
-    surface seen from elsewhere (entering it through unobserved space, at a silhouette or from
-    inside the grid) passes on to the surface behind, instead of drawing the band's edge as a
-    wall. Samples from the crossing on are kept as they are.
+    The rule of :func:`uniffield.geometry.mesh.extract_mesh` (a face only where the sign changes
+    between two observed voxels) and of Open3D's TSDF ray casting: a surface is drawn where the
+    observed voxels' TSDF crosses from positive to negative between two samples that are both
+    observed (``observed >= SUPPORT_LEVEL``; the others are +1). Before each ray's first such
+    crossing,
+    samples that are negative or not observed become +1 (free), and so does the rising TSDF
+    right after them (the ramp out of a band's back face): a ray that meets the negative band
+    behind a surface seen from elsewhere (entering it through unobserved space, at a silhouette
+    or from inside the grid) passes on to the surface behind, instead of drawing the band's
+    edge as a wall. From the crossing on, the TSDF is kept (+1 where not observed).
 
     Args:
-        tsdf: ``(R, S)`` TSDF (or SDF) at sorted samples along each ray.
-        observed: ``(R, S)`` the trilinearly interpolated observed mask at the samples (1 where
-            every voxel the value comes from was observed).
+        tsdf: ``(R, S)`` the TSDF of the observed voxels at sorted samples along each ray
+            (:func:`observed_interpolation`, or a decoded TSDF).
+        observed: ``(R, S)`` the observed mask at the samples, interpolated trilinearly (1 where
+            every voxel a value comes from was observed).
 
     Returns:
         ``(R, S)``, the same dtype as ``tsdf``.
@@ -362,26 +379,27 @@ def seen_front_tsdf(tsdf: Tensor, observed: Tensor) -> Tensor:
             f"seen_front_tsdf: tsdf and observed must both be (R, S), got {tuple(tsdf.shape)} "
             f"and {tuple(observed.shape)}"
         )
-    r, s = tsdf.shape
-    full = observed >= OBSERVED_LEVEL
+    s = tsdf.shape[1]
+    support = observed >= SUPPORT_LEVEL
+    c = torch.where(support, tsdf, torch.ones_like(tsdf))
     if s < 2:
-        return torch.where(full & (tsdf > 0), tsdf, torch.ones_like(tsdf))
-    valid = (tsdf[:, :-1] > 0) & (tsdf[:, 1:] <= 0) & full[:, :-1] & full[:, 1:]
+        return torch.where(c > 0, c, torch.ones_like(c))
+    valid = (c[:, :-1] > 0) & (c[:, 1:] <= 0) & support[:, :-1] & support[:, 1:]
     has = valid.any(dim=1)
     first = torch.where(has, valid.to(torch.uint8).argmax(dim=1), s - 1)
     cols = torch.arange(s, device=tsdf.device)
     before = cols[None, :] <= first[:, None]
-    drop = before & ((tsdf <= 0) | ~full)
+    drop = before & ((c <= 0) | ~support)
     # the ramp out of a dropped band (the TSDF rising behind its back face) goes with it: a
     # surface the ray leaves, not one it meets
     rising = torch.zeros_like(drop)
-    rising[:, 1:] = tsdf[:, 1:] >= tsdf[:, :-1]
+    rising[:, 1:] = c[:, 1:] >= c[:, :-1]
     breaks = ~(drop | rising)
     none = torch.full_like(cols, -1)[None, :]
     last_drop = torch.where(drop, cols[None, :], none).cummax(dim=1).values
     last_break = torch.where(breaks, cols[None, :], none).cummax(dim=1).values
     drop |= before & (last_drop > last_break)
-    return torch.where(drop, torch.ones_like(tsdf), tsdf)
+    return torch.where(drop, torch.ones_like(c), c)
 
 
 # --------------------------------------------------------------------------------------------
@@ -536,7 +554,8 @@ class VolSDFRenderer(nn.Module):
                 :func:`composite_log_variance`; every other output but ``tsdf`` is composited
                 as a value under its own name, but ``observed`` (M, 1): where the function
                 returns it (the observed mask at the points, trilinear), the TSDF is drawn
-                under :func:`seen_front_tsdf` (only surfaces reached through observed space).
+                under :func:`seen_front_tsdf` (only surfaces reached through observed space;
+                +1 where ``observed < SUPPORT_LEVEL``).
             origins: ``(R, 3)`` ray origins, metres.
             directions: ``(R, 3)`` unit directions.
             near: ``(R,)`` or scalar start of the rays; ``None`` uses ``self.near``.

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from uniffield.networks.sampling import grid_sample_points
-from uniffield.rendering.volsdf import OBSERVED_LEVEL, seen_front_tsdf
+from uniffield.rendering.volsdf import SUPPORT_LEVEL, observed_interpolation, seen_front_tsdf
 from uniffield.types import VoxelGrid
 
 
@@ -54,8 +54,9 @@ def _march(
     Marches in blocks of ``block`` steps and stops a ray at its first zero crossing (rays without
     one march to their end, for the dips and their tails); samples past a ray's end or after its
     stop are +1. With ``observed`` (the ``(X, Y, Z)`` bool mask of the voxels the cache's values
-    were observed at), the mask is sampled with the cache, a crossing counts only between two
-    fully observed samples and the TSDF is returned under
+    were observed at; the cache +1 elsewhere), the mask is sampled with the cache, the TSDF is
+    that of the observed voxels (:func:`~uniffield.rendering.volsdf.observed_interpolation`),
+    a crossing counts only between two observed samples, and the TSDF is returned under
     :func:`~uniffield.rendering.volsdf.seen_front_tsdf`. The cache is sampled trilinearly at
     voxel coordinates ``(p - lower) / voxel - 0.5`` (centres at integers), clamped to the
     border: :func:`~uniffield.networks.sampling.sample_volume`'s convention without its inside
@@ -107,16 +108,18 @@ def _march(
         # stop the rays whose first crossing is now known
         if start > 0:
             vals = torch.cat([c[:, start - 1].index_select(0, rows)[:, None], vals], dim=1)
-        cross = (vals[:, :-1] > 0) & (vals[:, 1:] <= 0)
         if o is not None:
             obs = both[:, 1].reshape(len(rows), -1).masked_fill_(past, 1.0)
             o[:, start:stop].index_copy_(0, rows, obs)
             if start > 0:
                 obs = torch.cat([o[:, start - 1].index_select(0, rows)[:, None], obs], dim=1)
-            full = obs >= OBSERVED_LEVEL
-            cross &= full[:, :-1] & full[:, 1:]
+            seen = obs >= SUPPORT_LEVEL
+            vals = observed_interpolation(vals, obs)
+        cross = (vals[:, :-1] > 0) & (vals[:, 1:] <= 0)
+        if o is not None:
+            cross &= seen[:, :-1] & seen[:, 1:]
         found = cross.any(dim=1)
         rows = rows[~found & (stop < n_rows)]
     if o is not None:
-        c = seen_front_tsdf(c, o)
+        c = seen_front_tsdf(observed_interpolation(c, o), o)
     return t, c, written
