@@ -395,10 +395,12 @@ def seen_front_tsdf(tsdf: Tensor, observed: Tensor) -> Tensor:
     rising = torch.zeros_like(drop)
     rising[:, 1:] = c[:, 1:] >= c[:, :-1]
     breaks = ~(drop | rising)
-    none = torch.full_like(cols, -1)[None, :]
-    last_drop = torch.where(drop, cols[None, :], none).cummax(dim=1).values
-    last_break = torch.where(breaks, cols[None, :], none).cummax(dim=1).values
-    drop |= before & (last_drop > last_break)
+    # a sample is in a ramp when a drop came after the last break: the drops counted up to it
+    # exceed those counted up to the last break (the counts never fall, so a running maximum
+    # of the counts at the breaks is the count at the last one)
+    drops = drop.to(torch.int32).cumsum(dim=1, dtype=torch.int32)
+    at_break = torch.where(breaks, drops, torch.zeros_like(drops)).cummax(dim=1).values
+    drop |= before & (drops > at_break)
     return torch.where(drop, torch.ones_like(c), c)
 
 

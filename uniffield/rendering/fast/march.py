@@ -77,10 +77,13 @@ def _march(
     t.scatter_(1, (n_i - 1)[:, None], t_out[:, None])
     c = torch.ones(r, n_max, device=dev, dtype=dt)
     vol = cache.to(device=dev, dtype=dt)[None, None]
-    o = None
+    o = mask = None
     if observed is not None:
+        # the observed mask is read only where the cache is below +1 (near a surface or a band)
+        # and at the sample before such a run: elsewhere the observed voxels' own TSDF is +1
+        # whatever the mask is, and no crossing can start there
         o = torch.ones(r, n_max, device=dev, dtype=dt)
-        vol = torch.cat([vol, observed.to(device=dev, dtype=dt)[None, None]], dim=1)
+        mask = observed.to(device=dev, dtype=dt)[None, None]
     # grid_sample's normalised coordinates (align_corners: -1 and 1 the end centres), (z, y, x)
     lower = torch.as_tensor(grid.lower, dtype=dt, device=dev).flip(0)
     dims = torch.tensor(vol.shape[2:], dtype=dt, device=dev).flip(0)
@@ -94,12 +97,14 @@ def _march(
             break
         stop = min(start + block, n_max)
         written = stop
-        tb = t[:, start:stop].index_select(0, rows)
+        first = max(start - 1, 0)
+        tb = t[:, first:stop].index_select(0, rows)
         g = tb[..., None] * d_zyx.index_select(0, rows)[:, None, :]
         g.add_(o_zyx.index_select(0, rows)[:, None, :]).sub_(lower).div_(grid.voxel_size)
-        g.sub_(0.5).mul_(scale).sub_(shift)
-        both = grid_sample_points(vol, g.view(-1, 3), "bilinear", "border", align_corners=True)
-        vals = both[:, 0].reshape(len(rows), -1)
+        g = g.sub_(0.5).mul_(scale).sub_(shift)
+        lead = start - first  # 1: the block's first column is the previous block's last
+        vals = grid_sample_points(vol, g[:, lead:].reshape(-1, 3), "bilinear", "border", True)
+        vals = vals.view(len(rows), -1)
         n_rows = n_i.index_select(0, rows)
         cols = torch.arange(start, stop, device=dev)
         past = cols[None, :] >= n_rows[:, None]
@@ -108,11 +113,20 @@ def _march(
         # stop the rays whose first crossing is now known
         if start > 0:
             vals = torch.cat([c[:, start - 1].index_select(0, rows)[:, None], vals], dim=1)
-        if o is not None:
-            obs = both[:, 1].reshape(len(rows), -1).masked_fill_(past, 1.0)
-            o[:, start:stop].index_copy_(0, rows, obs)
-            if start > 0:
-                obs = torch.cat([o[:, start - 1].index_select(0, rows)[:, None], obs], dim=1)
+        if o is not None and mask is not None:
+            need = vals < 1.0
+            need[:, :-1] |= need[:, 1:].clone()
+            if lead:  # the previous block's last column: read there already when it was below 1
+                need[:, 0] &= vals[:, 0] >= 1.0
+            obs = torch.ones_like(vals)
+            if bool(need.any()):
+                at = g[need]
+                obs[need] = grid_sample_points(mask, at, "bilinear", "border", True)[:, 0]
+            if lead:
+                done = ~need[:, 0]
+                obs[:, 0] = torch.where(done, o[:, start - 1].index_select(0, rows), obs[:, 0])
+            obs[:, lead:].masked_fill_(past, 1.0)
+            o[:, first:stop].index_copy_(0, rows, obs)
             seen = obs >= SUPPORT_LEVEL
             vals = observed_interpolation(vals, obs)
         cross = (vals[:, :-1] > 0) & (vals[:, 1:] <= 0)
@@ -120,6 +134,10 @@ def _march(
             cross &= seen[:, :-1] & seen[:, 1:]
         found = cross.any(dim=1)
         rows = rows[~found & (stop < n_rows)]
-    if o is not None:
-        c = seen_front_tsdf(observed_interpolation(c, o), o)
+    if o is not None and written:
+        # only rays that touch unobserved voxels or start inside a band change
+        touch = torch.nonzero((o[:, :written] < 1.0).any(dim=1) | (c[:, 0] <= 0))[:, 0]
+        if touch.numel():
+            cc, oo = c[touch, :written], o[touch, :written]
+            c[touch, :written] = seen_front_tsdf(observed_interpolation(cc, oo), oo)
     return t, c, written
