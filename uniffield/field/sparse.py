@@ -1140,18 +1140,19 @@ class SparseFeatureField(FeatureField):
         return lambda points: decoder.decode(*features(points))
 
     def _observed_lookup(self) -> Callable[[Tensor], Tensor]:
+        """``ijk (P, 3) long -> (P,) bool``: whether those voxels were observed."""
         return self._stats.observed_at
 
     def _masked(self, fn: Callable[[Tensor], dict[str, Tensor]]) -> Callable:
         """``fn`` with its TSDF +1 (free) at points whose voxel was not observed."""
         self.split_field_extend_check()
         lower = torch.as_tensor(self.grid.lower, dtype=torch.float32, device=self.device)
-        vs, stats = self.grid.voxel_size, self._stats
+        vs, observed_at = self.grid.voxel_size, self._observed_lookup()
 
         def masked(points: Tensor) -> dict[str, Tensor]:
             out = fn(points)
             ijk = ((points.float() - lower) / vs).floor().long()
-            keep = stats.observed_at(ijk).reshape(-1, 1)
+            keep = observed_at(ijk).reshape(-1, 1)
             out["tsdf"] = torch.where(keep, out["tsdf"], torch.ones_like(out["tsdf"]))
             return out
 

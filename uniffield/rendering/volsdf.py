@@ -51,8 +51,8 @@ __all__ = [
     "composite_values",
     "laplace_cdf",
     "laplace_cdf_density",
-    "sample_deltas",
     "observed_interpolation",
+    "sample_deltas",
     "seen_front_tsdf",
     "surface_from_sdf",
     "tsdf_density",
@@ -334,8 +334,9 @@ def surface_from_sdf(t: Tensor, sdf: Tensor) -> Tensor:
 
 #: A sample counts as observed where at least this share of the trilinear weight of its value
 #: lies on observed voxels (:func:`seen_front_tsdf`). Measured on held-out views of the real
-#: scans (``bench/real.py``): at 1 (every voxel observed) real surfaces at the edges of what was
-#: observed are dropped, at 0.5 half of the walls the rule is there to remove stay.
+#: scans (8 cm kitchen and teddy): at 1 (every voxel observed) real surfaces at the edges of
+#: what was observed are dropped (the kitchen's depth L1 4 mm worse), at 0.5 the teddy's depth
+#: gap to the mesh closes by a third only (at 0.75: all of it).
 SUPPORT_LEVEL = 0.75
 
 
@@ -358,12 +359,12 @@ def seen_front_tsdf(tsdf: Tensor, observed: Tensor) -> Tensor:
     between two observed voxels) and of Open3D's TSDF ray casting: a surface is drawn where the
     observed voxels' TSDF crosses from positive to negative between two samples that are both
     observed (``observed >= SUPPORT_LEVEL``; the others are +1). Before each ray's first such
-    crossing,
-    samples that are negative or not observed become +1 (free), and so does the rising TSDF
-    right after them (the ramp out of a band's back face): a ray that meets the negative band
-    behind a surface seen from elsewhere (entering it through unobserved space, at a silhouette
-    or from inside the grid) passes on to the surface behind, instead of drawing the band's
-    edge as a wall. From the crossing on, the TSDF is kept (+1 where not observed).
+    crossing, samples that are negative or not observed become +1 (free), and so does the
+    rising TSDF right after them (the ramp out of a band's back face): a ray that meets the
+    negative band behind a surface seen from elsewhere (entering it through unobserved space,
+    at a silhouette or from inside the grid) passes on to the surface behind, instead of
+    drawing the band's edge as a wall. From the crossing on, the TSDF is kept (+1 where not
+    observed).
 
     Args:
         tsdf: ``(R, S)`` the TSDF of the observed voxels at sorted samples along each ray
