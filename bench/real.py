@@ -11,8 +11,9 @@ held-out ones included, at weight threshold 0.5 (``docs/metrics.md``).
 
 Per sequence and checkpoint: the mesh F-score of the learned field and of the classical mesh
 (5 cm), the held-out PSNR of both and its difference (learned minus classical, on the same
-pixels), depth L1 (the learned field's composited expected depth and the surface its renderer
-finds, where it puts the colour) and SSIM of both, the Spearman correlations of ``u_rgb`` (the
+pixels), depth L1 (the learned field's surface, the zero crossing its renderer finds and puts
+the colour at, as the mesh's ray cast is of the mesh; beside it the composited expected depth)
+and SSIM of both, the Spearman correlations of ``u_rgb`` (the
 uncertainty of the colour shown: the stored frames' spread where they see the surface, the
 colour head's elsewhere) and ``u_rgb_total`` with the colour error, of the colour head's own
 ``u_rgb`` with its colour's error (``ρ u_rgb head``) and of ``u_tsdf`` and ``u_depth`` with the
@@ -152,7 +153,7 @@ def run_one(
         "field_colour_psnr": g("heldout/field_colour_psnr"),
         "classical_views_psnr": g("heldout/classical_views_psnr"),
         "depth_l1": g("heldout/depth_l1"),
-        "surface_depth_l1": g("heldout/surface_depth_l1"),
+        "expected_depth_l1": g("heldout/expected_depth_l1"),
         "classical_depth_l1": g("heldout/classical_depth_l1"),
         "ssim": g("heldout/ssim"),
         "classical_ssim": g("heldout/classical_ssim"),
@@ -186,7 +187,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     head = (
         "| sequence | split | checkpoint | voxel | frames int / held | F learned | F classical "
         "| PSNR learned | PSNR classical | ΔPSNR | PSNR field colour | PSNR classical + views "
-        "| depth L1 learned (expected / surface) | depth L1 classical "
+        "| depth L1 learned (surface / expected) | depth L1 classical "
         "| SSIM learned | SSIM classical | ρ u_rgb | ρ u_rgb head | ρ u_tsdf | ρ u_rgb_total "
         "| ρ u_depth "
         "| coverage learned / classical "
@@ -210,7 +211,7 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _f(r["psnr_gain"], 2),
                     _f(r.get("field_colour_psnr"), 2),
                     _f(r.get("classical_views_psnr"), 2),
-                    f"{_f(r['depth_l1'], 4)} / {_f(r.get('surface_depth_l1'), 4)}",
+                    f"{_f(r['depth_l1'], 4)} / {_f(r.get('expected_depth_l1'), 4)}",
                     _f(r["classical_depth_l1"], 4),
                     _f(r["ssim"]),
                     _f(r["classical_ssim"]),

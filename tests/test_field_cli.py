@@ -83,6 +83,18 @@ def test_render_and_mesh_work_from_the_field_file_alone(fused: Path, tmp_path: P
     assert rgb.shape == (24, 32, 3) and np.isfinite(rgb).all()
     for layer in ("depth", "feature", "u_rgb", "u_feature", "u_tsdf"):
         assert (out / f"{layer}_00.png").is_file(), layer
+    # the surface's depth (what heldout/depth_l1 scores) beside the expected depth
+    out = tmp_path / "render_surface"
+    args = [f"camera={fused / 'cameras.json'}:2", "width=32", "height=24", f"out={out}"]
+    layers = "layers=[depth,surface_depth]"
+    r = run(["render", f"field={fused / 'field.uff'}", *args, layers, "raw=all"])
+    assert r.returncode == 0, r.stderr[-4000:]
+    surface, depth = np.load(out / "surface_depth_00.npy"), np.load(out / "depth_00.npy")
+    hit = surface[..., 0] > 0
+    assert surface.shape == (24, 32, 1) and hit.mean() > 0.3 and (surface >= 0).all()
+    assert (out / "surface_depth_00.png").is_file()
+    # the same surface, the expected depth pulled towards the camera by at most a few voxels
+    assert np.median(np.abs(surface - depth)[hit]) < 0.1
     out = tmp_path / "mesh"
     r = run(["mesh", f"field={fused / 'field.uff'}", "color=[rgb,u_tsdf]", f"out={out}"])
     assert r.returncode == 0, r.stderr[-4000:]

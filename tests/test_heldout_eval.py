@@ -45,6 +45,7 @@ LEARNED_KEYS = (
     "heldout/classical_ssim",
     "heldout/classical_depth_l1",
     "heldout/classical_coverage",
+    "heldout/expected_depth_l1",
     "mesh/classical_fscore",
 )
 
@@ -116,6 +117,7 @@ def test_scores_rank_uncertainties_against_the_errors_and_compare_on_common_pixe
         u_tsdf=d_err**2,  # and with the depth error
         u_rgb_total=-c_err[..., 0],  # the propagated ones: ranked backwards
         u_depth=np.zeros((h, w), np.float32),  # and constant (undefined)
+        expected_depth=real_depth + 2 * d_err,
     )
     hit_c = np.ones((h, w), bool)
     hit_c[:12] = False  # the classical mesh covers the lower half only
@@ -135,6 +137,8 @@ def test_scores_rank_uncertainties_against_the_errors_and_compare_on_common_pixe
     common = valid & hit_c
     assert row["common_pixels"] == common.sum()
     assert m["heldout/depth_l1"] == pytest.approx(float(d_err[common].mean()), rel=1e-6)
+    assert m["heldout/expected_depth_l1"] == pytest.approx(2 * float(d_err[common].mean()), 1e-6)
+    assert "heldout/classical_expected_depth_l1" not in m  # a mesh has no expected depth
     assert m["heldout/classical_depth_l1"] == 0.0
     assert m["heldout/classical_psnr"] == float("inf")
     assert m["heldout/psnr"] == pytest.approx(masked_psnr(learned.rgb, real_rgb, common))
@@ -215,6 +219,19 @@ def test_learned_fuse_holds_out_frames_and_scores_them_beside_the_classical_mesh
     assert np.abs(tile.astype(int) - frame.rgb.astype(int)).max() <= 1
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["heldout/frames"] == 3
+    # the learned field's held-out depth is its surface's; the expected depth rides beside it
+    from uniffield.commands.panels import render_learned_view
+    from uniffield.field.feature_field import FeatureField
+
+    field = FeatureField.load(out / "field.uff")
+    cam = target_view(small_scene[1][0], 1.0).camera
+    r = render_learned_view(field, cam)
+    assert r.hit.any() and r.surface_depth is not None and r.expected_depth is not None
+    np.testing.assert_array_equal(r.depth, r.surface_depth)
+    assert (r.depth[~r.hit] == 0).all() and (r.depth[r.hit] > 0).all()
+    expected = field.render(cam, ["depth"], fast=True)["depth"][..., 0]
+    np.testing.assert_allclose(r.expected_depth, expected, atol=1e-6)
+    assert not np.allclose(r.expected_depth[r.hit], r.depth[r.hit], atol=1e-4)
 
 
 def test_classical_fuse_scores_its_mesh_at_the_held_out_frames(compose, tmp_path: Path) -> None:

@@ -353,7 +353,13 @@ HELDOUT_LAYERS = ("rgb", "depth", "u_rgb", "u_tsdf", "opacity", "u_rgb_total", "
 def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options: Any) -> Any:
     """The learned field at a held-out camera as a :class:`~uniffield.eval.heldout.Render`: a
     pixel has a surface where the fast renderer's cheap pass found one (``surface_depth > 0``;
-    with ``fast=False``, where the opacity exceeds 0.5)."""
+    with ``fast=False``, where the opacity exceeds 0.5).
+
+    With ``fast``, ``depth`` is that surface's z-depth, the field's zero crossing: the geometry
+    the mesh is extracted from, the point the colour is decoded and painted at, and the quantity
+    the classical mesh's ray cast (:func:`render_mesh_view`) reports of the mesh. The
+    volume-rendered expected depth is ``expected_depth``; it is pulled towards the camera by the
+    density in front of a surface and blends depths at silhouettes (``docs/metrics.md``)."""
     from uniffield.eval.heldout import Render
 
     layers = list(HELDOUT_LAYERS)
@@ -366,9 +372,10 @@ def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options
     maps = field.render(camera, layers, fast=fast, **options)
     surface = maps["surface_depth"][..., 0] if fast else None
     hit = surface > 0 if surface is not None else maps["opacity"][..., 0] > 0.5
+    expected = maps["depth"][..., 0]
     return Render(
         rgb=np.clip(maps["rgb"], 0.0, 1.0),
-        depth=maps["depth"][..., 0],
+        depth=surface if surface is not None else expected,
         hit=hit,
         u_rgb=maps["u_rgb"][..., 0],
         u_tsdf=maps["u_tsdf"][..., 0],
@@ -378,6 +385,7 @@ def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options
         rgb_field=np.clip(maps["rgb_field"], 0.0, 1.0) if viewed else None,
         u_rgb_views=maps["u_rgb_views"][..., 0] if viewed else None,
         u_rgb_field=maps["u_rgb_field"][..., 0] if viewed else None,
+        expected_depth=expected if surface is not None else None,
     )
 
 

@@ -25,6 +25,7 @@ from uniffield.uncertainty.propagation import Propagation
 KNOWN_LAYERS = (
     "rgb",
     "depth",
+    "surface_depth",
     "feature",
     "u_rgb",
     "u_feature",
@@ -100,7 +101,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
                 written.add(name)
             if name == "rgb":
                 img = np.clip(m, 0, 1)
-            elif name == "depth":
+            elif name in ("depth", "surface_depth"):
                 img = depth_to_rgb(m[..., 0])
             elif name == "feature":
                 (img,) = feature_pca(

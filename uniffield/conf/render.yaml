@@ -15,6 +15,8 @@ camera: null          # a JSON camera or list of cameras (cameras.json of a fuse
 #   472 MB float32 / 236 MB float16 (29 / 15 MB); a PNG is 90-180 kB (11-21 kB).
 #   u_depth, u_rgb_total (the propagated uncertainties, docs/uncertainty.md): seven decodes of the
 #   TSDF and colour heads per pixel with a surface; about 1.1 times the render of the other layers.
+# depth is the volume-rendered expected depth; surface_depth (fast: true only) the z-depth of the
+# field's surface, its zero crossing (0 where none), the depth heldout/depth_l1 scores
 layers: [rgb, depth, feature, u_rgb, u_feature, u_tsdf, u_depth, u_rgb_total]
 # layers also written raw, as <layer>_<k>.npy (H x W x C float32; the feature map in
 # feature_dtype): the small ones by default; add

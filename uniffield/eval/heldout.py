@@ -226,7 +226,9 @@ class Render:
     """One method's render of a target view: ``rgb`` ``(h, w, 3)`` in ``[0, 1]``, ``depth``
     ``(h, w)`` z-depth metres, ``hit`` ``(h, w)`` bool (the render has a surface there), and
     optionally its uncertainties ``u_rgb``, ``u_tsdf`` ``(h, w)`` (rendered log-variances),
-    ``surface_depth`` ``(h, w)`` (the surface the renderer found, 0 where none) and the propagated
+    ``surface_depth`` ``(h, w)`` (the surface the renderer found, 0 where none),
+    ``expected_depth`` ``(h, w)`` (the composited expected depth, where ``depth`` is the
+    surface's: scored as ``heldout/expected_depth_l1``) and the propagated
     ``u_rgb_total``, ``u_depth`` ``(h, w)`` (:mod:`uniffield.uncertainty.propagation`) and, where
     ``rgb`` is the stored frames' colour (:mod:`uniffield.rendering.views`), ``rgb_field``."""
 
@@ -244,6 +246,8 @@ class Render:
     u_rgb_views: np.ndarray | None = None
     #: the colour head's own ``u_rgb`` where ``u_rgb`` is that of the stored frames' colour
     u_rgb_field: np.ndarray | None = None
+    #: the volume-rendered expected depth where ``depth`` is the surface's
+    expected_depth: np.ndarray | None = None
 
 
 def _nanmean(values: Sequence[float]) -> float:
@@ -297,10 +301,10 @@ class HeldoutScores:
             row[self.key(m, "ssim")] = masked_ssim(rgb, view.rgb, common)
             d_err = np.abs(r.depth - view.depth)
             row[self.key(m, "depth_l1")] = float(d_err[common].mean()) if common.any() else np.nan
-            if r.surface_depth is not None:
-                s_err = np.abs(r.surface_depth - view.depth)
-                row[self.key(m, "surface_depth_l1")] = (
-                    float(s_err[common].mean()) if common.any() else np.nan
+            if r.expected_depth is not None:
+                x_err = np.abs(r.expected_depth - view.depth)
+                row[self.key(m, "expected_depth_l1")] = (
+                    float(x_err[common].mean()) if common.any() else np.nan
                 )
         first = renders[self.methods[0]]
         own = valid & first.hit
@@ -335,7 +339,7 @@ class HeldoutScores:
         if not self.rows:
             return out
         for m in self.methods:
-            for name in ("psnr", "ssim", "depth_l1", "surface_depth_l1"):
+            for name in ("psnr", "ssim", "depth_l1", "expected_depth_l1"):
                 k = self.key(m, name)
                 if k in self.rows[0]:
                     out[k] = _nanmean([r[k] for r in self.rows])

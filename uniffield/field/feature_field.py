@@ -806,7 +806,10 @@ class FeatureField:
 
         Args:
             camera: the camera (one ray per pixel).
-            layers: maps to return: ``rgb`` (3), ``depth`` (1, z-depth, metres), ``feature``
+            layers: maps to return: ``rgb`` (3), ``depth`` (1, z-depth, metres, the
+                volume-rendered expected depth), ``surface_depth`` (1, ``fast`` only: the
+                z-depth of the surface the cheap pass found, the field's zero crossing; 0 where
+                none: the depth ``heldout/depth_l1`` scores), ``feature``
                 (D; only with a feature head), ``u_rgb``, ``u_feature``, ``u_tsdf`` (1, rendered
                 log-variances), ``opacity``, ``depth_variance``; ``u_depth`` and
                 ``u_rgb_total`` (1, log-variances of the rendered z-depth, m^2, and colour with
