@@ -4,7 +4,6 @@ load safely and build a field."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -133,29 +132,3 @@ def test_learned_completion_beats_fusion_where_the_scan_saw_more() -> None:
     ext = fscore(field.mesh(None, extend=1))
     assert ext > base + 0.002, (ext, base)
     assert ext > ours, (ext, ours)
-
-
-def test_inference_settings_chosen_after_training_ride_in_the_checkpoint(tmp_path: Path) -> None:
-    """``slim_checkpoint(..., inference=...)`` stores a gate chosen after training; ``auto``
-    gives it, an explicit value still wins, and the training config stays as trained."""
-    from omegaconf import OmegaConf
-
-    from uniffield.commands.common import load_learned
-    from uniffield.errors import InputError
-    from uniffield.training.checkpoint import read_checkpoint, slim_checkpoint
-
-    dst = slim_checkpoint(CKPT, tmp_path / "m.ckpt", inference={"prior_weight": 10})
-    config = read_checkpoint(dst)["hyper_parameters"]["config"]
-    assert config["inference"] == {"prior_weight": 10.0}
-    assert config["model"]["prior_weight"] == 1.0  # as trained
-    _, module = load_learned(OmegaConf.create({"checkpoint": str(dst)}))
-    assert (module.model.prior_weight, module.model.prior_weight_rgb) == (10.0, 1.0)
-    _, explicit = load_learned(OmegaConf.create({"checkpoint": str(dst), "prior_weight": 2}))
-    assert explicit.model.prior_weight == 2.0
-    again = slim_checkpoint(dst, tmp_path / "again.ckpt")  # kept through another slim
-    assert read_checkpoint(again)["hyper_parameters"]["config"]["inference"]["prior_weight"] == 10
-    with pytest.raises(InputError, match="unknown setting"):
-        slim_checkpoint(CKPT, tmp_path / "bad.ckpt", inference={"beta": 1.0})
-    with pytest.raises(InputError, match="prior_weight must be a number > 0"):
-        slim_checkpoint(CKPT, tmp_path / "bad.ckpt", inference={"prior_weight": 0})
-    assert not (tmp_path / "bad.ckpt").exists()

@@ -335,10 +335,8 @@ def load_learned(mcfg: Any) -> tuple[Path, Any]:
       ``[W, H]``: the size the encoder sees frames at (:func:`uniffield.model.resolve_image_size`);
     - ``model.prior_weight`` / ``model.prior_weight_rgb``: the do-no-harm gate of the TSDF /
       the colour (:func:`uniffield.model.gate_outputs`): ``auto`` (the checkpoint's own
-      setting: its ``inference`` section where it has one, :func:`uniffield.training.
-      checkpoint.slim_checkpoint`, else the training config's; a checkpoint from before the
-      gate existed gets :data:`DEFAULT_PRIOR_WEIGHT` on the TSDF and no colour gate), ``null``
-      (no gate) or a number > 0.
+      setting; a checkpoint from before the gate existed gets :data:`DEFAULT_PRIOR_WEIGHT` on
+      the TSDF and no colour gate), ``null`` (no gate) or a number > 0.
     """
     from omegaconf import OmegaConf
 
@@ -356,12 +354,9 @@ def load_learned(mcfg: Any) -> tuple[Path, Any]:
     model.image_size = resolve_image_size(size, config)
     mc["image_size"] = None if model.image_size is None else list(model.image_size)
     before_gate = "prior_weight" not in mc
-    chosen = config.get("inference") or {}
     for key, fallback in (("prior_weight", DEFAULT_PRIOR_WEIGHT), ("prior_weight_rgb", None)):
         value = mcfg.get(key, "auto")
-        if value == "auto" and key in chosen:
-            value = chosen[key]
-        elif value == "auto":
+        if value == "auto":
             value = fallback if before_gate else getattr(model, key)
         elif value is not None and (isinstance(value, (bool, str)) or not float(value) > 0):
             raise ConfigError(

@@ -112,45 +112,17 @@ def load_weights(module: Any, state: dict[str, Any], error: str) -> None:
     module.load_state_dict(state, strict=True)
 
 
-#: The inference settings a checkpoint may carry (``config["inference"]``, written by
-#: :func:`slim_checkpoint`): what ``model.<key>=auto`` gives in ``uniffield fuse``
-#: (:func:`uniffield.commands.common.load_learned`) in place of the training config's value.
-INFERENCE_KEYS = ("prior_weight", "prior_weight_rgb")
-
-
-def slim_checkpoint(
-    src: str | Path, dst: str | Path, inference: dict[str, float] | None = None
-) -> Path:
+def slim_checkpoint(src: str | Path, dst: str | Path) -> Path:
     """Write the model part of a training checkpoint (weights, config; no optimiser or loop
-    state) atomically to ``dst``: what ships, and what :func:`load_module` reads.
-
-    Args:
-        src: a training (or slim) checkpoint.
-        dst: the file to write.
-        inference: settings of :data:`INFERENCE_KEYS` chosen after training (measured on
-            held-out data), stored as the config's ``inference`` section beside the training
-            config, which stays as trained; ``None`` keeps ``src``'s.
-
-    Raises:
-        InputError: an unknown inference key or a value that is not a number > 0.
-    """
+    state) atomically to ``dst``: what ships, and what :func:`load_module` reads."""
     import torch
 
     from uniffield.io_utils import atomic_write
 
     ckpt = read_checkpoint(src)
-    hp = dict(ckpt["hyper_parameters"])
-    if inference is not None:
-        bad = sorted(set(inference) - set(INFERENCE_KEYS))
-        if bad:
-            raise InputError(f"inference: unknown setting(s) {bad}; choose among {INFERENCE_KEYS}")
-        for k, v in inference.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-                raise InputError(f"inference: {k} must be a number > 0, got {v!r}")
-        hp["config"] = {**hp["config"], "inference": {k: float(v) for k, v in inference.items()}}
     slim = {
         "state_dict": ckpt["state_dict"],
-        "hyper_parameters": hp,
+        "hyper_parameters": ckpt["hyper_parameters"],
         "global_step": int(ckpt.get("global_step", 0)),
         "format": "uniffield-model-1",
     }
