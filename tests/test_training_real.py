@@ -299,3 +299,51 @@ def test_every_epoch_draws_new_samples() -> None:
     trainer.current_epoch = 0
     SampleEpoch().on_train_epoch_start(trainer, None)
     assert torch.equal(ds[0]["ref_pose"], first)
+
+
+def test_depth_term_trains_the_tsdf_log_variance_alone(compose, real_root: Path) -> None:
+    """``loss.depth``: the rendered ``u_tsdf`` against the target rays' depth error, on a real
+    sample; it adds to the loss and its gradient reaches the TSDF head's log-variance and
+    nothing else (the depth and the compositing weights are detached)."""
+    from omegaconf import OmegaConf
+
+    from uniffield.training.module import UniFFieldModule
+
+    cfg = compose(
+        "train",
+        [
+            "experiment=synthetic_small",
+            "debug=fast",
+            "teacher.text_encoder=hashing",
+            "loss.rgb=0",
+            "loss.feature=0",
+            "loss.tsdf=0",
+            "loss.tsdf_voxels=0",
+            "loss.depth=1",
+        ],
+    )
+    config = OmegaConf.to_container(cfg, resolve=True)
+    config.pop("hydra", None)
+    teacher = _teacher()
+    torch.manual_seed(0)
+    module = UniFFieldModule(config, teacher.dim)
+    ds = _module(
+        {
+            "real": [{"name": "sevenscenes", "root": str(real_root)}],
+            "real_fraction": 1.0,
+            "image_size": [64, 48],
+        },
+        teacher,
+    ).train_dataset()
+    for i in range(len(ds)):  # a sample whose crop the target rays hit
+        module.zero_grad(set_to_none=True)
+        stats = module.scene_losses(ds[i], torch.Generator().manual_seed(0))
+        if "depth" in stats:
+            break
+    assert "depth" in stats and stats["depth_l1"] > 0
+    torch.testing.assert_close(stats["loss"], stats["depth"])
+    stats["loss"].backward()
+    moved = sorted(
+        n for n, p in module.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0
+    )
+    assert moved == ["model.heads.tsdf.logvar.bias", "model.heads.tsdf.logvar.weight"], moved

@@ -69,6 +69,8 @@ loss:
   tsdf: 1.0              # TSDF at the ray samples
   tsdf_voxels: 1.0       # TSDF at random points of observed voxels of the crop
   tsdf_voxel_samples: 2048  # points per step for tsdf_voxels (half of them near the surface)
+  depth: 0.0             # the rendered u_tsdf against the target rays' depth error (in truncations;
+                         # the depth detached: only the log-variances learn from it)
 
 optim:
   lr: 1.0e-3

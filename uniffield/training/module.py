@@ -180,6 +180,7 @@ class UniFFieldModule(L.LightningModule):
     ) -> dict[str, Tensor]:
         """Losses and metrics of one sample (see :data:`uniffield.training.data.SAMPLE_KEYS`)."""
         from uniffield.rendering.rays import camera_rays_torch, sample_pixels
+        from uniffield.rendering.volsdf import composite_log_variance
 
         grid = grid_of(s)
         v_psi = self.model(s["ref_rgb"], s["ref_depth"], s["ref_K"], s["ref_pose"], grid)
@@ -227,6 +228,19 @@ class UniFFieldModule(L.LightningModule):
                     self.uncertainty.loss(l_t, None if lv is None else lv[known][:, None])
                 )
                 acc.setdefault("tsdf_l1", []).append(l_t.mean())
+            if self.weights.get("depth", 0.0) > 0 and "sample_tsdf_logvar" in out:
+                # the rendered u_tsdf against the ray's depth error, in truncations: trains
+                # what the TSDF's variance says about a pixel's depth; the depth and the
+                # compositing weights are detached, so this term moves the log-variances alone
+                d = out["depth"].detach() / out["opacity"].detach().clamp(min=1e-3)
+                l_d = ((d - hit_t[keep]).abs() / trunc_m).reshape(-1, 1)
+                u_d = composite_log_variance(
+                    out["weights"].detach(),
+                    out["sample_tsdf_logvar"][..., None],
+                    getattr(self.model.renderer, "logvar_mode", "logvar"),
+                )
+                acc.setdefault("depth", []).append(self.uncertainty.loss(l_d, u_d))
+                acc.setdefault("depth_l1", []).append(l_d.mean())
         if self.n_voxel_samples and self.weights.get("tsdf_voxels", 0.0) > 0:
             pts = voxel_samples(
                 s["gt_tsdf"], s["gt_observed"], grid, self.n_voxel_samples, generator
@@ -238,7 +252,7 @@ class UniFFieldModule(L.LightningModule):
                 acc["tsdf_voxels"] = [self.uncertainty.loss(l_v, out.get("tsdf_logvar"))]
                 acc["tsdf_voxels_l1"] = [l_v.mean()]
         stats = {k: torch.stack(v).mean() for k, v in acc.items()}
-        losses = ("rgb", "feature", "tsdf", "tsdf_voxels")
+        losses = ("rgb", "feature", "tsdf", "tsdf_voxels", "depth")
         total = sum(
             (self.weights.get(k, 0.0) * stats[k] for k in losses if k in stats),
             torch.zeros((), device=self.device),
@@ -269,6 +283,7 @@ class UniFFieldModule(L.LightningModule):
             "psnr": "val/psnr",
             "tsdf_l1": "val/tsdf_l1",
             "tsdf_voxels_l1": "val/tsdf_voxels_l1",
+            "depth": "val/depth_nll",
             "cos_dist": "val/feature_cos_dist",
             "loss": "val/loss",
         }
