@@ -218,7 +218,7 @@ def test_learned_fuse_holds_out_frames_and_scores_them_beside_the_classical_mesh
     assert tile.max() > 50  # not black
     assert np.abs(tile.astype(int) - frame.rgb.astype(int)).max() <= 1
     saved = json.loads((out / "metrics.json").read_text())
-    assert saved["heldout/frames"] == 3
+    assert saved["heldout/frames"] == 3 and saved["heldout/depth"] == "surface"
     # the learned field's held-out depth is its surface's; the expected depth rides beside it
     from uniffield.commands.panels import render_learned_view
     from uniffield.field.feature_field import FeatureField

@@ -537,6 +537,8 @@ def render_heldout(
         if times[m]:
             metrics[scores.key(m, "s_per_view")] = float(np.median(times[m]))
     metrics["heldout/image_scale"] = float(image_scale)
+    if field is not None:  # which depth of the field heldout/depth_l1 scores
+        metrics["heldout/depth"] = "surface" if fast else "expected"
     if size is not None:
         metrics["heldout/width"], metrics["heldout/height"] = size
     return metrics, scores.rows
