@@ -16,8 +16,10 @@ the colour at, as the mesh's ray cast is of the mesh; beside it the composited e
 and SSIM of both, the Spearman correlations of ``u_rgb`` (the
 uncertainty of the colour shown: the stored frames' spread where they see the surface, the
 colour head's elsewhere) and ``u_rgb_total`` with the colour error, of the colour head's own
-``u_rgb`` with its colour's error (``ρ u_rgb head``) and of ``u_tsdf`` and ``u_depth`` with the
-depth error (the propagated uncertainties, ``docs/uncertainty.md``), the frame counts, the
+``u_rgb`` with its colour's error (``ρ u_rgb head``) and of ``u_tsdf`` (the spread of the stored
+frames' TSDF observations where they observe the surface, the TSDF head's elsewhere), the TSDF
+head's own (``ρ u_tsdf head``) and ``u_depth`` with the depth error (the propagated
+uncertainties, ``docs/uncertainty.md``), the frame counts, the
 coverages and the wall time.
 Prints a markdown table and writes one JSON line per run to ``<out>/results.jsonl`` (each run's
 own outputs, panels included, under ``<out>/<checkpoint>/<sequence>/``). Sequences in
@@ -163,6 +165,7 @@ def run_one(
         "spearman_u_depth": g("heldout/spearman_u_depth"),
         "spearman_u_rgb_views": g("heldout/spearman_u_rgb_views"),
         "spearman_u_rgb_field": g("heldout/spearman_u_rgb_field"),
+        "spearman_u_tsdf_field": g("heldout/spearman_u_tsdf_field"),
         "spearman_u_rgb_frame_median": g("heldout/spearman_u_rgb_frame_median"),
         "spearman_u_tsdf_frame_median": g("heldout/spearman_u_tsdf_frame_median"),
         "coverage": g("heldout/coverage"),
@@ -188,7 +191,8 @@ def table(rows: list[dict[str, Any]]) -> str:
         "| sequence | split | checkpoint | voxel | frames int / held | F learned | F classical "
         "| PSNR learned | PSNR classical | ΔPSNR | PSNR field colour | PSNR classical + views "
         "| depth L1 learned (surface / expected) | depth L1 classical "
-        "| SSIM learned | SSIM classical | ρ u_rgb | ρ u_rgb head | ρ u_tsdf | ρ u_rgb_total "
+        "| SSIM learned | SSIM classical | ρ u_rgb | ρ u_rgb head | ρ u_tsdf | ρ u_tsdf head "
+        "| ρ u_rgb_total "
         "| ρ u_depth "
         "| coverage learned / classical "
         "| wall s |"
@@ -218,6 +222,7 @@ def table(rows: list[dict[str, Any]]) -> str:
                     _f(r["spearman_u_rgb"]),
                     _f(r.get("spearman_u_rgb_field")),
                     _f(r["spearman_u_tsdf"]),
+                    _f(r.get("spearman_u_tsdf_field")),
                     _f(r["spearman_u_rgb_total"]),
                     _f(r["spearman_u_depth"]),
                     f"{_f(r['coverage'], 2)} / {_f(r['classical_coverage'], 2)}",

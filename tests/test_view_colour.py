@@ -65,6 +65,32 @@ def test_a_point_behind_what_a_frame_saw_takes_no_colour_from_it() -> None:
     assert (empty.colour(cam, on)[1] == 0).all()
 
 
+def test_tsdf_spread_is_the_variance_of_the_frames_fusion_observations() -> None:
+    """A point 1.9 m in front of four frames' walls at 2.0, 2.1, 1.8 and 1.5 m, truncation
+    0.2 m: the fusion would observe 0.5, 1 (free: clipped), -0.5 and nothing (0.4 m behind the
+    last wall, occluded); the spread is those three observations' variance."""
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    views = ViewColour(views=1, width=64)
+    for d in (2.0, 2.1, 1.8, 1.5):
+        views.add(_plane(d, rgb))
+    pts = np.array([[0.0, 0.0, 1.9], [10.0, 0.0, 1.9], [0.0, 0.0, 1.45]])
+    spread, count = views.tsdf_spread(pts, 0.2)
+    obs = np.array([0.5, 1.0, -0.5])
+    assert count.tolist() == [3, 0, 4]
+    assert spread[0].item() == pytest.approx(obs.var(), rel=1e-5)  # population variance
+    assert spread[1] == 0  # no frame sees a point off their images
+    # in front of every wall: free space everywhere but the nearest, (1.5 - 1.45) / 0.2
+    assert spread[2].item() == pytest.approx(np.array([1, 1, 1, 0.25]).var(), rel=1e-5)
+    one = ViewColour(views=1, width=64)
+    one.add(_plane(2.0, rgb))
+    s1, c1 = one.tsdf_spread(pts[:1], 0.2)
+    assert c1.item() == 1 and s1.item() == 0  # one observation: no spread
+    with pytest.raises(InputError, match="truncation"):
+        views.tsdf_spread(pts, 0.0)
+    with pytest.raises(InputError, match="points"):
+        views.tsdf_spread(np.zeros((3, 2)), 0.2)
+
+
 def test_frames_are_blended_by_the_angle_to_the_target_ray() -> None:
     """Two frames of a wall, one red at the target's own position, one blue 1 m to the side:
     the blend leans to the frame whose ray is nearer the target's (1 / (angle + 5 degrees))."""
@@ -178,6 +204,22 @@ def test_the_field_renders_colour_from_its_frames_and_keeps_its_own_in_rgb_field
     err_views = np.abs(got[seen] - truth[seen]).mean()
     err_head = np.abs(a["rgb"][hit][seen] - truth[seen]).mean()
     assert err_views < 0.5 * err_head
+    # u_tsdf: the frames' TSDF spread where at least two observe the surface, the head's
+    # elsewhere; u_tsdf_field the head's
+    c = viewed.render(cam, ["u_tsdf", "u_tsdf_views", "u_tsdf_field"], fast=True)
+    head = plain.render(cam, ["u_tsdf"], fast=True)["u_tsdf"][..., 0]
+    np.testing.assert_allclose(c["u_tsdf_field"][..., 0], head, atol=1e-6)
+    t_spread, t_count = views.tsdf_spread(pts, viewed.truncation)
+    two = (t_count >= 2).numpy()
+    assert two.mean() > 0.5  # three frames of one scene: most of the surface seen twice
+    u_t, u_v = c["u_tsdf"][..., 0], c["u_tsdf_views"][..., 0]
+    np.testing.assert_allclose(
+        u_v[hit][two], np.log(t_spread.numpy()[two] + 1e-4), rtol=1e-5, atol=1e-5
+    )
+    np.testing.assert_array_equal(u_t[hit][two], u_v[hit][two])
+    np.testing.assert_allclose(u_t[hit][~two], head[hit][~two], atol=1e-6)
+    np.testing.assert_allclose(u_t[~hit], head[~hit], atol=1e-6)
+    assert (u_v[~hit] == 0).all()  # log(1): no frame observes a surface there
     with pytest.raises(InputError, match="ViewColour"):
         viewed.attach_views("frames")  # type: ignore[arg-type]
     assert viewed.attach_views(None) is None and viewed.views is None

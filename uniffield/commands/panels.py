@@ -365,7 +365,7 @@ def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options
     layers = list(HELDOUT_LAYERS)
     viewed = getattr(field, "views", None) is not None
     if viewed:
-        layers += ["rgb_field", "u_rgb_views", "u_rgb_field"]
+        layers += ["rgb_field", "u_rgb_views", "u_rgb_field", "u_tsdf_field"]
     if fast:
         layers.append("surface_depth")
         options = {"surface_depth": True, **options}
@@ -385,6 +385,7 @@ def render_learned_view(field: Any, camera: Camera, fast: bool = True, **options
         rgb_field=np.clip(maps["rgb_field"], 0.0, 1.0) if viewed else None,
         u_rgb_views=maps["u_rgb_views"][..., 0] if viewed else None,
         u_rgb_field=maps["u_rgb_field"][..., 0] if viewed else None,
+        u_tsdf_field=maps["u_tsdf_field"][..., 0] if viewed else None,
         expected_depth=expected if surface is not None else None,
     )
 

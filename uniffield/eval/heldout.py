@@ -248,6 +248,8 @@ class Render:
     u_rgb_field: np.ndarray | None = None
     #: the volume-rendered expected depth where ``depth`` is the surface's
     expected_depth: np.ndarray | None = None
+    #: the TSDF head's own ``u_tsdf`` where ``u_tsdf`` is the stored frames' TSDF spread
+    u_tsdf_field: np.ndarray | None = None
 
 
 def _nanmean(values: Sequence[float]) -> float:
@@ -319,6 +321,7 @@ class HeldoutScores:
             ("u_depth", first.u_depth, d_err),
             ("u_rgb_views", first.u_rgb_views, rgb_err),
             ("u_rgb_field", first.u_rgb_field, head_err),
+            ("u_tsdf_field", first.u_tsdf_field, d_err),
         )
         for name, u, err in ranked:
             if u is None:

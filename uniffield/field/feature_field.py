@@ -46,6 +46,12 @@ from uniffield.uncertainty.propagation import (
 #: of a colour in [0, 1] (the colour is the head's there, a guess as far as the frames go).
 VIEW_SPREAD_FLOOR = 1e-4
 VIEW_UNSEEN_SPREAD = 0.25
+#: ``u_tsdf_views`` is ``log(spread + VIEW_TSDF_FLOOR)``: the variance of the stored frames' TSDF
+#: observations at the surface (:meth:`ViewColour.tsdf_spread`), floored at a 1 % deviation of
+#: the truncation; where fewer than two frames observe the surface, ``log(VIEW_TSDF_UNSEEN)``,
+#: the largest variance of a TSDF in [-1, 1] (``u_tsdf`` is the TSDF head's there).
+VIEW_TSDF_FLOOR = 1e-4
+VIEW_TSDF_UNSEEN = 1.0
 #: The layers :meth:`FeatureField.render` returns by default.
 RENDER_LAYERS = ("rgb", "depth", "feature", "u_rgb", "u_feature", "u_tsdf")
 #: Mesh colourings by a field output: name -> query output.
@@ -66,6 +72,8 @@ HEAD_OF_LAYER = {
     "feature": "feature",
     "u_feature": "feature",
 }
+#: Layers that the stored frames' TSDF observations make (:meth:`FeatureField._view_tsdf_maps`).
+VIEW_TSDF_LAYERS = ("u_tsdf", "u_tsdf_views", "u_tsdf_field")
 
 
 #: ``backend -> from_file(path, tensors, metadata, device, **kw)``: the field classes of field
@@ -847,13 +855,18 @@ class FeatureField:
         propagated = [k for k in layers if k in PROPAGATED_LAYERS]
         fused = self.semantics is not None and "feature" in heads
         viewed = self.views is not None and bool({"rgb", "u_rgb", "u_rgb_views"} & set(layers))
-        if fast and (propagated or fused or viewed or "surface_depth" in layers):
+        tsdf_viewed = self.views is not None and bool(set(VIEW_TSDF_LAYERS) & set(layers))
+        if fast and (propagated or fused or viewed or tsdf_viewed or "surface_depth" in layers):
             options = {**options, "surface_depth": True}
         maps = self._render_maps(camera, fast, options, heads)
         if "rgb" in maps:
             maps["rgb_field"] = maps["rgb"]
         if "u_rgb" in maps:
             maps["u_rgb_field"] = maps["u_rgb"]
+        if "u_tsdf" in maps:
+            maps["u_tsdf_field"] = maps["u_tsdf"]
+        if tsdf_viewed:
+            maps.update(self._view_tsdf_maps(camera, maps, fast))
         if fused:
             maps.update(self._fused_feature_maps(camera, maps, fast))
         if viewed:
@@ -912,6 +925,34 @@ class FeatureField:
         if "u_rgb" in maps:
             head = np.asarray(maps["u_rgb"], np.float32).reshape(shape)
             out["u_rgb"] = np.where(seen, u, head).astype(np.float32)
+        return out
+
+    def _view_tsdf_maps(self, camera: Camera, maps: dict, fast: bool) -> dict[str, Any]:
+        """``u_tsdf_views``, the log of the stored frames' TSDF spread at the view's surface
+        (:meth:`ViewColour.tsdf_spread`), and the rendered ``u_tsdf`` with it where at least two
+        frames observe the surface: the do-no-harm gate gives the fused prior most of the TSDF
+        wherever frames observed it, so there the frames' disagreement, not the network's
+        variance, is how uncertain the TSDF is (``docs/uncertainty.md`` has the measurements);
+        elsewhere the TSDF head's. ``u_tsdf_field`` stays the head's."""
+        assert self.views is not None
+        shape = (camera.height, camera.width)
+        surface, hit = self.surface_of(maps, fast, shape)
+        u = np.full(shape, np.log(VIEW_TSDF_UNSEEN), np.float32)
+        seen = np.zeros(shape, bool)
+        if hit.any() and len(self.views):
+            spread, count = self.views.tsdf_spread(
+                surface_points(surface, hit, camera)[0], self.truncation
+            )
+            ok = (count >= 2).cpu().numpy()
+            values = np.log(spread.cpu().numpy() + VIEW_TSDF_FLOOR)
+            flat_u, flat_seen = u.reshape(-1), seen.reshape(-1)
+            sel = np.flatnonzero(hit.reshape(-1))  # row-major: surface_points' order
+            flat_u[sel[ok]] = values[ok]
+            flat_seen[sel[ok]] = True
+        out: dict[str, Any] = {"u_tsdf_views": u}
+        if "u_tsdf" in maps:
+            head = np.asarray(maps["u_tsdf"], np.float32).reshape(shape)
+            out["u_tsdf"] = np.where(seen, u, head).astype(np.float32)
         return out
 
     @staticmethod

@@ -263,6 +263,53 @@ class ViewColour:
         spread = (acc2 / norm - rgb * rgb).clamp_min(0.0).mean(1)
         return rgb.clamp(0.0, 1.0), wsum, torch.where(wsum > 0, spread, torch.zeros_like(spread))
 
+    @torch.no_grad()
+    def tsdf_spread(self, points: np.ndarray | Tensor, truncation: float) -> tuple[Tensor, Tensor]:
+        """How much the stored frames disagree about the TSDF at world ``points`` ``(N, 3)``.
+
+        Each stored frame whose depth measurement reaches a point (its projection inside the
+        frame, a measured depth, the point at most ``truncation`` behind the measured surface)
+        observes the point's TSDF as the depth fusion does, ``min((measured - z) / truncation,
+        1)``: a frame that sees through the point observes free space (1). The spread is the
+        variance of these observations over every stored frame: where frames from different
+        directions put the surface differently (depth edges, grazing views, thin objects) it is
+        large, and so are held-out depth errors there (``docs/uncertainty.md``).
+
+        Args:
+            points: world points, metres.
+            truncation: the TSDF truncation distance, metres.
+
+        Returns:
+            ``spread`` ``(N,)`` float32, the variance of the observations (TSDF units squared;
+            0 where fewer than two frames observe the point), and ``count`` ``(N,)`` float32,
+            the frames that observe it.
+        """
+        if not truncation > 0:
+            raise InputError(f"ViewColour.tsdf_spread: truncation must be > 0, got {truncation}")
+        pts = torch.as_tensor(np.asarray(points), dtype=torch.float64, device=self.device)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise InputError(
+                f"ViewColour.tsdf_spread: points must be (N, 3), got {tuple(pts.shape)}"
+            )
+        n = pts.shape[0]
+        acc = torch.zeros(n, dtype=torch.float64, device=self.device)
+        acc2 = torch.zeros_like(acc)
+        count = torch.zeros_like(acc)
+        for s in self._frames:
+            z, (u, v) = self._project(s.depth_camera, pts)
+            measured = _sample(s.depth[None], u, v, s.depth_camera, "nearest")[0]
+            sdf = measured - z
+            seen = (z > 1e-3) & (measured > 0) & _inside(u, v, s.depth_camera)
+            seen &= sdf >= -truncation
+            obs = torch.where(seen, (sdf / truncation).clamp(max=1.0), 0.0).double()
+            acc += obs
+            acc2 += obs * obs
+            count += seen.double()
+        mean = acc / count.clamp_min(1.0)
+        spread = (acc2 / count.clamp_min(1.0) - mean * mean).clamp_min(0.0)
+        spread = torch.where(count >= 2, spread, torch.zeros_like(spread))
+        return spread.float(), count.float()
+
     def _project(self, cam: Camera, pts: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         w2c = torch.as_tensor(cam.world_to_camera, dtype=torch.float64, device=self.device)
         p = pts @ w2c[:3, :3].T + w2c[:3, 3]
