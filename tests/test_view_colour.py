@@ -81,6 +81,15 @@ def test_tsdf_spread_is_the_variance_of_the_frames_fusion_observations() -> None
     assert spread[1] == 0  # no frame sees a point off their images
     # in front of every wall: free space everywhere but the nearest, (1.5 - 1.45) / 0.2
     assert spread[2].item() == pytest.approx(np.array([1, 1, 1, 0.25]).var(), rel=1e-5)
+    # with a camera, the tsdf_views frames nearest it: the two walls at the target's position
+    near = ViewColour(views=1, width=64, tsdf_views=2)
+    for d, x in ((2.1, 0.3), (2.0, 0.0), (1.5, 0.3), (1.8, 0.0)):
+        pose = np.eye(4)
+        pose[0, 3] = x
+        near.add(_plane(d, rgb, pose))
+    s2, c2 = near.tsdf_spread(pts[:1], 0.2, _plane(2.0, rgb).camera)
+    assert c2.item() == 2 and s2.item() == pytest.approx(np.array([0.5, -0.5]).var(), rel=1e-5)
+    assert near.tsdf_spread(pts[:1], 0.2)[1].item() == 3  # all four: the wall at 2.1 m too
     one = ViewColour(views=1, width=64)
     one.add(_plane(2.0, rgb))
     s1, c1 = one.tsdf_spread(pts[:1], 0.2)
@@ -140,6 +149,7 @@ def test_bad_settings_are_refused_with_the_key() -> None:
         ("views", 2.5),
         ("width", 4),
         ("max_frames", True),
+        ("tsdf_views", 1),
         ("depth_tolerance", 0.0),
         ("depth_tolerance", 1.5),
         ("depth_tolerance", "x"),
@@ -209,7 +219,7 @@ def test_the_field_renders_colour_from_its_frames_and_keeps_its_own_in_rgb_field
     c = viewed.render(cam, ["u_tsdf", "u_tsdf_views", "u_tsdf_field"], fast=True)
     head = plain.render(cam, ["u_tsdf"], fast=True)["u_tsdf"][..., 0]
     np.testing.assert_allclose(c["u_tsdf_field"][..., 0], head, atol=1e-6)
-    t_spread, t_count = views.tsdf_spread(pts, viewed.truncation)
+    t_spread, t_count = views.tsdf_spread(pts, viewed.truncation, cam)
     two = (t_count >= 2).numpy()
     assert two.mean() > 0.5  # three frames of one scene: most of the surface seen twice
     u_t, u_v = c["u_tsdf"][..., 0], c["u_tsdf_views"][..., 0]

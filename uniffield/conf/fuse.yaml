@@ -58,6 +58,7 @@ model:                # the learned field (null checkpoint: classical fusion wit
     width: 320        # frames are kept resized to this width (colour and depth; ~0.5 MB a frame)
     depth_tolerance: 0.1  # a frame sees a point where its depth there is within this fraction
     max_frames: 1000  # at most this many kept; when full, every second one goes (spread stays even)
+    tsdf_views: 64    # u_tsdf: the TSDF spread of this many nearest frames at the surface (docs/uncertainty.md)
   uncertainty:        # rendered u_depth, u_rgb_total: the surface's position error propagated (docs/uncertainty.md)
     depth_noise: [0.0012, 0.0019, 0.4]  # sensor depth noise sigma(z) = a + b max(z - z0, 0)^2 m (Kinect v1); [0, 0, 0]: none
     tsdf_scale: 0.0   # weight of the network's TSDF variance (0: left out; bench/uncertainty_calibration.py measures it)

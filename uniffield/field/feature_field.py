@@ -826,7 +826,10 @@ class FeatureField:
                 ``rgb`` is their colour where one sees the surface and ``u_rgb`` its uncertainty
                 there (``u_rgb_views``, the log of their colour spread); ``rgb_field`` and
                 ``u_rgb_field`` are the colour head's own (the same as ``rgb`` and ``u_rgb``
-                without stored frames).
+                without stored frames). With stored frames ``u_tsdf`` is likewise the
+                uncertainty of the TSDF the gate decodes where two or more frames observe the
+                surface: ``u_tsdf_views``, the log of the variance of their TSDF observations
+                there (:meth:`ViewColour.tsdf_spread`); ``u_tsdf_field`` is the TSDF head's.
             fast: render surface-guided (:func:`uniffield.rendering.fast.render_surface_guided`,
                 a few samples around the surface of the decoded-TSDF cache) instead of with the
                 model's reference renderer (``n_stratified + n_surface`` samples per ray).
@@ -941,7 +944,7 @@ class FeatureField:
         seen = np.zeros(shape, bool)
         if hit.any() and len(self.views):
             spread, count = self.views.tsdf_spread(
-                surface_points(surface, hit, camera)[0], self.truncation
+                surface_points(surface, hit, camera)[0], self.truncation, camera
             )
             ok = (count >= 2).cpu().numpy()
             values = np.log(spread.cpu().numpy() + VIEW_TSDF_FLOOR)

@@ -37,6 +37,7 @@ DEFAULTS: dict[str, Any] = {
     "width": 320,
     "depth_tolerance": 0.1,
     "max_frames": 1000,
+    "tsdf_views": 64,
 }
 
 
@@ -73,7 +74,7 @@ def _area(img: Tensor, size: tuple[int, int]) -> Tensor:
 def check_settings(settings: Any) -> dict[str, Any]:
     """The checked ``model.view_colour`` settings (defaults filled in): ``views`` an integer
     ``>= 0`` (0: off), ``width`` an integer ``>= 8``, ``depth_tolerance`` a number in
-    ``(0, 1)``, ``max_frames`` an integer ``>= 2``."""
+    ``(0, 1)``, ``max_frames`` an integer ``>= 2``, ``tsdf_views`` an integer ``>= 2``."""
     raw = dict(settings or {})
     unknown = sorted(set(raw) - set(DEFAULTS))
     if unknown:
@@ -81,7 +82,7 @@ def check_settings(settings: Any) -> dict[str, Any]:
             f"model.view_colour: unknown key(s) {unknown}; the keys are {sorted(DEFAULTS)}"
         )
     s = {**DEFAULTS, **{k: v for k, v in raw.items() if v is not None}}
-    for key, low in (("views", 0), ("width", 8), ("max_frames", 2)):
+    for key, low in (("views", 0), ("width", 8), ("max_frames", 2), ("tsdf_views", 2)):
         v = s[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
             raise ConfigError(f"model.view_colour.{key} must be an integer >= {low}, got {v!r}")
@@ -107,6 +108,9 @@ class ViewColour:
         max_frames: at most this many frames are kept; when full, every second one is dropped
             and from then on only every second (fourth, ...) frame is kept, so the frames stay
             spread over the whole stream.
+        tsdf_views: frames whose TSDF observations :meth:`tsdf_spread` compares (the nearest
+            to the target camera; a render's cost grows with them: about 9 ms a frame for a
+            320x240 view on one CPU thread).
         device: where the frames are kept and the blending runs.
     """
 
@@ -116,6 +120,7 @@ class ViewColour:
         width: int = DEFAULTS["width"],
         depth_tolerance: float = DEFAULTS["depth_tolerance"],
         max_frames: int = DEFAULTS["max_frames"],
+        tsdf_views: int = DEFAULTS["tsdf_views"],
         device: str | torch.device = "cpu",
     ) -> None:
         s = check_settings(
@@ -124,6 +129,7 @@ class ViewColour:
                 "width": width,
                 "depth_tolerance": depth_tolerance,
                 "max_frames": max_frames,
+                "tsdf_views": tsdf_views,
             }
         )
         if s["views"] < 1:
@@ -132,6 +138,7 @@ class ViewColour:
         self.width = s["width"]
         self.depth_tolerance = s["depth_tolerance"]
         self.max_frames = s["max_frames"]
+        self.tsdf_views = s["tsdf_views"]
         self.device = torch.device(device)
         self._frames: list[_Stored] = []
         #: frames offered so far, and the period at which they are kept
@@ -264,20 +271,24 @@ class ViewColour:
         return rgb.clamp(0.0, 1.0), wsum, torch.where(wsum > 0, spread, torch.zeros_like(spread))
 
     @torch.no_grad()
-    def tsdf_spread(self, points: np.ndarray | Tensor, truncation: float) -> tuple[Tensor, Tensor]:
+    def tsdf_spread(
+        self, points: np.ndarray | Tensor, truncation: float, camera: Camera | None = None
+    ) -> tuple[Tensor, Tensor]:
         """How much the stored frames disagree about the TSDF at world ``points`` ``(N, 3)``.
 
         Each stored frame whose depth measurement reaches a point (its projection inside the
         frame, a measured depth, the point at most ``truncation`` behind the measured surface)
         observes the point's TSDF as the depth fusion does, ``min((measured - z) / truncation,
         1)``: a frame that sees through the point observes free space (1). The spread is the
-        variance of these observations over every stored frame: where frames from different
+        variance of these observations over the stored frames (the :attr:`tsdf_views` nearest
+        ``camera``, or every one without it): where frames from different
         directions put the surface differently (depth edges, grazing views, thin objects) it is
         large, and so are held-out depth errors there (``docs/uncertainty.md``).
 
         Args:
             points: world points, metres.
             truncation: the TSDF truncation distance, metres.
+            camera: the view the points are rendered in (picks the frames compared).
 
         Returns:
             ``spread`` ``(N,)`` float32, the variance of the observations (TSDF units squared;
@@ -295,7 +306,11 @@ class ViewColour:
         acc = torch.zeros(n, dtype=torch.float64, device=self.device)
         acc2 = torch.zeros_like(acc)
         count = torch.zeros_like(acc)
-        for s in self._frames:
+        chosen = (
+            range(len(self._frames)) if camera is None else self.nearest(camera, self.tsdf_views)
+        )
+        for i in chosen:
+            s = self._frames[i]
             z, (u, v) = self._project(s.depth_camera, pts)
             measured = _sample(s.depth[None], u, v, s.depth_camera, "nearest")[0]
             sdf = measured - z
