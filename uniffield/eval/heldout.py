@@ -301,13 +301,10 @@ class HeldoutScores:
             rgb = np.clip(np.asarray(r.rgb, np.float32), 0.0, 1.0)
             row[self.key(m, "psnr")] = masked_psnr(rgb, view.rgb, common)
             row[self.key(m, "ssim")] = masked_ssim(rgb, view.rgb, common)
-            d_err = np.abs(r.depth - view.depth)
-            row[self.key(m, "depth_l1")] = float(d_err[common].mean()) if common.any() else np.nan
-            if r.expected_depth is not None:
-                x_err = np.abs(r.expected_depth - view.depth)
-                row[self.key(m, "expected_depth_l1")] = (
-                    float(x_err[common].mean()) if common.any() else np.nan
-                )
+            for name, depth in (("depth_l1", r.depth), ("expected_depth_l1", r.expected_depth)):
+                if depth is not None:
+                    err = np.abs(depth - view.depth)[common]
+                    row[self.key(m, name)] = float(err.mean()) if err.size else np.nan
         first = renders[self.methods[0]]
         own = valid & first.hit
         rgb_err = np.abs(np.clip(first.rgb, 0.0, 1.0) - view.rgb).mean(-1)

@@ -235,9 +235,7 @@ class ViewColour:
             and ``spread`` ``(N,)``, the weighted variance of the frames' colours about the
             blend (mean over the channels; 0 where one frame or none sees the point).
         """
-        pts = torch.as_tensor(np.asarray(points), dtype=torch.float64, device=self.device)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise InputError(f"ViewColour.colour: points must be (N, 3), got {tuple(pts.shape)}")
+        pts = self._points(points, "colour")
         n = pts.shape[0]
         acc = torch.zeros(n, 3, dtype=torch.float32, device=self.device)
         wsum = torch.zeros(n, dtype=torch.float32, device=self.device)
@@ -249,9 +247,7 @@ class ViewColour:
         ray_t = ray_t / ray_t.norm(dim=1, keepdim=True).clamp_min(1e-9)
         for i in self.nearest(camera):
             s = self._frames[i]
-            z, (u, v) = self._project(s.depth_camera, pts)
-            measured = _sample(s.depth[None], u, v, s.depth_camera, "nearest")[0]
-            seen = (z > 1e-3) & (measured > 0) & _inside(u, v, s.depth_camera)
+            z, measured, seen = self._measured(s, pts)
             seen &= (measured - z).abs() <= self.depth_tolerance * z
             if not bool(seen.any()):
                 continue
@@ -297,11 +293,7 @@ class ViewColour:
         """
         if not truncation > 0:
             raise InputError(f"ViewColour.tsdf_spread: truncation must be > 0, got {truncation}")
-        pts = torch.as_tensor(np.asarray(points), dtype=torch.float64, device=self.device)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise InputError(
-                f"ViewColour.tsdf_spread: points must be (N, 3), got {tuple(pts.shape)}"
-            )
+        pts = self._points(points, "tsdf_spread")
         n = pts.shape[0]
         acc = torch.zeros(n, dtype=torch.float64, device=self.device)
         acc2 = torch.zeros_like(acc)
@@ -310,11 +302,8 @@ class ViewColour:
             range(len(self._frames)) if camera is None else self.nearest(camera, self.tsdf_views)
         )
         for i in chosen:
-            s = self._frames[i]
-            z, (u, v) = self._project(s.depth_camera, pts)
-            measured = _sample(s.depth[None], u, v, s.depth_camera, "nearest")[0]
+            z, measured, seen = self._measured(self._frames[i], pts)
             sdf = measured - z
-            seen = (z > 1e-3) & (measured > 0) & _inside(u, v, s.depth_camera)
             seen &= sdf >= -truncation
             obs = torch.where(seen, (sdf / truncation).clamp(max=1.0), 0.0).double()
             acc += obs
@@ -324,6 +313,21 @@ class ViewColour:
         spread = (acc2 / count.clamp_min(1.0) - mean * mean).clamp_min(0.0)
         spread = torch.where(count >= 2, spread, torch.zeros_like(spread))
         return spread.float(), count.float()
+
+    def _points(self, points: np.ndarray | Tensor, who: str) -> Tensor:
+        """``points`` as ``(N, 3)`` float64 on :attr:`device`; an error naming ``who``."""
+        pts = torch.as_tensor(np.asarray(points), dtype=torch.float64, device=self.device)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise InputError(f"ViewColour.{who}: points must be (N, 3), got {tuple(pts.shape)}")
+        return pts
+
+    def _measured(self, s: _Stored, pts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """A stored frame at world ``pts``: their z-depth in it, its depth measurement at their
+        projection (nearest pixel) and where there is one (in front of the camera, inside the
+        image, a measured depth)."""
+        z, (u, v) = self._project(s.depth_camera, pts)
+        measured = _sample(s.depth[None], u, v, s.depth_camera, "nearest")[0]
+        return z, measured, (z > 1e-3) & (measured > 0) & _inside(u, v, s.depth_camera)
 
     def _project(self, cam: Camera, pts: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         w2c = torch.as_tensor(cam.world_to_camera, dtype=torch.float64, device=self.device)
