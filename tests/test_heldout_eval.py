@@ -199,6 +199,7 @@ def test_learned_fuse_holds_out_frames_and_scores_them_beside_the_classical_mesh
     # colour from the views (on by default) keeps only the integrated frames: no held-out one
     # colours its own render
     assert m["field/view_frames"] == 6 and m["field/view_memory_mb"] > 0
+    assert m["field/view_tsdf_views"] == 64  # the default, recorded
     for k in ("field_colour_psnr", "classical_views_psnr", "spearman_u_rgb_views"):
         assert np.isfinite(m[f"heldout/{k}"]), k
     assert m["heldout/frames"] == 3 and m["mesh/reference_frames"] == 9

@@ -650,6 +650,8 @@ def run_learned(cfg: DictConfig, name: str = "fuse", out: Path | None = None) ->
         # colour from the views: the integrated frames kept (held-out ones never are)
         "field/view_frames": len(field.views) if field.views is not None else 0,
         "field/view_memory_mb": field.views.memory_bytes / 1e6 if field.views is not None else 0.0,
+        # u_tsdf with the views: the TSDF spread of this many stored frames nearest each view
+        "field/view_tsdf_views": field.views.tsdf_views if field.views is not None else 0,
         "field/skipped_frames": len(frames.skipped),
         "field/integrate_s_per_frame": t_int / n,
         "field/refine_s": t_refine,
