@@ -55,6 +55,31 @@ def test_backprojection_is_differentiable() -> None:
     assert feats.grad is not None and feats.grad.abs().sum() > 0
 
 
+def test_backprojection_in_frame_groups_equals_one_stack(monkeypatch) -> None:
+    """Merging the moments of groups of frames (bounded memory for many frames) gives what
+    stacking every frame at once gives, values and gradients, also when a group is partial."""
+    import uniffield.model as model_mod
+
+    grid = VoxelGrid((-0.6, -0.5, -0.4), 0.1, (12, 10, 8))
+    cams = _cameras(7)
+    base = torch.randn(7, 4, 6, 8, generator=torch.Generator().manual_seed(1))
+    results = []
+    for group in (100, 3, 1):
+        monkeypatch.setattr(model_mod, "BACKPROJECT_FRAMES", group)
+        feats = base.clone().requires_grad_(True)
+        mean, var, count = backproject(feats, cams, grid)
+        (mean.square().sum() + var.sum()).backward()
+        results.append((mean.detach(), var.detach(), count, feats.grad))
+    ref = results[0]
+    assert (ref[2] >= 3).sum() > 50  # voxels that several groups observe
+    for other in results[1:]:
+        torch.testing.assert_close(other[2], ref[2], atol=0, rtol=0)
+        for a, b in zip(other[:2] + other[3:], ref[:2] + ref[3:]):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="no frames"):
+        backproject(base[:0], [], grid)
+
+
 def _train(tmp_path: Path, *extra: str) -> tuple[dict, Path]:
     out = tmp_path / "train"
     teacher = [] if "teacher=none" in extra else ["teacher.text_encoder=hashing"]

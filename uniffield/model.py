@@ -29,6 +29,13 @@ def frame_cameras(k: Tensor, pose: Tensor, size: tuple[int, int]) -> list[Camera
     return [Camera(kk[i], size[0], size[1], pp[i]) for i in range(len(kk))]
 
 
+#: :func:`backproject` takes the moments of this many frames at a time (two-pass, float64) and
+#: merges the groups (:func:`~uniffield.fusion.features.combine_moments`), so that its memory
+#: does not grow with the number of frames: 50 frames over a 4 cm room grid stacked at once
+#: needed more than 24 GB.
+BACKPROJECT_FRAMES = 8
+
+
 def backproject(
     features: Tensor,
     cameras: list[Camera],
@@ -50,15 +57,34 @@ def backproject(
         and ``count`` ``(X, Y, Z)``; 0 where no frame sees the voxel. Gradients flow to
         ``features``.
     """
-    from uniffield.fusion.features import batch_moments, project_voxels, sample_features
+    from uniffield.fusion.features import (
+        Moments,
+        batch_moments,
+        combine_moments,
+        project_voxels,
+        sample_features,
+    )
 
     m, c, h, w = features.shape
-    values, valid = [], []
-    for i in range(m):
-        proj = project_voxels(grid, cameras[i], (h, w), None, depth_min, depth_max, features.device)
-        values.append(sample_features(features[i], proj.uv))
-        valid.append(proj.valid)
-    mom = batch_moments(torch.stack(values), torch.stack(valid))
+    mom = None
+    for start in range(0, m, BACKPROJECT_FRAMES):
+        values, valid = [], []
+        for i in range(start, min(start + BACKPROJECT_FRAMES, m)):
+            proj = project_voxels(
+                grid, cameras[i], (h, w), None, depth_min, depth_max, features.device
+            )
+            values.append(sample_features(features[i], proj.uv))
+            valid.append(proj.valid)
+        part = batch_moments(torch.stack(values), torch.stack(valid))
+        if mom is None:
+            mom = part
+        else:
+            merged = combine_moments(
+                mom.count[:, None], mom.mean, mom.m2, part.count[:, None], part.mean, part.m2
+            )
+            mom = Moments(merged.count[:, 0], merged.mean, merged.m2)
+    if mom is None:
+        raise ValueError("backproject: features holds no frames (M = 0)")
     count = mom.count.float()
     var = (mom.m2 / mom.count.clamp(min=1)[:, None]).float()
     dims = grid.dims
