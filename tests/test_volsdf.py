@@ -31,6 +31,7 @@ from uniffield.rendering.volsdf import (
     laplace_cdf,
     laplace_cdf_density,
     sample_deltas,
+    surface_estimate,
     surface_from_sdf,
 )
 from uniffield.types import Camera
@@ -331,6 +332,61 @@ def test_render_rays_plane_outputs_and_gradients() -> None:
     grads = [renderer.beta_module.raw.grad, field.colour.grad, field.logvar.grad]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert float(renderer.beta_module.raw.grad.abs()) > 0
+
+
+def test_wall_on_the_grids_edge_renders_opaque_when_coarse_samples_miss_its_inside(
+    monkeypatch,
+) -> None:
+    """A wall whose field is free again 5 cm behind it (the grid's last voxel): the coarse
+    samples (8 over 4 m, 0.49 m apart) straddle no zero crossing, yet the nearest one lies in
+    the band in front; the surface samples go there, so the wall renders opaque at its depth.
+    Without the estimate (the threshold below every TSDF) the fine samples spread over the ray
+    and the same rays see through it."""
+    import uniffield.rendering.volsdf as volsdf
+
+    class EdgeWall(PlaneField):
+        def field_fn(self, points):
+            out = super().field_fn(points)
+            out["tsdf"] = torch.where(points[:, 2:3] > self.d + 0.05, 1.0, out["tsdf"])
+            return out
+
+    field = EdgeWall(d=1.38, truncation=0.12)
+    renderer = VolSDFRenderer(beta_init=0.005, n_stratified=8, n_surface=16, near=0.1, far=4.0)
+    cam = _camera(seed=2).with_pose(np.eye(4))
+    rays = camera_rays_torch(cam, pixels=torch.tensor([[4, 3], [5, 3], [4, 4]]))
+    coarse_z = stratified_samples(0.1, 4.0, 8) * rays.z_scale[:, None]
+    inside = (coarse_z > field.d) & (coarse_z < field.d + 0.05)
+    assert not inside.any()  # the coarse samples step over the wall's inside
+    band = (coarse_z > field.d - field.truncation) & (coarse_z < field.d)
+    assert band.any(dim=1).all()  # and one lies in the band in front of it
+    results = {}
+    for level in (volsdf.NEAR_SURFACE_TSDF, -2.0):
+        monkeypatch.setattr(volsdf, "NEAR_SURFACE_TSDF", level)
+        with torch.no_grad():
+            results[level] = renderer.render_rays(
+                field.field_fn, rays.origins, rays.directions, truncation=field.truncation
+            )
+    out = results[max(results)]  # the shipped level
+    assert float(out["opacity"].min()) > 0.99
+    torch.testing.assert_close(
+        out["depth"] * rays.z_scale, torch.full((3,), field.d), atol=0.01, rtol=0
+    )
+    assert float(results[-2.0]["opacity"].max()) < 0.9
+
+
+def test_surface_estimate_crossing_band_or_none() -> None:
+    t = torch.linspace(0, 2, 11)[None].repeat(3, 1)
+    tsdf = torch.stack(
+        [
+            ((0.73 - t[0]) / 0.5).clamp(-1, 1),  # a crossing: as surface_from_sdf
+            torch.where((t[1] - 1.2).abs() < 1e-6, 0.3, 1.0),  # one sample in the band
+            torch.full((11,), 0.95),  # above the level everywhere: no surface
+        ]
+    )
+    s = surface_estimate(t, tsdf, truncation=0.5)
+    assert float(s[0]) == pytest.approx(0.73, abs=1e-6)
+    assert float(s[1]) == pytest.approx(1.2 + 0.3 * 0.5, abs=1e-6)
+    assert torch.isnan(s[2])
 
 
 def test_render_maps_chunked_and_protocol() -> None:

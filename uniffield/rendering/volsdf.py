@@ -6,7 +6,9 @@ The functional core (nerfacc ``volrend.py`` style) is a handful of pure function
   ``sigma(x) = alpha * Psi_beta(-sdf(x))`` with ``alpha = 1 / beta`` (Yariv et al., 2021).
 - :func:`sample_deltas`, :func:`composite`, :func:`composite_values`,
   :func:`composite_log_variance`: standard alpha compositing.
-- :func:`surface_from_sdf`: the first front-to-back zero crossing along each ray.
+- :func:`surface_from_sdf`: the first front-to-back zero crossing along each ray;
+  :func:`surface_estimate`: where the reference renderer puts its surface samples (the crossing,
+  or the nearest approach of a ray whose coarse samples straddle none).
 
 :class:`LearnableBeta` holds VolSDF's learnable ``beta`` and :class:`VolSDFRenderer`
 (``renderer=volsdf``) holds ``beta`` and the sampling settings; it renders rays of a field
@@ -54,6 +56,7 @@ __all__ = [
     "observed_interpolation",
     "sample_deltas",
     "seen_front_tsdf",
+    "surface_estimate",
     "surface_from_sdf",
     "tsdf_density",
 ]
@@ -332,6 +335,33 @@ def surface_from_sdf(t: Tensor, sdf: Tensor) -> Tensor:
     return torch.where(cross.any(dim=-1, keepdim=True), hit, torch.nan)[:, 0]
 
 
+#: :func:`surface_estimate`: a ray whose coarse samples straddle no zero crossing but come
+#: nearer a surface than this (normalised TSDF) is taken to pass one near its nearest sample.
+NEAR_SURFACE_TSDF = 0.9
+
+
+def surface_estimate(t: Tensor, tsdf: Tensor, truncation: float) -> Tensor:
+    """Where to put a ray's surface samples, from coarse samples ``t`` ``(R, S)`` of the
+    normalised ``tsdf`` ``(R, S)``: the first zero crossing (:func:`surface_from_sdf`); on rays
+    without one whose smallest sample lies inside the band (below :data:`NEAR_SURFACE_TSDF`),
+    that sample's distance plus the distance its TSDF puts the surface away (``tsdf *
+    truncation``, exact for a ray along the surface normal); NaN elsewhere.
+
+    The coarse samples (64 over 6 m: 9 cm apart) can step over the whole negative part of a thin
+    band (4 cm voxels: a 12 cm truncation; a wall at the grid's edge has no voxels behind it),
+    and a ray that finds no crossing gets its fine samples spread over the whole ray: measured
+    on a synthetic test room seen face-on at 1.6 m (``bench/train_quality.py`` scene 5, 4 cm), a
+    dark disc and rings in the render, 11 % of the pixels below half opacity.
+    """
+    surf = surface_from_sdf(t, tsdf)
+    lost = ~torch.isfinite(surf)
+    if not bool(lost.any()):
+        return surf
+    low, at = tsdf.min(dim=-1)
+    near = t.gather(1, at[:, None])[:, 0] + low.clamp(min=0.0) * truncation
+    return torch.where(lost & (low < NEAR_SURFACE_TSDF), near, surf)
+
+
 #: A sample counts as observed where at least this share of the trilinear weight of its value
 #: lies on observed voxels (:func:`seen_front_tsdf`). Measured on held-out views of the real
 #: scans (8 cm kitchen and teddy): at 1 (every voxel observed) real surfaces at the edges of
@@ -594,7 +624,7 @@ class VolSDFRenderer(nn.Module):
             out = _evaluate(field_fn, origins, directions, t)
         elif self.n_surface > 0:
             coarse = _evaluate(field_fn, origins, directions, t)
-            surf = surface_from_sdf(t, _admitted(coarse)[..., 0].detach())
+            surf = surface_estimate(t, _admitted(coarse)[..., 0].detach(), truncation)
             ts = surface_samples(surf, self.n_surface, self.surface_sigma, lo, hi, generator)
             fine = _evaluate(field_fn, origins, directions, ts)
             t, order = torch.sort(torch.cat([t, ts], dim=-1), dim=-1)
